@@ -1,0 +1,31 @@
+# apc: the two newcomer commands are `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup demo test design clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+# Until the bridge lands, the demo is the offline stage of the drone design.
+demo: setup
+	$(BIN)/apc design designs/drone.toml --out build/drone
+	@echo "report: build/drone/report.md"
+
+design: setup
+	$(BIN)/apc design designs/paper_example.toml --out build/paper_example
+	$(BIN)/apc design designs/drone.toml --out build/drone
+
+# pytest exits 5 when it collected nothing; that must fail, and it does (non-zero).
+test: setup
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf build $(VENV)
