@@ -1,0 +1,188 @@
+"""Invariant sets of linear systems: template RPI sets and the maximal admissible set.
+
+Both algorithms keep their cost and facet count bounded, which matters for the drone, whose
+closed loop has a spectral radius of 0.9895:
+
+* :func:`rpi_set` returns a robust positively invariant polytope with a *fixed* set of facet
+  normals (a template), scaled so that invariance holds exactly. The shape comes from the
+  support function of Raković et al. (2005)'s outer approximation of the minimal RPI set, which
+  is cheap to evaluate however many terms it needs.
+* :func:`maximal_admissible_set` is Gilbert & Tan (1991): it adds the rows ``H A^k`` one step at
+  a time, skips each row that an LP proves redundant, and stops at the first step that adds
+  nothing (finite determination holds when the constraint set is contracted, e.g. by λ < 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from .errors import CertificationError, NumericalError
+from .polytope import LP_TOL, Polytope, lp_max
+
+__all__ = ["template_directions", "rakovic_support", "rpi_set", "RpiResult",
+           "maximal_admissible_set", "spectral_radius"]
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(np.atleast_2d(M)))))
+
+
+def template_directions(n: int, count: int, scale: np.ndarray) -> np.ndarray:
+    """Unit facet normals of a template polytope in ``R^n``.
+
+    In 2-D: ``count`` normals equally spaced in angle in the frame scaled by ``scale`` (the
+    half-widths of the set to be wrapped), so the facets follow an elongated set; in higher
+    dimensions: ``±e_i`` and ``±e_i ± e_j`` in that frame. The axis normals are always present.
+    """
+    if n == 1:
+        dirs = np.array([[1.0], [-1.0]])
+    elif n == 2:
+        t = 2 * np.pi * np.arange(count) / count
+        dirs = np.vstack([np.c_[np.cos(t), np.sin(t)], np.eye(2), -np.eye(2)])
+    else:
+        eye = np.eye(n)
+        rows = [eye, -eye]
+        for i in range(n):
+            for j in range(i + 1, n):
+                for si in (1, -1):
+                    for sj in (1, -1):
+                        rows.append((si * eye[i] + sj * eye[j])[None, :])
+        dirs = np.vstack(rows)
+    dirs = dirs / np.asarray(scale, float)[None, :]
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    # Unique rows, in a fixed order, so the same design gives the same set.
+    out: list[np.ndarray] = []
+    for d in dirs:
+        if not any(np.max(np.abs(d - o)) < 1e-12 for o in out):
+            out.append(d)
+    return np.array(out)
+
+
+def _rakovic_horizon(A: np.ndarray, W: Polytope, alpha: float, max_terms: int) -> int:
+    """Smallest ``s`` with ``A^s W ⊆ α W`` (Raković et al. 2005, eq. 5)."""
+    if np.any(W.b <= 1e-12):
+        raise CertificationError(
+            "the disturbance set of an RPI computation does not contain the origin in its "
+            f"interior (smallest facet offset {W.b.min():.3g}); enlarge D_1 or D_2")
+    As = np.eye(A.shape[0])
+    for s in range(1, max_terms + 1):
+        As = A @ As
+        if np.all(W.support(W.A @ As) <= alpha * W.b):
+            return s
+    raise NumericalError(f"no s <= {max_terms} with A^s W ⊆ {alpha} W (ρ(A) = "
+                         f"{spectral_radius(A):.4f}); the RPI set would not be bounded in time")
+
+
+def rakovic_support(A: np.ndarray, W: Polytope, directions: np.ndarray,
+                    alpha: float = 1e-3, max_terms: int = 20000):
+    """Support of Raković's outer approximation ``(1-α)^-1 ⊕_{i<s} A^i W`` of the mRPI set.
+
+    Returns ``(h, s)``: the support in each direction and the number of terms.
+    """
+    s = _rakovic_horizon(A, W, alpha, max_terms)
+    C = np.atleast_2d(directions).copy()
+    h = np.zeros(len(C))
+    for _ in range(s):
+        h += W.support(C)
+        C = C @ A
+    return h / (1.0 - alpha), s
+
+
+@dataclass(frozen=True)
+class RpiResult:
+    """An RPI polytope with the facts of its computation."""
+
+    set: Polytope
+    rakovic_terms: int
+    #: Largest ratio of the set's support to Raković's outer approximation (1.0 = as tight).
+    excess_over_rakovic: float
+    #: Verified margin ``min_j b_j - h_{A S ⊕ W}(c_j)`` (>= 0 means invariant).
+    margin: float
+
+
+def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
+            alpha: float = 1e-3) -> RpiResult:
+    """A robust positively invariant polytope ``A S ⊕ W ⊆ S`` with a template of facets.
+
+    For a shape ``S(b) = {x | C x <= b}`` the invariance condition reads, row by row,
+    ``γ a_j + h_W(c_j) <= γ b_j`` with ``a_j = h_{A S(b)}(c_j)``, so the smallest RPI scaling
+    is ``γ* = max_j h_W(c_j) / (b_j - a_j)`` when every ``a_j < b_j``. Starting from the
+    template hull of Raković's approximation, the shape is refined by ``b <- a + h_W(C)`` and the
+    smallest resulting ``γ* S(b)`` is kept.
+    """
+    n = A.shape[0]
+    box_dirs = np.vstack([np.eye(n), -np.eye(n)])
+    h_box, s = rakovic_support(A, W, box_dirs, alpha)
+    scale = np.maximum(0.5 * (h_box[:n] + h_box[n:]), 1e-12)
+    C = template_directions(n, facets, scale)
+    h_ref, _ = rakovic_support(A, W, C, alpha)
+    hW = W.support(C)
+
+    best, best_excess = None, np.inf
+    b = h_ref.copy()
+    for _ in range(refinements + 1):
+        shape = Polytope(C, b)
+        b = shape.support(C)                 # tighten rows that the other rows imply
+        a = Polytope(C, b).support(C @ A)    # a_j = h_{A S(b)}(c_j)
+        if np.all(b - a > 1e-12 * np.abs(b).max()):
+            gamma = np.max(hW / (b - a)) * (1 + 1e-9)
+            excess = float(np.max(gamma * b / h_ref))
+            if excess < best_excess:
+                best, best_excess = Polytope(C, gamma * b), excess
+        b = a + hW
+    if best is None:
+        raise NumericalError("the template RPI computation found no contractive shape; "
+                             "increase [sets] template_facets")
+    best = best.minimal()
+    return RpiResult(best, s, best_excess, invariance_margin(A, best, W))
+
+
+def invariance_margin(A: np.ndarray, S: Polytope, W: Polytope | None = None) -> float:
+    """``min_j b_j - max_{x in S} c_j A x - h_W(c_j)`` by HiGHS LPs (>= 0: ``A S ⊕ W ⊆ S``)."""
+    CA = S.A @ A
+    h = S.support_lp(CA)
+    if W is not None:
+        h = h + W.support_lp(S.A)
+    return float(np.min(S.b - h))
+
+
+def maximal_admissible_set(A: np.ndarray, X: Polytope, max_steps: int = 5000,
+                           desc: str = "Gilbert-Tan") -> tuple[Polytope, int]:
+    """The maximal positively invariant set of ``x+ = A x`` inside ``X`` (Gilbert & Tan 1991).
+
+    Returns ``(O, k)`` where ``k`` is the determinedness index (the step that added nothing).
+    """
+    O_A, O_b = X.A.copy(), X.b.copy()
+    H = X.A.copy()
+    bar = tqdm(total=None, desc=desc, unit=" step", leave=False, disable=None)
+    try:
+        for k in range(1, max_steps + 1):
+            H = H @ A
+            added = False
+            for h_row, b_i in zip(H, X.b):
+                norm = np.linalg.norm(h_row)
+                if norm < 1e-14:
+                    continue
+                c, d = h_row / norm, b_i / norm
+                dup = np.max(np.abs(O_A - c), axis=1) < 1e-10
+                if np.any(dup) and np.min(O_b[dup]) <= d + LP_TOL:
+                    continue
+                val, _ = lp_max(c, O_A, O_b)
+                if not np.isfinite(val):
+                    raise CertificationError(
+                        "the invariant set for tracking is empty or unbounded "
+                        f"(step {k} of Gilbert-Tan); check X̄, Ū and λ")
+                if val > d + LP_TOL:
+                    O_A, O_b = np.vstack([O_A, c]), np.r_[O_b, d]
+                    added = True
+            bar.update(1)
+            bar.set_postfix(rows=len(O_b))
+            if not added:
+                return Polytope(O_A, O_b).minimal(), k
+    finally:
+        bar.close()
+    raise NumericalError(f"Gilbert-Tan did not terminate within {max_steps} steps; "
+                         "choose λ further from 1")
