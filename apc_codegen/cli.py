@@ -1,2 +1,97 @@
-def main():
-    pass
+"""The ``apc`` command line: one subcommand per pipeline stage.
+
+Every :class:`~apc_codegen.errors.ApcError` becomes one line on stderr and its exit code
+(2: malformed input, 3: the design does not certify, 4: a numerical failure); a user mistake
+never shows a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .config import load_design_file
+from .design import Design, build_design
+from .errors import ApcError, CertificationError
+
+__all__ = ["main", "console_main"]
+
+
+def _fmt_status(ok: bool | None) -> str:
+    return {True: "ok", False: "FAIL", None: "derived"}[ok]
+
+
+def print_design_table(d: Design, out=sys.stdout) -> None:
+    """The human summary of ``apc design``."""
+    g, a7 = d.gains, d.assumption7
+    w = out.write
+    w(f"apc design {d.spec.name}  hash {d.hash[:12]}  {d.seconds.get('total', 0):.1f} s\n\n")
+    rho = "  ".join(f"ρ({k})={v:.4f}" for k, v in g.rho.items())
+    w(f"  {'gains':<14}{rho}  [ok]\n")
+    w(f"  {'inequality 23':<14}largest eigenvalue {g.riccati_residual:.2e}  "
+      f"[{_fmt_status(d.riccati_ok)}]\n")
+    r, c = g.steady_size
+    w(f"  {'Assumption 17':<14}rank {g.steady_rank} of {r}x{c}  "
+      f"[{_fmt_status(g.assumption17)}]\n")
+    w(f"  {'Assumption 7':<14}-B_d D_s covered up to scale {a7.scale:.4f} "
+      f"(margin {100 * a7.margin:+.1f} %, {a7.vertices_checked} vertices)  "
+      f"[{_fmt_status(a7.holds)}]\n\n")
+    w(f"  {'set':<8}{'dim':>4}{'facets':>8}  check\n")
+    status = d.set_status()
+    for name, st in status.items():
+        w(f"  {name:<8}{st['dim']:>4}{st['facets']:>8}  {_fmt_status(st['verified'])}\n")
+    w("\n")
+    for c in d.checks:
+        w(f"  [{_fmt_status(c.passed):>4}] {c.set:<6} {c.property}  (margin {c.margin:.2e})\n")
+    w(f"\n  verified: {'yes' if d.verified else 'NO'}\n")
+
+
+def cmd_design(args) -> int:
+    design = build_design(load_design_file(args.design_file))
+    if args.out:
+        out = Path(args.out)
+        design.save(out)
+        from .report import write_report
+        write_report(design, out)
+    if args.json:
+        print(json.dumps(design.summary(), indent=1))
+    else:
+        print_design_table(design)
+        if args.out:
+            print(f"\n  wrote {Path(args.out) / 'design.json'} and {Path(args.out) / 'report.md'}")
+    if not design.verified:
+        raise CertificationError("the design does not certify: " + "; ".join(design.failures))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="apc", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("design", help="compute and verify gains, sets and checks of a design")
+    d.add_argument("design_file", help="design file (TOML), e.g. designs/drone.toml")
+    d.add_argument("--out", help="folder for design.json, report.md and figures")
+    d.add_argument("--json", action="store_true", help="print the machine-readable summary")
+    d.set_defaults(func=cmd_design)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ApcError as exc:
+        print(f"apc {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+def console_main() -> None:
+    """Entry point of the ``apc`` console script."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    console_main()

@@ -127,12 +127,12 @@ class Design:
 
     @property
     def verified(self) -> bool:
-        return (all(c.passed for c in self.checks) and self.assumption7.holds
-                and self.gains.assumption17 and self.riccati_ok)
+        return bool(all(c.passed for c in self.checks) and self.assumption7.holds
+                    and self.gains.assumption17 and self.riccati_ok)
 
     @property
     def riccati_ok(self) -> bool:
-        return self.gains.riccati_residual <= 1e-8 * max(1.0, np.abs(self.gains.P).max())
+        return bool(self.gains.riccati_residual <= 1e-8 * max(1.0, np.abs(self.gains.P).max()))
 
     @property
     def failures(self) -> list[str]:
@@ -152,6 +152,35 @@ class Design:
             out.append(f"inequality (23) fails: its largest eigenvalue is "
                        f"{self.gains.riccati_residual:.3g} > 0")
         return out
+
+    def set_status(self) -> dict:
+        """Per set: facet count and whether all its checks passed (None: derived, no check)."""
+        out = {}
+        for name, P in self.sets.items():
+            mine = [c.passed for c in self.checks if name in c.set.split(",")]
+            out[name] = {"facets": P.n_facets, "dim": P.dim,
+                         "verified": all(mine) if mine else None}
+        return out
+
+    def summary(self) -> dict:
+        """The machine-readable summary that ``apc design --json`` prints."""
+        g, a7 = self.gains, self.assumption7
+        return {
+            "design": self.spec.name,
+            "hash": self.hash,
+            "seconds": round(self.seconds.get("total", 0.0), 3),
+            "P": g.P.tolist(),
+            "P_source": g.P_source,
+            "K_bar": g.K_bar.tolist(),
+            "rho": g.rho,
+            "riccati_residual": g.riccati_residual,
+            "assumption7": {"holds": a7.holds, "margin": a7.margin, "scale": a7.scale,
+                            "worst_vertex": a7.worst_vertex},
+            "assumption17": g.assumption17,
+            "sets": self.set_status(),
+            "verified": self.verified,
+            "failures": self.failures,
+        }
 
     # ---------------------------------------------------------------- serialisation
     def to_dict(self) -> dict:
@@ -345,13 +374,14 @@ def _steady_set_checks(spec: DesignSpec, sets: dict, n: int, m: int) -> list[Set
     inner = float(np.min(XU.b - Th.support_lp(dirs)))
     corners = _box_corners(sets["X_s"], sets["U_s"])
     outer = min(float(np.min(Th.b - Th.A @ np.r_[xs, xs, us])) for xs, us in corners)
-    checks = [_check("X_s", "Proj_{x_s,u_s} Θ ⊆ X_s × U_s (support LPs)", inner),
-              _check("X_s", "X_s × U_s ⊆ Proj_{x_s,u_s} Θ (steady points in Θ)", outer)]
+    checks = [_check("X_s,U_s", "Proj_{x_s,u_s} Θ ⊆ X_s × U_s (support LPs)", inner),
+              _check("X_s,U_s", "X_s × U_s ⊆ Proj_{x_s,u_s} Θ (steady points in Θ)", outer)]
     if Th.dim <= 6:
         proj = Polytope.from_vertices(Th.vertices[:, n:])
         gap = float(np.max(np.abs(proj.support(XU.A) - XU.b)))
         gap = max(gap, float(np.max(np.abs(XU.support(proj.A) - proj.b))))
-        checks.append(_check("X_s", "X_s × U_s equals the cdd projection of Θ", -gap + 1e-7))
+        checks.append(_check("X_s,U_s", "X_s × U_s equals the cdd projection of Θ",
+                             -gap + 1e-7))
     return checks
 
 

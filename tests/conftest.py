@@ -1,0 +1,31 @@
+"""Shared fixtures: each reference design is built once per test session."""
+
+from pathlib import Path
+
+import pytest
+
+from apc_codegen.config import load_design_file
+from apc_codegen.design import build_design
+
+ROOT = Path(__file__).resolve().parents[1]
+DESIGNS = ROOT / "designs"
+
+
+@pytest.fixture(scope="session")
+def paper_spec():
+    return load_design_file(DESIGNS / "paper_example.toml")
+
+
+@pytest.fixture(scope="session")
+def drone_spec():
+    return load_design_file(DESIGNS / "drone.toml")
+
+
+@pytest.fixture(scope="session")
+def paper_design(paper_spec):
+    return build_design(paper_spec)
+
+
+@pytest.fixture(scope="session")
+def drone_design(drone_spec):
+    return build_design(drone_spec)

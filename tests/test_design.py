@@ -1,0 +1,138 @@
+"""The offline stage on both reference designs: gains, every set check, Assumption 7, artifact."""
+
+import json
+
+import numpy as np
+import pytest
+
+from apc_codegen import sets as S
+from apc_codegen.cli import main
+from apc_codegen.design import build_design, find_channels, load_design
+from apc_codegen.gains import dare_gain, riccati_residual
+
+from .conftest import DESIGNS
+
+PAPER_P = np.array([[1.96, 1.17], [1.17, 2.54]])
+PAPER_KBAR = np.array([[-0.74, -0.80], [-0.43, -0.74]])
+PAPER_DRONE_K = np.array([[-0.61, 0.0, -1.96, 0.0], [0.0, -0.27, 0.0, -0.88]])
+PAPER_DRONE_P = np.array([[969.54, 0, 50.53, 0], [0, 989.24, 0, 114.49],
+                          [50.53, 0, 161.62, 0], [0, 114.49, 0, 373.71]])
+
+
+def test_paper_example_gains_equal_the_printed_values(paper_design):
+    np.testing.assert_allclose(np.round(paper_design.gains.P, 2), PAPER_P)
+    np.testing.assert_allclose(np.round(paper_design.gains.K_bar, 2), PAPER_KBAR)
+    assert paper_design.gains.rho["A_K"] == pytest.approx(0.418, abs=1e-3)
+    assert paper_design.gains.rho["A_L"] == pytest.approx(0.5)
+
+
+def _paper_drone_B(ts=1 / 30, g=9.8):
+    return np.vstack([np.zeros((2, 2)), ts * g * np.eye(2)])
+
+
+def test_drone_K_is_the_paper_dare_gain(drone_spec):
+    # The paper's B (without the ZOH position term) and its Q, R give its printed K ...
+    P, K = dare_gain(drone_spec.A, _paper_drone_B(), drone_spec.Q, drone_spec.R)
+    np.testing.assert_allclose(np.round(K, 2), PAPER_DRONE_K)
+    np.testing.assert_allclose(drone_spec.K, PAPER_DRONE_K)
+    # ... and its printed P is ten times the DARE solution; both satisfy inequality (23).
+    np.testing.assert_allclose(PAPER_DRONE_P, 10 * P, rtol=2e-3, atol=0.05)
+    for PP in (P, PAPER_DRONE_P):
+        assert riccati_residual(drone_spec.A, _paper_drone_B(), drone_spec.Q, drone_spec.R,
+                                PP, K) <= 1e-6 * PP.max()
+
+
+def test_drone_rho_is_the_papers(drone_design):
+    assert drone_design.gains.rho["A_K"] == pytest.approx(0.9895, abs=1e-4)
+    assert drone_design.gains.rho["A_L"] == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize("which", ["paper_design", "drone_design"])
+def test_every_set_check_passes(which, request):
+    d = request.getfixturevalue(which)
+    assert d.checks, "no checks ran"
+    failed = [c for c in d.checks if not c.passed]
+    assert not failed, failed
+    assert d.verified and not d.failures
+    for name in ("D_L", "D_s", "W_L", "S_K", "X_bar", "U_bar", "Theta", "X_s", "U_s"):
+        assert d.set_status()[name]["verified"] is True, name
+
+
+@pytest.mark.parametrize("which", ["paper_design", "drone_design"])
+def test_assumption7_holds_with_positive_margin(which, request):
+    a7 = request.getfixturevalue(which).assumption7
+    assert a7.holds and a7.margin > 0.05
+
+
+def test_assumption7_margin_is_the_critical_scaling(paper_design):
+    # Scaling D_s by the reported factor puts the worst vertex exactly on the boundary.
+    d = paper_design
+    t = d.assumption7.scale
+    for factor, holds in ((0.999 * t, True), (1.001 * t, False)):
+        a7 = S.assumption7(d.spec.A, d.spec.B, d.spec.Bd, d.sets["X_s"], d.sets["U_s"],
+                           d.sets["D_s"].scaled(factor))
+        assert a7.holds is holds
+
+
+def test_tube_is_rpi_and_tightening_is_exact(paper_design):
+    d = paper_design
+    A_K = d.spec.A + d.spec.B @ d.spec.K
+    # Sampled check on top of the LP check: vertices of A_K S_K + W_L stay in S_K.
+    V = (d.sets["S_K"].vertices @ A_K.T)[:, None, :] + d.sets["W_L"].vertices[None, :, :]
+    assert all(d.sets["S_K"].contains(v, 1e-8) for v in V.reshape(-1, 2))
+    # X̄ = X ⊖ S_K for boxes minus a symmetric S_K is the box shrunk by S_K's extent.
+    ext = d.sets["S_K"].support(np.eye(2))
+    np.testing.assert_allclose(d.sets["X_bar"].support(np.eye(2)), 4 - ext, atol=1e-9)
+
+
+def test_steady_sets_are_lambda_tightened_sets(paper_design):
+    d = paper_design
+    I2 = np.vstack([np.eye(2), -np.eye(2)])
+    np.testing.assert_allclose(d.sets["X_s"].support(I2), 0.99 * d.sets["X_bar"].support(I2))
+    np.testing.assert_allclose(d.sets["U_s"].support(I2), 0.99 * d.sets["U_bar"].support(I2))
+
+
+def test_drone_decouples_into_y_and_z(drone_design):
+    chans = [(c.states, c.inputs, c.dists) for c in drone_design.channels]
+    assert chans == [((0, 2), (0,), (0, 2)), ((1, 3), (1,), (1, 3))]
+    # Sizes the MISSION's independent study reports: Θ about 200 rows, S_K small.
+    assert 150 <= drone_design.sets["Theta"].n_facets <= 260
+    assert drone_design.sets["S_K"].n_facets <= 48
+
+
+def test_deoa_set_contains_the_steady_outputs(paper_design):
+    d, s = paper_design, paper_design.spec
+    Y = S.deoa_set(s.A, s.B, s.Bd, s.C, d.sets["X_s"], d.sets["U_s"], np.array([-0.4, -0.4]))
+    assert Y.contains([-1.0, 1.0])          # Fig. 7: r = (-1, 1) is reachable for k in 20..39
+    Y2 = S.deoa_set(s.A, s.B, s.Bd, s.C, d.sets["X_s"], d.sets["U_s"], np.array([0.8, 0.8]))
+    assert not Y2.contains([-1.0, 1.0])     # ... and not for k in 40..60
+
+
+def test_artifact_is_byte_identical_and_hash_checked(paper_spec, tmp_path):
+    a = build_design(paper_spec).save(tmp_path / "a")
+    b = build_design(paper_spec).save(tmp_path / "b")
+    assert a.read_bytes() == b.read_bytes()
+    body = load_design(tmp_path / "a")
+    assert body["verified"] and len(body["hash"]) == 64
+    body["lambda"] = 0.5
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "design.json").write_text(json.dumps(body))
+    with pytest.raises(Exception, match="hash mismatch"):
+        load_design(tmp_path / "c")
+
+
+@pytest.mark.parametrize("name", ["paper_example", "drone"])
+def test_cli_json_summary(name, capsys):
+    assert main(["design", str(DESIGNS / f"{name}.toml"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("design", "seconds", "P", "K_bar", "rho", "assumption7", "assumption17",
+                "sets", "verified"):
+        assert key in out, key
+    assert set(out["rho"]) == {"A_K", "A_L", "A_Kbar"}
+    assert out["assumption7"]["holds"] and out["assumption7"]["margin"] > 0
+    assert out["verified"] is True and out["design"] == name
+    assert all(v["facets"] > 0 for v in out["sets"].values())
+
+
+def test_find_channels_keeps_a_coupled_system_whole(paper_spec, paper_design):
+    assert len(find_channels(paper_spec, paper_design.gains.K_bar)) == 1
