@@ -38,10 +38,10 @@ def print_design_table(d: Design, out=sys.stdout) -> None:
     w(f"  {'Assumption 7':<14}-B_d D_s covered up to scale {a7.scale:.4f} "
       f"(margin {100 * a7.margin:+.1f} %, {a7.vertices_checked} vertices)  "
       f"[{_fmt_status(a7.holds)}]\n\n")
-    w(f"  {'set':<8}{'dim':>4}{'facets':>8}  check\n")
+    w(f"  {'set':<11}{'dim':>4}{'facets':>8}  check\n")
     status = d.set_status()
     for name, st in status.items():
-        w(f"  {name:<8}{st['dim']:>4}{st['facets']:>8}  {_fmt_status(st['verified'])}\n")
+        w(f"  {name:<11}{st['dim']:>4}{st['facets']:>8}  {_fmt_status(st['verified'])}\n")
     w("\n")
     for c in d.checks:
         w(f"  [{_fmt_status(c.passed):>4}] {c.set:<6} {c.property}  (margin {c.margin:.2e})\n")

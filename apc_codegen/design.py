@@ -26,7 +26,8 @@ from .gains import Gains, compute_gains
 from .invariance import invariance_margin
 from .polytope import LP_TOL, Polytope
 
-__all__ = ["Channel", "SetCheck", "Design", "build_design", "find_channels", "load_design"]
+__all__ = ["Channel", "SetCheck", "Design", "Artifact", "build_design", "find_channels",
+           "load_design", "load_artifact", "artifact_from_dict"]
 
 FORMAT = "apc-design/1"
 
@@ -221,6 +222,10 @@ class Design:
     def hash(self) -> str:
         return self.to_dict()["hash"]
 
+    def artifact(self) -> "Artifact":
+        """The design as later stages see it (the same object :func:`load_artifact` returns)."""
+        return artifact_from_dict(self.to_dict())
+
     def save(self, out_dir: str | Path) -> Path:
         """Write ``design.json`` (byte-identical for the same design) into ``out_dir``."""
         out = Path(out_dir)
@@ -253,6 +258,73 @@ def load_design(path: str | Path) -> dict:
     return body
 
 
+@dataclass(frozen=True, eq=False)
+class Artifact:
+    """What the QPs, the code generator and the bridge read: matrices and sets, no checks."""
+
+    name: str
+    hash: str
+    verified: bool
+    A: np.ndarray
+    B: np.ndarray
+    Bd: np.ndarray
+    C: np.ndarray
+    ts: float | None
+    Q: np.ndarray
+    R: np.ndarray
+    Py: np.ndarray
+    Pd: np.ndarray
+    K: np.ndarray
+    L: np.ndarray
+    P: np.ndarray
+    K_bar: np.ndarray
+    N: int
+    lam: float
+    X: Polytope
+    U: Polytope
+    D1: Polytope
+    D2: Polytope
+    sets: dict
+    extra: dict
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def nd(self) -> int:
+        return self.Bd.shape[1]
+
+    @property
+    def p(self) -> int:
+        return self.C.shape[0]
+
+
+def artifact_from_dict(body: dict) -> Artifact:
+    """Rebuild the :class:`Artifact` from the JSON body of ``design.json``."""
+    arr = lambda v: np.asarray(v, float)  # noqa: E731
+    mdl, w, g, c = body["model"], body["weights"], body["gains"], body["constraints"]
+    return Artifact(
+        name=body["name"], hash=body["hash"], verified=body["verified"],
+        A=arr(mdl["A"]), B=arr(mdl["B"]), Bd=arr(mdl["Bd"]), C=arr(mdl["C"]), ts=mdl["ts"],
+        Q=arr(w["Q"]), R=arr(w["R"]), Py=arr(w["Py"]), Pd=arr(w["Pd"]),
+        K=arr(g["K"]), L=arr(g["L"]), P=arr(g["P"]), K_bar=arr(g["K_bar"]),
+        N=int(body["dims"]["N"]), lam=float(body["lambda"]),
+        **{k: Polytope.from_dict(c[k]) for k in ("X", "U", "D1", "D2")},
+        sets={k: Polytope.from_dict(v) for k, v in body["sets"].items()},
+        extra=body.get("extra", {}),
+    )
+
+
+def load_artifact(path: str | Path) -> Artifact:
+    """Read ``design.json`` (hash checked) as an :class:`Artifact`."""
+    return artifact_from_dict(load_design(path))
+
+
 # ---------------------------------------------------------------------- the offline stage
 def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) -> dict:
     """All sets of one channel, in its own coordinates."""
@@ -270,8 +342,11 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
     X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
     Theta, steps = S.invariant_set_for_tracking(A, B, Kb, X_bar, U_bar, spec.lam,
                                                 desc=f"Θ {tag}")
+    # The conventional offset-free MPC (baseline) has no tube: its Θ lives in X, U.
+    Theta_conv, _ = S.invariant_set_for_tracking(A, B, Kb, X, U, spec.lam,
+                                                 desc=f"Θ baseline {tag}")
     return {"D_L": D_L, "D_s": D_s, "W_L": W_L, "S_K": S_K, "X_bar": X_bar,
-            "U_bar": U_bar, "Theta": Theta, "gt_steps": steps,
+            "U_bar": U_bar, "Theta": Theta, "Theta_conv": Theta_conv, "gt_steps": steps,
             "K_S_K": S_K.set.linear_map(K) if len(u) else None}
 
 
@@ -305,6 +380,7 @@ def build_design(spec: DesignSpec) -> Design:
         "X_bar": assemble("X_bar", xs, n),
         "U_bar": assemble("U_bar", us, m),
         "Theta": assemble("Theta", theta_idx, 2 * n + m),
+        "Theta_conv": assemble("Theta_conv", theta_idx, 2 * n + m),
     }
     sets["X_s"] = sets["X_bar"].scaled(spec.lam)
     sets["U_s"] = sets["U_bar"].scaled(spec.lam)
@@ -356,6 +432,11 @@ def _verify(spec: DesignSpec, gains: Gains, sets: dict) -> list[SetCheck]:
         _check("U_bar", "Ū non-empty (Chebyshev radius)", sets["U_bar"].chebyshev()[1]),
         _check("Theta", "A_a Θ ⊆ Θ (eq. 20)", invariance_margin(A_a, Th)),
         _check("Theta", "Θ ⊆ X_a (eq. 20)", X_a.containment_margin(Th)),
+        _check("Theta_conv", "A_a Θ ⊆ Θ (baseline, in X × U)",
+               invariance_margin(A_a, sets["Theta_conv"])),
+        _check("Theta_conv", "Θ ⊆ X_a (baseline, in X × U)",
+               S.admissible_augmented_set(spec.X, spec.U, gains.K_bar, spec.lam)
+               .containment_margin(sets["Theta_conv"])),
     ]
     checks += _steady_set_checks(spec, sets, n, m)
     return checks

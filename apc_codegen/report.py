@@ -139,6 +139,9 @@ def _bars(ax, regions: list[tuple[str, Polytope]], axis_name: str) -> None:
         ax.barh(row, hi - lo, left=lo, height=0.6, color=to_rgba(colour, 0.35),
                 edgecolor=colour, linestyle=line, linewidth=1.5)
     ax.set_yticks(rows, [STYLE[key][0] for key, _ in regions])
+    ax.set_ylim(-0.7, len(regions) - 0.3)
+    ax.use_sticky_edges = False  # bars stick to their left end; keep a margin there too
+    ax.margins(x=0.05)
     ax.set_xlabel(axis_name)
 
 
