@@ -66,6 +66,45 @@ def cmd_design(args) -> int:
     return 0
 
 
+def load_any_design(path: str):
+    """A design file (TOML, computed now) or a design artifact (design.json or its folder)."""
+    from .design import load_artifact
+    p = Path(path)
+    if p.is_dir() or p.suffix == ".json":
+        return load_artifact(p)
+    return build_design(load_design_file(p)).artifact()
+
+
+def cmd_sim(args) -> int:
+    from .sim import scenario, simulate
+    art = load_any_design(args.design)
+    if not art.verified:
+        if not args.force:
+            raise CertificationError(f"design {art.name!r} does not certify; run `apc design` "
+                                     "for the failing condition, or pass --force")
+        print(f"apc sim: warning: simulating the UNCERTIFIED design {art.name!r} (--force)",
+              file=sys.stderr)
+    sc = scenario(args.scenario, art)
+    result = simulate(art, sc, args.controller)
+    summary = result.to_json(art)
+    if args.out:
+        from .sim_plots import write_sim_plots
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sim.json").write_text(json.dumps(summary) + "\n")
+        plots = write_sim_plots(art, result, out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for key in ("scenario", "controller", "certified", "steps", "infeasible_steps",
+                    "fallback_steps", "max_constraint_violation", "tracking_error_final",
+                    "distance_to_rf0_final"):
+            print(f"  {key:<26}{summary[key]}")
+        if args.out:
+            print(f"  wrote {out / 'sim.json'} and " + ", ".join(str(p) for p in plots))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="apc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -74,6 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", help="folder for design.json, report.md and figures")
     d.add_argument("--json", action="store_true", help="print the machine-readable summary")
     d.set_defaults(func=cmd_design)
+
+    from .controller import CONTROLLERS
+    from .sim import SCENARIOS
+    s = sub.add_parser("sim", help="closed-loop simulation of a scenario on the linear model")
+    s.add_argument("design", help="design file (TOML) or design artifact (design.json / folder)")
+    s.add_argument("--scenario", required=True, choices=sorted(SCENARIOS))
+    s.add_argument("--controller", default="apc", choices=CONTROLLERS)
+    s.add_argument("--out", help="folder for sim.json and the figures")
+    s.add_argument("--json", action="store_true", help="print the result as JSON")
+    s.add_argument("--force", action="store_true", help="simulate an uncertified design")
+    s.set_defaults(func=cmd_sim)
     return p
 
 

@@ -342,11 +342,8 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
     X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
     Theta, steps = S.invariant_set_for_tracking(A, B, Kb, X_bar, U_bar, spec.lam,
                                                 desc=f"Θ {tag}")
-    # The conventional offset-free MPC (baseline) has no tube: its Θ lives in X, U.
-    Theta_conv, _ = S.invariant_set_for_tracking(A, B, Kb, X, U, spec.lam,
-                                                 desc=f"Θ baseline {tag}")
     return {"D_L": D_L, "D_s": D_s, "W_L": W_L, "S_K": S_K, "X_bar": X_bar,
-            "U_bar": U_bar, "Theta": Theta, "Theta_conv": Theta_conv, "gt_steps": steps,
+            "U_bar": U_bar, "Theta": Theta, "gt_steps": steps,
             "K_S_K": S_K.set.linear_map(K) if len(u) else None}
 
 
@@ -380,7 +377,6 @@ def build_design(spec: DesignSpec) -> Design:
         "X_bar": assemble("X_bar", xs, n),
         "U_bar": assemble("U_bar", us, m),
         "Theta": assemble("Theta", theta_idx, 2 * n + m),
-        "Theta_conv": assemble("Theta_conv", theta_idx, 2 * n + m),
     }
     sets["X_s"] = sets["X_bar"].scaled(spec.lam)
     sets["U_s"] = sets["U_bar"].scaled(spec.lam)
@@ -432,11 +428,6 @@ def _verify(spec: DesignSpec, gains: Gains, sets: dict) -> list[SetCheck]:
         _check("U_bar", "Ū non-empty (Chebyshev radius)", sets["U_bar"].chebyshev()[1]),
         _check("Theta", "A_a Θ ⊆ Θ (eq. 20)", invariance_margin(A_a, Th)),
         _check("Theta", "Θ ⊆ X_a (eq. 20)", X_a.containment_margin(Th)),
-        _check("Theta_conv", "A_a Θ ⊆ Θ (baseline, in X × U)",
-               invariance_margin(A_a, sets["Theta_conv"])),
-        _check("Theta_conv", "Θ ⊆ X_a (baseline, in X × U)",
-               S.admissible_augmented_set(spec.X, spec.U, gains.K_bar, spec.lam)
-               .containment_margin(sets["Theta_conv"])),
     ]
     checks += _steady_set_checks(spec, sets, n, m)
     return checks

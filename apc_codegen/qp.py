@@ -14,7 +14,7 @@ and dominate the conditioning), and with N = 3 the condensed matrices stay small
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -23,7 +23,7 @@ from .design import Artifact
 from .polytope import Polytope
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "predictions", "shifted", "steady_map",
-           "conventional_target", "conventional_mpc", "INF"]
+           "conventional_mpc", "INF"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
 INF = 1e30
@@ -31,7 +31,10 @@ INF = 1e30
 
 @dataclass(frozen=True, eq=False)
 class ParametricQP:
-    """``min ½zᵀPz + qᵀz, l <= Az <= u`` with ``(q, l, u) = (q0, l0, u0) + G θ``."""
+    """``min ½zᵀPz + qᵀz, l <= Az <= u`` with ``(q, l, u) = (q0, l0, u0) + G θ``.
+
+    ``P`` is stored whole (symmetric); OSQP and its code generation take ``triu(P)``.
+    """
 
     name: str
     P: sp.csc_matrix
@@ -90,7 +93,7 @@ def _qp(name, H, q0, Gq, rows, theta_dim, z_parts, theta_parts) -> ParametricQP:
     H = 0.5 * (H + H.T)
     H[np.abs(H) < 1e-14] = 0.0
     return ParametricQP(
-        name=name, P=sp.csc_matrix(np.triu(H)), A=sp.csc_matrix(A), q0=q0, Gq=Gq,
+        name=name, P=sp.csc_matrix(H), A=sp.csc_matrix(A), q0=q0, Gq=Gq,
         l0=np.full(len(u0), -INF), Gl=np.zeros_like(Gu), u0=u0, Gu=Gu,
         z_parts=z_parts, theta_parts=theta_parts, row_parts=row_parts)
 
@@ -128,25 +131,86 @@ def p_r(art: Artifact, X_s: Polytope | None = None, U_s: Polytope | None = None)
 
 
 class _Condensed:
-    """Linear maps from z = (ū(0..N-1), x̄(0), d_s, y_s) to predictions and steady values."""
+    """Linear maps from z to predictions and steady values.
 
-    def __init__(self, art: Artifact):
+    For APC, z = (ū(0..N-1), x̄(0), d_s, y_s). For the conventional baseline the disturbance is
+    not a decision but the estimate d̂, a parameter: z = (ū(0..N-1), x̄(0), y_s), and every map
+    gets a θ part (``*_t``) that multiplies θ = (x, d̂, r).
+    """
+
+    def __init__(self, art: Artifact, estimate_in_model: bool = False):
         n, m, nd, p, N = art.n, art.m, art.nd, art.p, art.N
-        self.nz = m * N + n + nd + p
+        self.nz = m * N + n + p + (0 if estimate_in_model else nd)
+        self.nth = n + nd + p
         self.su = slice(0, m * N)
         self.sx0 = slice(m * N, m * N + n)
-        self.sd = slice(m * N + n, m * N + n + nd)
-        self.sy = slice(m * N + n + nd, self.nz)
-        eye = np.eye(self.nz)
+        eye, th = np.eye(self.nz), np.eye(self.nth)
+        zero_t = lambda rows: np.zeros((rows, self.nth))  # noqa: E731
+        if estimate_in_model:
+            self.sd = None
+            self.d_s, self.d_s_t = np.zeros((nd, self.nz)), th[n:n + nd]
+        else:
+            self.sd = slice(m * N + n, m * N + n + nd)
+            self.d_s, self.d_s_t = eye[self.sd], zero_t(nd)
+        self.sy = slice(self.nz - p, self.nz)
+        self.y_s = eye[self.sy]
         self.u = [eye[i * m:(i + 1) * m] for i in range(N)]
-        self.d_s, self.y_s = eye[self.sd], eye[self.sy]
         F, G = steady_map(art)
-        xu = F @ self.d_s + G @ self.y_s
+        xu, xu_t = F @ self.d_s + G @ self.y_s, F @ self.d_s_t
         self.x_s, self.u_s = xu[:n], xu[n:]
-        # x̄(i+1) = A x̄(i) + B ū(i) + B_d d_s  (14b), as maps of z.
-        self.x = [eye[self.sx0]]
+        self.x_s_t, self.u_s_t = xu_t[:n], xu_t[n:]
+        # x̄(i+1) = A x̄(i) + B ū(i) + B_d d_s  (14b), as maps of z (and θ).
+        self.x, self.x_t = [eye[self.sx0]], [zero_t(n)]
         for i in range(N):
             self.x.append(art.A @ self.x[-1] + art.B @ self.u[i] + art.Bd @ self.d_s)
+            self.x_t.append(art.A @ self.x_t[-1] + art.Bd @ self.d_s_t)
+
+
+def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
+    """P_N (APC) or its conventional counterpart; see :func:`p_n`, :func:`conventional_mpc`."""
+    n, nd, p, N = art.n, art.nd, art.p, art.N
+    c, S = _Condensed(art, estimate_in_model), art.sets
+    th = np.eye(c.nth)
+    H, Gq = np.zeros((c.nz, c.nz)), np.zeros((c.nz, c.nth))
+
+    def add(E, E_t, W):
+        """Cost |E z + E_t θ|²_W -> ½ zᵀ(2H)z + (2 Gq θ)ᵀ z."""
+        nonlocal H, Gq
+        H += E.T @ W @ E
+        Gq += E.T @ W @ E_t
+
+    for i in range(N):
+        add(c.x[i] - c.x_s, c.x_t[i] - c.x_s_t, art.Q)
+        add(c.u[i] - c.u_s, -c.u_s_t, art.R)
+    add(c.x[N] - c.x_s, c.x_t[N] - c.x_s_t, art.P)
+    # V_y = |r_f - y_s|²_Py (θ's last block), V_d = |d_f - d_s|²_Pd when d_s is a decision.
+    add(c.y_s, -th[n + nd:], art.Py)
+    if not estimate_in_model:
+        add(c.d_s, -th[n:n + nd], art.Pd)
+
+    def row(label, P, E, E_t, extra_t=None):
+        """``P.A (E z + E_t θ) <= P.b`` as ``P.A E z <= P.b - P.A E_t θ``."""
+        Gu = -P.A @ E_t + (0 if extra_t is None else extra_t)
+        return (label, P.A @ E, P.b, Gu)
+
+    x_t = th[:n]
+    rows = [row("tube", S["S_K"], -c.x[0], -c.x_t[0] + x_t)]        # x - x̄(0) ∈ S_K (14a)
+    for i in range(N):
+        rows.append(row(f"X_bar[{i}]", S["X_bar"], c.x[i], c.x_t[i]))
+        rows.append(row(f"U_bar[{i}]", S["U_bar"], c.u[i], np.zeros((art.m, c.nth))))
+    rows.append(row("Theta", S["Theta"], np.vstack([c.x[N], c.x_s, c.u_s]),
+                    np.vstack([c.x_t[N], c.x_s_t, c.u_s_t])))
+    rows.append(row("X_s", S["X_s"], c.x_s, c.x_s_t))
+    rows.append(row("U_s", S["U_s"], c.u_s, c.u_s_t))
+    if not estimate_in_model:
+        rows.append(row("D_s", S["D_s"], c.d_s, c.d_s_t))
+    z_parts = {"u": c.su, "x0": c.sx0, "y_s": c.sy}
+    if c.sd is not None:
+        z_parts["d_s"] = c.sd
+    names = ("x", "d_hat", "r") if estimate_in_model else ("x", "d_f", "r_f")
+    theta_parts = dict(zip(names, (slice(0, n), slice(n, n + nd), slice(n + nd, c.nth))))
+    return _qp("conventional_mpc" if estimate_in_model else "p_n", 2 * H, np.zeros(c.nz),
+               2 * Gq, rows, c.nth, z_parts, theta_parts)
 
 
 def p_n(art: Artifact) -> ParametricQP:
@@ -155,98 +219,38 @@ def p_n(art: Artifact) -> ParametricQP:
     Rows: (14a) tube, (14c) X̄ and Ū for i = 0..N-1, (14d) col(x̄(N), x_s, u_s) ∈ Θ,
     (14f) X_s, U_s, D_s; (14b) and (14e) are eliminated (see the module docstring).
     """
-    n, m, nd, p, N = art.n, art.m, art.nd, art.p, art.N
-    c, S = _Condensed(art), art.sets
-    nth = n + nd + p
-    H = np.zeros((c.nz, c.nz))
-    for i in range(N):
-        ex, eu = c.x[i] - c.x_s, c.u[i] - c.u_s
-        H += ex.T @ art.Q @ ex + eu.T @ art.R @ eu
-    eN = c.x[N] - c.x_s
-    H += eN.T @ art.P @ eN + c.d_s.T @ art.Pd @ c.d_s + c.y_s.T @ art.Py @ c.y_s
-    # V_d + V_y = |d_f - d_s|²_Pd + |r_f - y_s|²_Py contribute -2 (d_fᵀ Pd d_s + r_fᵀ Py y_s).
-    Gq = np.hstack([np.zeros((c.nz, n)), -2 * c.d_s.T @ art.Pd, -2 * c.y_s.T @ art.Py])
-    tube = S["S_K"]
-    Gx = np.hstack([np.eye(n), np.zeros((n, nd + p))])
-    rows = [("tube", -tube.A @ c.x[0], tube.b, -tube.A @ Gx)]   # x - x̄(0) ∈ S_K
-    for i in range(N):
-        rows.append((f"X_bar[{i}]", S["X_bar"].A @ c.x[i], S["X_bar"].b, None))
-        rows.append((f"U_bar[{i}]", S["U_bar"].A @ c.u[i], S["U_bar"].b, None))
-    rows.append(("Theta", S["Theta"].A @ np.vstack([c.x[N], c.x_s, c.u_s]), S["Theta"].b, None))
-    rows.append(("X_s", S["X_s"].A @ c.x_s, S["X_s"].b, None))
-    rows.append(("U_s", S["U_s"].A @ c.u_s, S["U_s"].b, None))
-    rows.append(("D_s", S["D_s"].A @ c.d_s, S["D_s"].b, None))
-    return _qp("p_n", 2 * H, np.zeros(c.nz), 2 * Gq, rows, nth,
-               {"u": c.su, "x0": c.sx0, "d_s": c.sd, "y_s": c.sy},
-               {"x": slice(0, n), "d_f": slice(n, n + nd), "r_f": slice(n + nd, nth)})
+    return _tube_mpc(art, estimate_in_model=False)
 
 
-def predictions(art: Artifact, z: np.ndarray) -> dict:
-    """Decode a P_N solution: ū, x̄(0..N), x_s, u_s, d_s, y_s."""
-    c = _Condensed(art)
-    return {"u": np.array([E @ z for E in c.u]), "x": np.array([E @ z for E in c.x]),
-            "x_s": c.x_s @ z, "u_s": c.u_s @ z, "d_s": c.d_s @ z, "y_s": c.y_s @ z}
+def conventional_mpc(art: Artifact) -> ParametricQP:
+    """The conventional offset-free tube MPC (Fig. 2b, Remark 14); θ = (x, d̂, r).
+
+    The same tube, sets, cost and control law as P_N, but the disturbance *estimate* d̂ sits in
+    the prediction model (14b) and in the steady equality (14e) instead of the decision d_s,
+    and the raw reference r replaces r_f⁰ (Maeder et al. 2009). Nothing keeps a fast-moving
+    d̂ consistent with the previous plan, so recursive feasibility can be lost.
+    """
+    return _tube_mpc(art, estimate_in_model=True)
 
 
-def shifted(art: Artifact, z: np.ndarray) -> np.ndarray:
+def predictions(art: Artifact, z: np.ndarray, theta: np.ndarray | None = None,
+                estimate_in_model: bool = False) -> dict:
+    """Decode a tube-MPC solution: ū, x̄(0..N), x_s, u_s, d_s, y_s."""
+    c = _Condensed(art, estimate_in_model)
+    t = np.zeros(c.nth) if theta is None else np.asarray(theta, float)
+    return {"u": np.array([E @ z for E in c.u]),
+            "x": np.array([E @ z + Et @ t for E, Et in zip(c.x, c.x_t)]),
+            "x_s": c.x_s @ z + c.x_s_t @ t, "u_s": c.u_s @ z + c.u_s_t @ t,
+            "d_s": c.d_s @ z + c.d_s_t @ t, "y_s": c.y_s @ z}
+
+
+def shifted(art: Artifact, z: np.ndarray, theta: np.ndarray | None = None,
+            estimate_in_model: bool = False) -> np.ndarray:
     """The feasible candidate (A.1) at k+1 from the solution z at k."""
-    c = _Condensed(art)
-    pr = predictions(art, z)
+    c = _Condensed(art, estimate_in_model)
+    pr = predictions(art, z, theta, estimate_in_model)
     u_term = art.K_bar @ (pr["x"][-1] - pr["x_s"]) + pr["u_s"]
     out = z.copy()
     out[c.su] = np.concatenate([pr["u"][1:].reshape(-1), u_term])
     out[c.sx0] = pr["x"][1]
     return out
-
-
-# ------------------------------------------------------------------ the conventional baseline
-def conventional_target(art: Artifact) -> ParametricQP:
-    """Target calculation of offset-free MPC (Maeder et al. 2009): θ = (d̂, r).
-
-    ``min |y_s - r|²  s.t. (A - I) x_s + B u_s = -B_d d̂, C x_s = y_s, x_s ∈ λX, u_s ∈ λU``:
-    the disturbance *estimate* sits in the equality, so a fast-moving d̂ can leave no steady
-    state at all (Remark 14). By Assumption 17 the decision is y_s alone.
-    """
-    qp = p_r(art, art.X.scaled(art.lam), art.U.scaled(art.lam))
-    return replace(qp, name="conventional_target",
-                   theta_parts={"d_hat": qp.theta_parts["d_f"], "r": qp.theta_parts["r"]})
-
-
-def conventional_mpc(art: Artifact) -> ParametricQP:
-    """Offset-free MPC with the estimate in the prediction model: θ = (x, d̂, x_s, u_s).
-
-    ``min Σ|x(i) - x_s|²_Q + |u(i) - u_s|²_R + |x(N) - x_s|²_P`` over u(0..N-1) with
-    ``x(0) = x``, ``x(i+1) = A x(i) + B u(i) + B_d d̂``, ``x(i) ∈ X`` (i >= 1), ``u(i) ∈ U``,
-    ``col(x(N), x_s, u_s) ∈ Θ`` (Θ of the baseline, in X × U).
-    """
-    n, m, nd, N = art.n, art.m, art.nd, art.N
-    nz, nth = m * N, n + nd + n + m
-    eye = np.eye(nz)
-    Eu = [eye[i * m:(i + 1) * m] for i in range(N)]
-    th = np.eye(nth)
-    Tx, Td, Txs, Tus = th[:n], th[n:n + nd], th[n + nd:2 * n + nd], th[2 * n + nd:]
-    # x(i) = Xz[i] z + Xt[i] θ
-    Xz, Xt = [np.zeros((n, nz))], [Tx]
-    for i in range(N):
-        Xz.append(art.A @ Xz[-1] + art.B @ Eu[i])
-        Xt.append(art.A @ Xt[-1] + art.Bd @ Td)
-    H, Gq = np.zeros((nz, nz)), np.zeros((nz, nth))
-    for i in range(N + 1):
-        W = art.P if i == N else art.Q
-        H += Xz[i].T @ W @ Xz[i]
-        Gq += Xz[i].T @ W @ (Xt[i] - Txs)
-        if i < N:
-            H += Eu[i].T @ art.R @ Eu[i]
-            Gq -= Eu[i].T @ art.R @ Tus
-    rows = []
-    for i in range(N):
-        if i > 0:
-            rows.append((f"X[{i}]", art.X.A @ Xz[i], art.X.b, -art.X.A @ Xt[i]))
-        rows.append((f"U[{i}]", art.U.A @ Eu[i], art.U.b, None))
-    Th = art.sets["Theta_conv"]
-    A1, A2, A3 = Th.A[:, :n], Th.A[:, n:2 * n], Th.A[:, 2 * n:]
-    rows.append(("Theta", A1 @ Xz[N], Th.b, -(A1 @ Xt[N] + A2 @ Txs + A3 @ Tus)))
-    return _qp("conventional_mpc", 2 * H, np.zeros(nz), 2 * Gq, rows, nth,
-               {"u": slice(0, nz)},
-               {"x": slice(0, n), "d_hat": slice(n, n + nd), "x_s": slice(n + nd, 2 * n + nd),
-                "u_s": slice(2 * n + nd, nth)})

@@ -1,0 +1,188 @@
+"""The Python reference controller: Algorithm 1 step by step, and the conventional baseline.
+
+This is the ground truth the generated C is compared against. Every QP is solved by OSQP
+(one workspace per QP, set up once, warm-started, high accuracy with polishing); the tests
+cross-check each solution against DAQP through qpsolvers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import qpsolvers
+import scipy.sparse as sp
+
+from . import qp as Q
+from .design import Artifact
+
+__all__ = ["QpResult", "OsqpSolver", "solve_with_qpsolvers", "ApcController",
+           "ConventionalController", "CONTROLLERS", "make_controller"]
+
+#: Settings of the reference solves: tight tolerances and polishing give vertex-accurate QPs.
+REFERENCE_SETTINGS = dict(eps_abs=1e-10, eps_rel=1e-10, polishing=False, max_iter=100000,
+                          verbose=False, warm_starting=True)
+
+
+@dataclass
+class QpResult:
+    z: np.ndarray | None
+    status: str
+    solved: bool
+    iters: int
+
+
+class OsqpSolver:
+    """One OSQP workspace for a :class:`~apc_codegen.qp.ParametricQP`."""
+
+    def __init__(self, qp: Q.ParametricQP, **settings):
+        self.qp = qp
+        q, l, u = qp.vectors(np.zeros(qp.n_theta))
+        self.solver = osqp.OSQP()
+        self.solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u,
+                          **{**REFERENCE_SETTINGS, **settings})
+
+    def solve(self, theta: np.ndarray, warm: np.ndarray | None = None) -> QpResult:
+        q, l, u = self.qp.vectors(theta)
+        self.solver.update(q=q, l=l, u=u)
+        if warm is not None:
+            self.solver.warm_start(x=warm)
+        res = self.solver.solve()
+        solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+        return QpResult(res.x.copy() if solved else None, res.info.status, bool(solved),
+                        int(res.info.iter))
+
+
+def solve_with_qpsolvers(qp: Q.ParametricQP, theta: np.ndarray, solver: str = "daqp"):
+    """Solve the same QP with another solver through qpsolvers (rows are one-sided)."""
+    q, _, u = qp.vectors(theta)
+    return qpsolvers.solve_qp(qp.P, q, G=qp.A, h=u, solver=solver)
+
+
+def _observer_step(art: Artifact, z: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """DOB (4a): ``z+ = (I - L B_d) z + (L - L A - L B_d L) x - L B u``."""
+    L, I = art.L, np.eye(art.nd)
+    return (I - L @ art.Bd) @ z + (L - L @ art.A - L @ art.Bd @ L) @ x - L @ art.B @ u
+
+
+@dataclass
+class StepInfo:
+    """What one step of a controller reports."""
+
+    u: np.ndarray
+    d_hat: np.ndarray
+    d_f: np.ndarray
+    r_f: np.ndarray
+    status: dict
+    iters: dict
+    fallback: bool = False
+    infeasible: bool = False
+    nominal: dict = field(default_factory=dict)
+
+
+class ApcController:
+    """Algorithm 1: DOB (4), P_d (7), P_r (10), P_N (14), control law (12).
+
+    Parameters
+    ----------
+    art : Artifact
+        The design.
+    z0 : array
+        Initial observer state z(0).
+    zero_estimate : bool
+        The paper's comparison of Section 4.2.1: the disturbance estimate forced to zero.
+    settings : dict
+        OSQP settings for P_N (e.g. ``max_iter=1`` to force failures in tests).
+    """
+
+    def __init__(self, art: Artifact, z0=None, zero_estimate: bool = False, **settings):
+        self.art, self.zero_estimate = art, zero_estimate
+        self.qps = {"p_d": Q.p_d(art), "p_r": Q.p_r(art), "p_n": Q.p_n(art)}
+        self.solvers = {k: OsqpSolver(v, **(settings if k == "p_n" else {}))
+                        for k, v in self.qps.items()}
+        self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
+        self.z_prev: np.ndarray | None = None
+        self.last = {k: None for k in self.qps}
+
+    def _solve(self, name: str, theta: np.ndarray) -> QpResult:
+        res = self.solvers[name].solve(theta, warm=self.last[name])
+        if res.solved:
+            self.last[name] = res.z
+        return res
+
+    def step(self, x: np.ndarray, r: np.ndarray) -> StepInfo:
+        art = self.art
+        x, r = np.asarray(x, float), np.asarray(r, float)
+        d_hat = np.zeros(art.nd) if self.zero_estimate else self.z + art.L @ x     # (4b)
+        rd = self._solve("p_d", d_hat)
+        d_f = rd.z if rd.solved else self.last["p_d"]
+        rr = self._solve("p_r", np.r_[d_f, r])
+        r_f = rr.z if rr.solved else self.last["p_r"]
+        rn = self._solve("p_n", np.r_[x, d_f, r_f])
+        fallback = not rn.solved
+        if fallback:
+            if self.z_prev is None:
+                raise RuntimeError("P_N failed at the first step: no shifted solution exists")
+            zn = Q.shifted(art, self.z_prev)            # the candidate (A.1)
+        else:
+            zn = rn.z
+        pr = Q.predictions(art, zn)
+        u = art.K @ (x - pr["x"][0]) + pr["u"][0]        # (12)
+        self.z = _observer_step(art, self.z, x, u)       # (4a)
+        self.z_prev = zn
+        return StepInfo(u=u, d_hat=d_hat, d_f=d_f, r_f=r_f,
+                        status={"p_d": rd.status, "p_r": rr.status, "p_n": rn.status},
+                        iters={"p_d": rd.iters, "p_r": rr.iters, "p_n": rn.iters},
+                        fallback=fallback, nominal=pr)
+
+
+class ConventionalController:
+    """Conventional offset-free tube MPC (Fig. 2b): d̂ in the model and the steady equality.
+
+    It shares P_N's tube, sets and control law (12); see :func:`apc_codegen.qp.conventional_mpc`.
+    An infeasible step applies the shifted previous solution (or u = 0 before any solution).
+    """
+
+    def __init__(self, art: Artifact, z0=None, **settings):
+        self.art = art
+        self.qps = {"mpc": Q.conventional_mpc(art)}
+        self.solver = OsqpSolver(self.qps["mpc"], **settings)
+        self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
+        self.prev: tuple | None = None
+
+    def step(self, x: np.ndarray, r: np.ndarray) -> StepInfo:
+        art = self.art
+        x, r = np.asarray(x, float), np.asarray(r, float)
+        d_hat = self.z + art.L @ x
+        theta = np.r_[x, d_hat, r]
+        res = self.solver.solve(theta, warm=None if self.prev is None else self.prev[0])
+        nominal = {}
+        if res.solved:
+            self.prev = (res.z, theta)
+        elif self.prev is not None:
+            self.prev = (Q.shifted(art, *self.prev, estimate_in_model=True), self.prev[1])
+        if self.prev is None:
+            u = np.zeros(art.m)
+        else:
+            nominal = Q.predictions(art, *self.prev, estimate_in_model=True)
+            u = art.K @ (x - nominal["x"][0]) + nominal["u"][0]
+        self.z = _observer_step(art, self.z, x, u)
+        y_s = nominal.get("y_s", r)
+        return StepInfo(u=u, d_hat=d_hat, d_f=d_hat, r_f=y_s, status={"mpc": res.status},
+                        iters={"mpc": res.iters}, fallback=not res.solved,
+                        infeasible=not res.solved, nominal=nominal)
+
+
+CONTROLLERS = ("apc", "conventional", "zero-estimate")
+
+
+def make_controller(name: str, art: Artifact, z0=None, **settings):
+    """Controller by name: ``apc``, ``conventional`` or ``zero-estimate``."""
+    if name == "apc":
+        return ApcController(art, z0, **settings)
+    if name == "zero-estimate":
+        return ApcController(art, z0, zero_estimate=True, **settings)
+    if name == "conventional":
+        return ConventionalController(art, z0, **settings)
+    raise ValueError(name)

@@ -1,0 +1,171 @@
+"""Closed-loop simulation on the linear plant (1) and the named scenarios.
+
+A :class:`Scenario` is plain data: initial state and observer state, and per-step disturbance
+and reference sequences. :func:`simulate` runs one controller over it and returns a
+:class:`SimResult` with the trajectory and the figures of merit of the paper's claims.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import qp as Q
+from .controller import OsqpSolver, make_controller
+from .design import Artifact
+from .errors import DesignFileError
+
+__all__ = ["Scenario", "SimResult", "SCENARIOS", "scenario", "simulate", "reachable_reference"]
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """Disturbance and reference schedules of a closed-loop run (k = 0 .. steps-1)."""
+
+    name: str
+    design: str
+    description: str
+    x0: np.ndarray
+    z0: np.ndarray
+    d: np.ndarray       # (steps, n_d), the true disturbance d(k)
+    r: np.ndarray       # (steps, p), the reference r(k)
+
+    @property
+    def steps(self) -> int:
+        return len(self.d)
+
+
+def _piecewise(pieces: list[tuple[int, list]]) -> np.ndarray:
+    """Stack ``(count, value)`` pieces into one per-step array."""
+    return np.vstack([np.tile(np.asarray(v, float), (n, 1)) for n, v in pieces])
+
+
+def _paper_fig7(art: Artifact) -> Scenario:
+    d = _piecewise([(20, [0.0, 0.8]), (20, [-0.4, -0.4]), (21, [0.8, 0.8])])
+    r = _piecewise([(20, [0.0, 0.5]), (20, [-1.0, 1.0]), (21, [-1.0, 1.0])])
+    return Scenario("paper-fig7", "paper_example", "Section 3.7, Fig. 7: k = 0..60",
+                    np.array([-2.0, 1.0]), np.array([5.0, -5.0]), d, r)
+
+
+def _feasibility_stress(art: Artifact) -> Scenario:
+    """A bad initial estimate and a disturbance sweeping D_1 at the D_2 rate (Assumption 3)."""
+    a, b = np.array([0.8, -0.4]), np.array([-0.4, 0.8])
+    k = np.arange(61)
+    s = np.minimum(k % 48, 48 - k % 48) / 24.0        # 0 -> 1 -> 0 in steps of 0.05 / 1.2
+    d = a + np.outer(s, b - a)
+    r = _piecewise([(30, [0.0, 0.5]), (31, [-1.0, 1.0])])
+    return Scenario("feasibility-stress", "paper_example",
+                    "z(0) far off, so d̂ moves fast; d sweeps D_1 vertex to vertex at |Δd| <= 0.05",
+                    np.array([-2.0, 1.0]), np.array([9.0, -9.0]), d, r)
+
+
+def _accel(art: Artifact, a_y: float, a_z: float) -> np.ndarray:
+    """Disturbance of a constant acceleration (a_y, a_z) under the exact ZOH (drone frame)."""
+    ts = art.ts
+    return np.array([ts * ts / 2 * a_y, ts * ts / 2 * a_z, ts * a_y, ts * a_z])
+
+
+def _drone_ref(p_y: float, altitude: float, art: Artifact) -> list:
+    """The paper's (p_y, -p_z) reference in the design's hover-relative, z-down output."""
+    hover = art.extra.get("vehicle", {}).get("hover_altitude", 0.0)
+    return [p_y, -(altitude - hover)]
+
+
+def _drone_steps(art: Artifact) -> Scenario:
+    """Wind-test references A -> B -> C (10 s each) under constant pulls inside D_1."""
+    ref = lambda y, h: _drone_ref(y, h, art)  # noqa: E731
+    r = _piecewise([(300, ref(-1, 2)), (300, ref(-1, 1)), (300, ref(1, 1))])
+    d = _piecewise([(300, _accel(art, 0.3, 0.5)), (300, _accel(art, 0.5, 1.0)),
+                    (300, _accel(art, 0.7, 1.2))])
+    return Scenario("drone-steps", "drone", "wind-test references on the linear model",
+                    np.zeros(art.n), np.zeros(art.nd), d, r)
+
+
+def _drone_random(art: Artifact, steps: int = 2400, seed: int = 7) -> Scenario:
+    """Random references (some unreachable) and disturbances drifting inside D_1 by D_2."""
+    rng = np.random.default_rng(seed)
+    D1, D2 = art.D1, art.D2
+    r, d = np.zeros((steps, art.p)), np.zeros((steps, art.nd))
+    ref = np.zeros(art.p)
+    dk = np.zeros(art.nd)
+    target = D1.vertices[rng.integers(len(D1.vertices))]
+    step_max = D2.support(np.vstack([np.eye(art.nd), -np.eye(art.nd)]))[:art.nd]
+    for k in range(steps):
+        if k % 150 == 0:
+            ref = rng.uniform([-2.4, -1.3], [2.4, 1.3])
+            target = D1.vertices[rng.integers(len(D1.vertices))] * rng.uniform(0.3, 1.0)
+        dk = dk + np.clip(target - dk, -step_max, step_max)
+        r[k], d[k] = ref, dk
+    return Scenario("drone-random", "drone", f"{steps} steps, seed {seed}",
+                    np.zeros(art.n), np.zeros(art.nd), d, r)
+
+
+SCENARIOS = {
+    "paper-fig7": _paper_fig7,
+    "feasibility-stress": _feasibility_stress,
+    "drone-steps": _drone_steps,
+    "drone-random": _drone_random,
+}
+
+
+def scenario(name: str, art: Artifact) -> Scenario:
+    """The named scenario for this design (its dimensions must fit)."""
+    sc = SCENARIOS[name](art)
+    if sc.d.shape[1] != art.nd or sc.r.shape[1] != art.p or sc.x0.size != art.n:
+        raise DesignFileError(f"scenario {name!r} is written for the {sc.design} design, "
+                              f"not for {art.name!r} (n={art.n}, n_d={art.nd}, p={art.p})")
+    return sc
+
+
+def reachable_reference(art: Artifact, d: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """r_f⁰ of eq. (10) for a given disturbance: the closest point of Y_s(d) to r."""
+    res = OsqpSolver(Q.p_r(art)).solve(np.r_[d, r])
+    return res.z
+
+
+@dataclass
+class SimResult:
+    scenario: str
+    controller: str
+    certified: bool
+    trajectory: dict = field(default_factory=dict)
+    infos: list = field(default_factory=list)
+
+    def metrics(self, art: Artifact) -> dict:
+        t = {k: np.asarray(v) for k, v in self.trajectory.items()}
+        x, u = t["x"], t["u"]
+        viol = max(0.0, float(np.max(x @ art.X.A.T - art.X.b)),
+                   float(np.max(u @ art.U.A.T - art.U.b)))
+        y_end = art.C @ x[-1]
+        rf0 = reachable_reference(art, t["d"][-1], t["r"][-1])
+        return {
+            "infeasible_steps": int(sum("infeasible" in i.status.get("p_n", i.status.get("mpc", ""))
+                                        for i in self.infos)),
+            "fallback_steps": int(sum(i.fallback for i in self.infos)),
+            "max_constraint_violation": viol,
+            "tracking_error_final": float(np.linalg.norm(y_end - t["r"][-1])),
+            "distance_to_rf0_final": float(np.linalg.norm(y_end - rf0)),
+            "rf0_final": rf0.tolist(),
+        }
+
+    def to_json(self, art: Artifact) -> dict:
+        return {"scenario": self.scenario, "controller": self.controller,
+                "certified": self.certified, "steps": len(self.infos), **self.metrics(art),
+                "trajectory": {k: np.asarray(v).tolist() for k, v in self.trajectory.items()}}
+
+
+def simulate(art: Artifact, sc: Scenario, controller: str = "apc", **settings) -> SimResult:
+    """Run ``controller`` on the linear plant (1) over the scenario."""
+    ctrl = make_controller(controller, art, sc.z0, **settings)
+    x = sc.x0.astype(float).copy()
+    traj = {k: [] for k in ("k", "x", "u", "r", "d", "d_hat", "d_f", "r_f")}
+    infos = []
+    for k in range(sc.steps):
+        info = ctrl.step(x, sc.r[k])
+        for key, val in (("k", k), ("x", x), ("u", info.u), ("r", sc.r[k]), ("d", sc.d[k]),
+                         ("d_hat", info.d_hat), ("d_f", info.d_f), ("r_f", info.r_f)):
+            traj[key].append(np.array(val, float) if key != "k" else val)
+        infos.append(info)
+        x = art.A @ x + art.B @ info.u + art.Bd @ sc.d[k]
+    return SimResult(sc.name, controller, art.verified, traj, infos)
