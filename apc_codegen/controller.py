@@ -48,7 +48,7 @@ class OsqpSolver:
         self.solver.update(q=q, l=l, u=u)
         if warm is not None:
             self.solver.warm_start(x=warm)
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)
         solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
         return QpResult(res.x.copy() if solved else None, res.info.status, bool(solved),
                         int(res.info.iter))
@@ -115,10 +115,12 @@ class ApcController:
         art = self.art
         x, r = np.asarray(x, float), np.asarray(r, float)
         d_hat = np.zeros(art.nd) if self.zero_estimate else self.z + art.L @ x     # (4b)
+        # A failed static QP keeps its last solution (or, before any, its raw input): only an
+        # uncertified design (--force) can make them fail, since D_s and Y_s(d_f) are non-empty.
         rd = self._solve("p_d", d_hat)
-        d_f = rd.z if rd.solved else self.last["p_d"]
+        d_f = self.last["p_d"] if self.last["p_d"] is not None else d_hat
         rr = self._solve("p_r", np.r_[d_f, r])
-        r_f = rr.z if rr.solved else self.last["p_r"]
+        r_f = self.last["p_r"] if self.last["p_r"] is not None else r
         rn = self._solve("p_n", np.r_[x, d_f, r_f])
         fallback = not rn.solved
         if fallback:

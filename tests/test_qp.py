@@ -1,0 +1,96 @@
+"""The parametric QPs: form, affine parameter maps, and the paper's lemmas on their solutions."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from apc_codegen import qp as Q
+from apc_codegen import sets as S
+from apc_codegen.controller import OsqpSolver, solve_with_qpsolvers
+
+
+@pytest.fixture(scope="module")
+def art(paper_design):
+    return paper_design.artifact()
+
+
+@pytest.fixture(scope="module")
+def qps(art):
+    return {"p_d": Q.p_d(art), "p_r": Q.p_r(art), "p_n": Q.p_n(art),
+            "conventional": Q.conventional_mpc(art)}
+
+
+@pytest.mark.parametrize("name", ["p_d", "p_r", "p_n", "conventional"])
+def test_standard_form(qps, name):
+    qp = qps[name]
+    assert sp.isspmatrix_csc(qp.P) and sp.isspmatrix_csc(qp.A)
+    P = qp.P.toarray()
+    np.testing.assert_allclose(P, P.T)
+    assert np.linalg.eigvalsh(P).min() > -1e-9
+    assert qp.A.shape == (len(qp.u0), qp.n_var)
+    # q, l, u are affine in θ: the map of a sum is the sum of the maps (minus one offset).
+    rng = np.random.default_rng(0)
+    t1, t2 = rng.normal(size=(2, qp.n_theta))
+    for v1, v2, v12, v0 in zip(qp.vectors(t1), qp.vectors(t2), qp.vectors(t1 + t2),
+                               qp.vectors(np.zeros(qp.n_theta))):
+        np.testing.assert_allclose(v12, v1 + v2 - v0)
+
+
+def test_p_n_has_no_equality_rows_and_the_expected_size(qps, art):
+    qp = qps["p_n"]
+    _, l, u = qp.vectors(np.zeros(qp.n_theta))
+    assert not np.any(np.isclose(l, u))
+    assert qp.n_var == art.m * art.N + art.n + art.nd + art.p
+
+
+def test_p_d_is_the_projection_onto_D_s(qps, art):
+    solver = OsqpSolver(qps["p_d"])
+    inside = np.array([0.1, 0.2])
+    np.testing.assert_allclose(solver.solve(inside).z, inside, atol=1e-8)
+    far = np.array([3.5, -4.5])                      # the d̂(0) of Fig. 7
+    d_f = solver.solve(far).z
+    assert art.sets["D_s"].contains(d_f, 1e-8) and not art.sets["D_s"].contains(far)
+    np.testing.assert_allclose(d_f, [0.9, -0.5], atol=1e-8)   # the box corner of D_s
+    np.testing.assert_allclose(d_f, solve_with_qpsolvers(qps["p_d"], far), atol=1e-7)
+
+
+def test_p_r_returns_r_inside_the_deoa_set_and_its_projection_outside(qps, art):
+    solver = OsqpSolver(qps["p_r"])
+    d = np.array([0.8, 0.8])
+    Y = S.deoa_set(art.A, art.B, art.Bd, art.C, art.sets["X_s"], art.sets["U_s"], d)
+    r_in = np.array([-0.5, 0.3])
+    assert Y.contains(r_in)
+    np.testing.assert_allclose(solver.solve(np.r_[d, r_in]).z, r_in, atol=1e-8)
+    r_out = np.array([-1.0, 1.0])
+    r_f = solver.solve(np.r_[d, r_out]).z
+    assert Y.contains(r_f, 1e-7) and not Y.contains(r_out)
+    # r_f is the closest point: no vertex of Y_s is closer to r than r_f.
+    assert np.linalg.norm(r_f - r_out) <= np.min(np.linalg.norm(Y.vertices - r_out, axis=1))
+
+
+def test_p_n_at_a_steady_state_returns_it(qps, art):
+    """Lemmas 13/20: at x = x_s(d_f, r_f), the optimum is that steady IOSD, cost-free."""
+    d_f, r_f = np.array([-0.4, -0.4]), np.array([-1.0, 1.0])
+    F, G = Q.steady_map(art)
+    xu = F @ d_f + G @ r_f
+    theta = np.r_[xu[:art.n], d_f, r_f]
+    z = OsqpSolver(qps["p_n"]).solve(theta).z
+    pr = Q.predictions(art, z)
+    np.testing.assert_allclose(pr["d_s"], d_f, atol=1e-7)
+    np.testing.assert_allclose(pr["y_s"], r_f, atol=1e-7)
+    np.testing.assert_allclose(pr["x"][0], xu[:art.n], atol=1e-7)
+    np.testing.assert_allclose(pr["u"][0], xu[art.n:], atol=1e-7)
+
+
+def test_shifted_candidate_is_feasible(qps, art):
+    """(A.1): the shifted solution is feasible at k+1 for every disturbance in D_1."""
+    qp = qps["p_n"]
+    theta = np.r_[[-2.0, 1.0], [0.9, -0.5], [0.0, 0.5]]
+    z = OsqpSolver(qp).solve(theta).z
+    pr = Q.predictions(art, z)
+    z_next = Q.shifted(art, z)
+    u = art.K @ (theta[:2] - pr["x"][0]) + pr["u"][0]
+    for d in art.D1.vertices:
+        x_next = art.A @ theta[:2] + art.B @ u + art.Bd @ d
+        # d_f, r_f may move arbitrarily: they enter the cost only (Remark 14).
+        assert qp.violation(z_next, np.r_[x_next, [-0.4, 0.8], [-1.0, 1.0]]) <= 1e-7
