@@ -55,9 +55,11 @@ class OsqpSolver:
 
 
 def solve_with_qpsolvers(qp: Q.ParametricQP, theta: np.ndarray, solver: str = "daqp"):
-    """Solve the same QP with another solver through qpsolvers (rows are one-sided)."""
-    q, _, u = qp.vectors(theta)
-    return qpsolvers.solve_qp(qp.P, q, G=qp.A, h=u, solver=solver)
+    """Solve the same QP with another solver through qpsolvers."""
+    q, l, u = qp.vectors(theta)
+    lower = l > -Q.INF / 2
+    G = sp.vstack([qp.A, -qp.A[lower]], format="csc")
+    return qpsolvers.solve_qp(qp.P, q, G=G, h=np.r_[u, -l[lower]], solver=solver)
 
 
 def _observer_step(art: Artifact, z: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -126,10 +128,10 @@ class ApcController:
         if fallback:
             if self.z_prev is None:
                 raise RuntimeError("P_N failed at the first step: no shifted solution exists")
-            zn = Q.shifted(art, self.z_prev)            # the candidate (A.1)
+            zn = Q.shift(self.qps["p_n"], self.z_prev, art.K_bar)   # the candidate (A.1)
         else:
             zn = rn.z
-        pr = Q.predictions(art, zn)
+        pr = Q.decode(self.qps["p_n"], zn)
         u = art.K @ (x - pr["x"][0]) + pr["u"][0]        # (12)
         self.z = _observer_step(art, self.z, x, u)       # (4a)
         self.z_prev = zn
@@ -163,11 +165,12 @@ class ConventionalController:
         if res.solved:
             self.prev = (res.z, theta)
         elif self.prev is not None:
-            self.prev = (Q.shifted(art, *self.prev, estimate_in_model=True), self.prev[1])
+            z_prev, theta_prev = self.prev
+            self.prev = (Q.shift(self.qps["mpc"], z_prev, art.K_bar, theta_prev), theta_prev)
         if self.prev is None:
             u = np.zeros(art.m)
         else:
-            nominal = Q.predictions(art, *self.prev, estimate_in_model=True)
+            nominal = Q.decode(self.qps["mpc"], *self.prev)
             u = art.K @ (x - nominal["x"][0]) + nominal["u"][0]
         self.z = _observer_step(art, self.z, x, u)
         y_s = nominal.get("y_s", r)

@@ -3,13 +3,15 @@
 Each QP is ``min ½ zᵀ P z + qᵀ z  s.t.  l <= A z <= u`` with ``P``, ``A`` fixed sparse CSC
 matrices and ``q, l, u`` affine in the online parameter θ: ``q = q0 + Gq θ`` and so on.
 
-Formulation of P_N (eq. 14). Assumption 17 makes ``M = [[A - I, B], [C, 0]]`` invertible, so the
-steady pair is a linear function of the pseudo steady disturbance and output (Remark 19),
-``(x_s, u_s) = M⁻¹ (-B_d d_s, y_s)``, and the predictions (14b) are condensed into the decision
-vector ``z = (ū(0..N-1), x̄(0), d_s, y_s)``. The QP then has no equality rows at all: for a
-first-order solver like OSQP equality rows are the slow ones (they get a 10³ larger step size
-and dominate the conditioning), and with N = 3 the condensed matrices stay small
-(16 variables for the drone).
+Formulation of P_N (eq. 14). The decision vector is ``z = (ū(0..N-1), x̄(0), x_s, u_s)``:
+the pseudo steady disturbance and output follow from the steady pair, ``d_s = -B_d⁻¹((A - I)
+x_s + B u_s)`` and ``y_s = C x_s`` (the IS reduction of Remark 19; it needs an invertible
+B_d, as both reference designs have), and the predictions (14b) are condensed. So the QP has
+no equality rows at all, which a first-order solver like OSQP needs (equality rows get a 10³
+larger step size and dominate its conditioning), and the steady pair keeps physical units
+(the OD form ``(d_s, y_s)`` multiplies d_s by 1/t_s in x_s and spreads the Hessian's
+eigenvalues 30 times wider on the drone). With N = 3 the condensed matrices stay small
+(16 variables for the drone). Opposite rows merge into two-sided rows.
 """
 
 from __future__ import annotations
@@ -20,9 +22,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from .design import Artifact
+from .errors import DesignFileError
 from .polytope import Polytope
 
-__all__ = ["ParametricQP", "p_d", "p_r", "p_n", "predictions", "shifted", "steady_map",
+__all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "steady_map",
            "conventional_mpc", "INF"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
@@ -50,6 +53,8 @@ class ParametricQP:
     theta_parts: dict = field(default_factory=dict)
     #: Named row blocks of A (e.g. "tube", "X_bar[1]", "Theta").
     row_parts: dict = field(default_factory=dict)
+    #: Decoding maps ``name -> (E, E_t)``: the value is ``E z + E_t θ`` (e.g. "x_s", "x[1]").
+    maps: dict = field(default_factory=dict)
 
     @property
     def n_var(self) -> int:
@@ -79,23 +84,43 @@ class ParametricQP:
         return float(max(0.0, np.max(l - Az), np.max(Az - u)))
 
 
-def _qp(name, H, q0, Gq, rows, theta_dim, z_parts, theta_parts) -> ParametricQP:
-    """Assemble from one-sided row blocks ``(label, A_block, u0_block, Gu_block)``."""
-    A = np.vstack([r[1] for r in rows])
-    u0 = np.concatenate([r[2] for r in rows])
-    Gu = np.vstack([r[3] if r[3] is not None else np.zeros((len(r[2]), theta_dim))
-                    for r in rows])
-    row_parts, start = {}, 0
-    for label, block, _, _ in rows:
-        row_parts[label] = slice(start, start + block.shape[0])
-        start += block.shape[0]
+def _qp(name, H, q0, Gq, rows, theta_dim, z_parts, theta_parts, maps=None) -> ParametricQP:
+    """Assemble from one-sided row blocks ``(label, A_block, u0_block, Gu_block)``.
+
+    Opposite rows (``a z <= u_i``, ``-a z <= u_j``) of a block merge into one two-sided row
+    ``-u_j <= a z <= u_i``: half the rows, and a thin slab is seen as nearly an equality by
+    OSQP (which then raises its step size on that row).
+    """
+    A_rows, l0, u0, Gl, Gu, row_parts = [], [], [], [], [], {}
+    for label, block, ub, G in rows:
+        G = np.zeros((len(ub), theta_dim)) if G is None else G
+        start = len(A_rows)
+        used = np.zeros(len(ub), bool)
+        for i in range(len(ub)):
+            if used[i]:
+                continue
+            used[i] = True
+            opp = [j for j in range(i + 1, len(ub)) if not used[j]
+                   and np.allclose(block[j], -block[i], rtol=0, atol=1e-12)]
+            A_rows.append(block[i])
+            u0.append(ub[i])
+            Gu.append(G[i])
+            if opp:
+                used[opp[0]] = True
+                l0.append(-ub[opp[0]])
+                Gl.append(-G[opp[0]])
+            else:
+                l0.append(-INF)
+                Gl.append(np.zeros(theta_dim))
+        row_parts[label] = slice(start, len(A_rows))
+    A = np.array(A_rows)
     A[np.abs(A) < 1e-14] = 0.0
     H = 0.5 * (H + H.T)
     H[np.abs(H) < 1e-14] = 0.0
     return ParametricQP(
         name=name, P=sp.csc_matrix(H), A=sp.csc_matrix(A), q0=q0, Gq=Gq,
-        l0=np.full(len(u0), -INF), Gl=np.zeros_like(Gu), u0=u0, Gu=Gu,
-        z_parts=z_parts, theta_parts=theta_parts, row_parts=row_parts)
+        l0=np.array(l0), Gl=np.array(Gl), u0=np.array(u0), Gu=np.array(Gu),
+        z_parts=z_parts, theta_parts=theta_parts, row_parts=row_parts, maps=maps or {})
 
 
 def steady_map(art: Artifact) -> tuple[np.ndarray, np.ndarray]:
@@ -140,30 +165,42 @@ class _Condensed:
 
     def __init__(self, art: Artifact, estimate_in_model: bool = False):
         n, m, nd, p, N = art.n, art.m, art.nd, art.p, art.N
-        self.nz = m * N + n + p + (0 if estimate_in_model else nd)
         self.nth = n + nd + p
         self.su = slice(0, m * N)
         self.sx0 = slice(m * N, m * N + n)
-        eye, th = np.eye(self.nz), np.eye(self.nth)
         zero_t = lambda rows: np.zeros((rows, self.nth))  # noqa: E731
+        th = np.eye(self.nth)
         if estimate_in_model:
-            self.sd = None
+            # z = (ū, x̄(0), y_s); d_s = d̂ is a parameter, (x_s, u_s) = F d̂ + G y_s.
+            self.nz = m * N + n + p
+            eye = np.eye(self.nz)
+            self.sd, self.ss = None, slice(m * N + n, self.nz)
             self.d_s, self.d_s_t = np.zeros((nd, self.nz)), th[n:n + nd]
+            self.y_s = eye[self.ss]
+            F, G = steady_map(art)
+            xu, xu_t = G @ self.y_s, F @ self.d_s_t
         else:
-            self.sd = slice(m * N + n, m * N + n + nd)
-            self.d_s, self.d_s_t = eye[self.sd], zero_t(nd)
-        self.sy = slice(self.nz - p, self.nz)
-        self.y_s = eye[self.sy]
-        self.u = [eye[i * m:(i + 1) * m] for i in range(N)]
-        F, G = steady_map(art)
-        xu, xu_t = F @ self.d_s + G @ self.y_s, F @ self.d_s_t
+            # z = (ū, x̄(0), x_s, u_s); d_s = -B_d⁻¹((A - I) x_s + B u_s), y_s = C x_s.
+            self.nz = m * N + 2 * n + m
+            eye = np.eye(self.nz)
+            self.ss = slice(m * N + n, self.nz)
+            xu, xu_t = eye[self.ss], zero_t(n + m)
+            if art.Bd.shape[0] != art.Bd.shape[1] or np.linalg.cond(art.Bd) > 1e12:
+                raise DesignFileError("P_N eliminates d_s through B_d⁻¹; this design's B_d "
+                                      f"({art.Bd.shape[0]}x{art.Bd.shape[1]}) is not invertible")
+            Bd_inv = np.linalg.inv(art.Bd)
+            self.d_s = -Bd_inv @ np.hstack([art.A - np.eye(n), art.B]) @ xu
+            self.d_s_t = zero_t(nd)
+            self.y_s = art.C @ xu[:n]
         self.x_s, self.u_s = xu[:n], xu[n:]
         self.x_s_t, self.u_s_t = xu_t[:n], xu_t[n:]
+        self.u = [eye[i * m:(i + 1) * m] for i in range(N)]
+        self.u_t = [zero_t(m)] * N
         # x̄(i+1) = A x̄(i) + B ū(i) + B_d d_s  (14b), as maps of z (and θ).
         self.x, self.x_t = [eye[self.sx0]], [zero_t(n)]
         for i in range(N):
             self.x.append(art.A @ self.x[-1] + art.B @ self.u[i] + art.Bd @ self.d_s)
-            self.x_t.append(art.A @ self.x_t[-1] + art.Bd @ self.d_s_t)
+            self.x_t.append(art.A @ self.x_t[-1] + art.B @ self.u_t[i] + art.Bd @ self.d_s_t)
 
 
 def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
@@ -181,7 +218,7 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
 
     for i in range(N):
         add(c.x[i] - c.x_s, c.x_t[i] - c.x_s_t, art.Q)
-        add(c.u[i] - c.u_s, -c.u_s_t, art.R)
+        add(c.u[i] - c.u_s, c.u_t[i] - c.u_s_t, art.R)
     add(c.x[N] - c.x_s, c.x_t[N] - c.x_s_t, art.P)
     # V_y = |r_f - y_s|²_Py (θ's last block), V_d = |d_f - d_s|²_Pd when d_s is a decision.
     add(c.y_s, -th[n + nd:], art.Py)
@@ -197,27 +234,30 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
     rows = [row("tube", S["S_K"], -c.x[0], -c.x_t[0] + x_t)]        # x - x̄(0) ∈ S_K (14a)
     for i in range(N):
         rows.append(row(f"X_bar[{i}]", S["X_bar"], c.x[i], c.x_t[i]))
-        rows.append(row(f"U_bar[{i}]", S["U_bar"], c.u[i], np.zeros((art.m, c.nth))))
+        rows.append(row(f"U_bar[{i}]", S["U_bar"], c.u[i], c.u_t[i]))
     rows.append(row("Theta", S["Theta"], np.vstack([c.x[N], c.x_s, c.u_s]),
                     np.vstack([c.x_t[N], c.x_s_t, c.u_s_t])))
-    rows.append(row("X_s", S["X_s"], c.x_s, c.x_s_t))
-    rows.append(row("U_s", S["U_s"], c.u_s, c.u_s_t))
+    # (14f) x_s ∈ X_s, u_s ∈ U_s is implied by (14d): Θ ⊆ X_a has the rows of λX̄ × λŪ.
+    # Repeating them would make every active set with x_s on its bound degenerate.
     if not estimate_in_model:
         rows.append(row("D_s", S["D_s"], c.d_s, c.d_s_t))
-    z_parts = {"u": c.su, "x0": c.sx0, "y_s": c.sy}
-    if c.sd is not None:
-        z_parts["d_s"] = c.sd
+    z_parts = {"u": c.su, "x0": c.sx0, "steady": c.ss}
     names = ("x", "d_hat", "r") if estimate_in_model else ("x", "d_f", "r_f")
     theta_parts = dict(zip(names, (slice(0, n), slice(n, n + nd), slice(n + nd, c.nth))))
+    maps = {f"x[{i}]": (c.x[i], c.x_t[i]) for i in range(N + 1)}
+    maps.update({f"u[{i}]": (c.u[i], c.u_t[i]) for i in range(N)})
+    maps.update({"x_s": (c.x_s, c.x_s_t), "u_s": (c.u_s, c.u_s_t), "d_s": (c.d_s, c.d_s_t),
+                 "y_s": (c.y_s, np.zeros((p, c.nth)))})
     return _qp("conventional_mpc" if estimate_in_model else "p_n", 2 * H, np.zeros(c.nz),
-               2 * Gq, rows, c.nth, z_parts, theta_parts)
+               2 * Gq, rows, c.nth, z_parts, theta_parts, maps)
 
 
 def p_n(art: Artifact) -> ParametricQP:
     """P_N(x, d_f⁰, r_f⁰), eq. (14) with cost (13); θ = (x, d_f⁰, r_f⁰).
 
     Rows: (14a) tube, (14c) X̄ and Ū for i = 0..N-1, (14d) col(x̄(N), x_s, u_s) ∈ Θ,
-    (14f) X_s, U_s, D_s; (14b) and (14e) are eliminated (see the module docstring).
+    (14f) D_s (X_s and U_s are rows of Θ already); (14b) and (14e) are eliminated (see the
+    module docstring).
     """
     return _tube_mpc(art, estimate_in_model=False)
 
@@ -233,24 +273,22 @@ def conventional_mpc(art: Artifact) -> ParametricQP:
     return _tube_mpc(art, estimate_in_model=True)
 
 
-def predictions(art: Artifact, z: np.ndarray, theta: np.ndarray | None = None,
-                estimate_in_model: bool = False) -> dict:
-    """Decode a tube-MPC solution: ū, x̄(0..N), x_s, u_s, d_s, y_s."""
-    c = _Condensed(art, estimate_in_model)
-    t = np.zeros(c.nth) if theta is None else np.asarray(theta, float)
-    return {"u": np.array([E @ z for E in c.u]),
-            "x": np.array([E @ z + Et @ t for E, Et in zip(c.x, c.x_t)]),
-            "x_s": c.x_s @ z + c.x_s_t @ t, "u_s": c.u_s @ z + c.u_s_t @ t,
-            "d_s": c.d_s @ z + c.d_s_t @ t, "y_s": c.y_s @ z}
+def decode(qp: ParametricQP, z: np.ndarray, theta: np.ndarray | None = None) -> dict:
+    """Decode a tube-MPC solution z (at parameter θ): ū, x̄(0..N), x_s, u_s, d_s, y_s."""
+    t = np.zeros(qp.n_theta) if theta is None else np.asarray(theta, float)
+    val = {k: E @ z + Et @ t for k, (E, Et) in qp.maps.items()}
+    N = sum(k.startswith("u[") for k in val)
+    return {"u": np.array([val[f"u[{i}]"] for i in range(N)]),
+            "x": np.array([val[f"x[{i}]"] for i in range(N + 1)]),
+            **{k: val[k] for k in ("x_s", "u_s", "d_s", "y_s")}}
 
 
-def shifted(art: Artifact, z: np.ndarray, theta: np.ndarray | None = None,
-            estimate_in_model: bool = False) -> np.ndarray:
+def shift(qp: ParametricQP, z: np.ndarray, K_bar: np.ndarray,
+          theta: np.ndarray | None = None) -> np.ndarray:
     """The feasible candidate (A.1) at k+1 from the solution z at k."""
-    c = _Condensed(art, estimate_in_model)
-    pr = predictions(art, z, theta, estimate_in_model)
-    u_term = art.K_bar @ (pr["x"][-1] - pr["x_s"]) + pr["u_s"]
-    out = z.copy()
-    out[c.su] = np.concatenate([pr["u"][1:].reshape(-1), u_term])
-    out[c.sx0] = pr["x"][1]
+    pr = decode(qp, z, theta)
+    u_term = K_bar @ (pr["x"][-1] - pr["x_s"]) + pr["u_s"]
+    out = z.copy()   # the steady part of z stays (A.1)
+    out[qp.z_parts["u"]] = np.vstack([pr["u"][1:], u_term]).reshape(-1)
+    out[qp.z_parts["x0"]] = pr["x"][1]
     return out

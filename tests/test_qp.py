@@ -75,7 +75,7 @@ def test_p_n_at_a_steady_state_returns_it(qps, art):
     xu = F @ d_f + G @ r_f
     theta = np.r_[xu[:art.n], d_f, r_f]
     z = OsqpSolver(qps["p_n"]).solve(theta).z
-    pr = Q.predictions(art, z)
+    pr = Q.decode(qps["p_n"], z)
     np.testing.assert_allclose(pr["d_s"], d_f, atol=1e-7)
     np.testing.assert_allclose(pr["y_s"], r_f, atol=1e-7)
     np.testing.assert_allclose(pr["x"][0], xu[:art.n], atol=1e-7)
@@ -87,8 +87,8 @@ def test_shifted_candidate_is_feasible(qps, art):
     qp = qps["p_n"]
     theta = np.r_[[-2.0, 1.0], [0.9, -0.5], [0.0, 0.5]]
     z = OsqpSolver(qp).solve(theta).z
-    pr = Q.predictions(art, z)
-    z_next = Q.shifted(art, z)
+    pr = Q.decode(qp, z)
+    z_next = Q.shift(qp, z, art.K_bar)
     u = art.K @ (theta[:2] - pr["x"][0]) + pr["u"][0]
     for d in art.D1.vertices:
         x_next = art.A @ theta[:2] + art.B @ u + art.Bd @ d
