@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test design clean
+.PHONY: setup demo test design codegen clean
 
 setup: $(STAMP)
 
@@ -22,6 +22,11 @@ demo: setup
 design: setup
 	$(BIN)/apc design designs/paper_example.toml --out build/paper_example
 	$(BIN)/apc design designs/drone.toml --out build/drone
+
+# Both reference designs into generated/<design>/ (OSQP sources are produced here, not committed).
+codegen: setup
+	$(BIN)/apc codegen designs/paper_example.toml --out generated/paper_example
+	$(BIN)/apc codegen designs/drone.toml --out generated/drone
 
 # pytest exits 5 when it collected nothing; that must fail, and it does (non-zero).
 test: setup

@@ -105,6 +105,22 @@ def cmd_sim(args) -> int:
     return 0
 
 
+def cmd_codegen(args) -> int:
+    from .binding import build
+    from .codegen import generate
+    art = load_any_design(args.design)
+    if not art.verified and not args.force:
+        raise CertificationError(f"design {art.name!r} does not certify; no code is generated "
+                                 "for it (run `apc design` for the failing condition)")
+    out = Path(args.out or Path("generated") / art.name)
+    files = generate(art, out, float_type="float" if args.float else None)
+    print(f"apc codegen {art.name}: {len(files)} files in {out} (hash {art.hash[:12]})")
+    if not args.no_build:
+        lib = build(out)
+        print(f"  built {lib}, {out / 'libapc.a'} and {out / 'bench'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="apc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -124,6 +140,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the result as JSON")
     s.add_argument("--force", action="store_true", help="simulate an uncertified design")
     s.set_defaults(func=cmd_sim)
+
+    c = sub.add_parser("codegen", help="emit and build the C controller of a design")
+    c.add_argument("design", help="design file (TOML) or design artifact (design.json / folder)")
+    c.add_argument("--out", help="output folder (default generated/<design>)")
+    c.add_argument("--float", action="store_true", help="single precision (default double)")
+    c.add_argument("--no-build", action="store_true", help="emit only, do not run make")
+    c.add_argument("--force", action="store_true", help="emit code for an uncertified design")
+    c.set_defaults(func=cmd_codegen)
     return p
 
 

@@ -94,13 +94,19 @@ class ApcController:
         Initial observer state z(0).
     zero_estimate : bool
         The paper's comparison of Section 4.2.1: the disturbance estimate forced to zero.
+    backoff : float
+        P_N is solved with its rows backed off by this much, and a solution is used only if
+        it meets the certified rows to ``accept_tol`` (the generated C does the same).
     settings : dict
         OSQP settings for P_N (e.g. ``max_iter=1`` to force failures in tests).
     """
 
-    def __init__(self, art: Artifact, z0=None, zero_estimate: bool = False, **settings):
-        self.art, self.zero_estimate = art, zero_estimate
-        self.qps = {"p_d": Q.p_d(art), "p_r": Q.p_r(art), "p_n": Q.p_n(art)}
+    def __init__(self, art: Artifact, z0=None, zero_estimate: bool = False,
+                 backoff: float = 0.0, accept_tol: float = 1e-9, **settings):
+        self.art, self.zero_estimate, self.accept_tol = art, zero_estimate, accept_tol
+        self.certified = Q.p_n(art)
+        self.qps = {"p_d": Q.p_d(art), "p_r": Q.p_r(art),
+                    "p_n": Q.backed_off(self.certified, backoff)}
         self.solvers = {k: OsqpSolver(v, **(settings if k == "p_n" else {}))
                         for k, v in self.qps.items()}
         self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
@@ -123,14 +129,17 @@ class ApcController:
         d_f = self.last["p_d"] if self.last["p_d"] is not None else d_hat
         rr = self._solve("p_r", np.r_[d_f, r])
         r_f = self.last["p_r"] if self.last["p_r"] is not None else r
-        rn = self._solve("p_n", np.r_[x, d_f, r_f])
-        fallback = not rn.solved
+        theta = np.r_[x, d_f, r_f]
+        rn = self._solve("p_n", theta)
+        fallback = not rn.solved or self.certified.violation(rn.z, theta) > self.accept_tol
         if fallback:
             if self.z_prev is None:
                 raise RuntimeError("P_N failed at the first step: no shifted solution exists")
             zn = Q.shift(self.qps["p_n"], self.z_prev, art.K_bar)   # the candidate (A.1)
         else:
             zn = rn.z
+        if fallback:
+            self.last["p_n"] = zn          # warm-start the next solve from (A.1), as the C does
         pr = Q.decode(self.qps["p_n"], zn)
         u = art.K @ (x - pr["x"][0]) + pr["u"][0]        # (12)
         self.z = _observer_step(art, self.z, x, u)       # (4a)

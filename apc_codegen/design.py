@@ -286,6 +286,8 @@ class Artifact:
     D2: Polytope
     sets: dict
     extra: dict
+    #: The JSON body it was read from (written out again unchanged by code generation).
+    body: dict
 
     @property
     def n(self) -> int:
@@ -316,7 +318,7 @@ def artifact_from_dict(body: dict) -> Artifact:
         N=int(body["dims"]["N"]), lam=float(body["lambda"]),
         **{k: Polytope.from_dict(c[k]) for k in ("X", "U", "D1", "D2")},
         sets={k: Polytope.from_dict(v) for k, v in body["sets"].items()},
-        extra=body.get("extra", {}),
+        extra=body.get("extra", {}), body=body,
     )
 
 

@@ -16,7 +16,7 @@ eigenvalues 30 times wider on the drone). With N = 3 the condensed matrices stay
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -25,7 +25,8 @@ from .design import Artifact
 from .errors import DesignFileError
 from .polytope import Polytope
 
-__all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "steady_map",
+__all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "backed_off",
+           "backoff_vector", "steady_map",
            "conventional_mpc", "INF"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
@@ -292,3 +293,19 @@ def shift(qp: ParametricQP, z: np.ndarray, K_bar: np.ndarray,
     out[qp.z_parts["u"]] = np.vstack([pr["u"][1:], u_term]).reshape(-1)
     out[qp.z_parts["x0"]] = pr["x"][1]
     return out
+
+
+def backoff_vector(qp: ParametricQP, delta: float) -> np.ndarray:
+    """Per-row back-off: ``delta`` on every finite bound (rows are in their set's units)."""
+    return np.full(qp.n_con, float(delta))
+
+
+def backed_off(qp: ParametricQP, delta: float) -> ParametricQP:
+    """The QP with every finite bound moved inwards by ``delta``.
+
+    An approximate solution whose rows violate the backed-off QP by less than ``delta`` still
+    satisfies the certified rows; the generated controller checks that before using it.
+    """
+    d = backoff_vector(qp, delta)
+    finite_l = qp.l0 > -INF / 2
+    return replace(qp, u0=qp.u0 - d, l0=np.where(finite_l, qp.l0 + d, qp.l0))

@@ -1,0 +1,115 @@
+"""Python access to a generated controller: build it with its own Makefile, load it by ctypes.
+
+The OSQP workspaces of a generated controller are static, so one loaded library is one
+controller. :class:`GeneratedController` loads a private copy of ``libapc.so`` per instance,
+which gives each instance its own workspaces (the tests run several side by side).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ApcError
+
+__all__ = ["build", "GeneratedController", "BuildError"]
+
+
+class BuildError(ApcError):
+    """The generated C did not build."""
+
+    exit_code = 4
+
+
+def build(folder: str | Path, float_type: str | None = None) -> Path:
+    """Run the generated Makefile; returns the path of ``libapc.so``."""
+    folder = Path(folder)
+    cmd = ["make", "-s", "-C", str(folder), "-j2"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise BuildError(f"building {folder} failed:\n{res.stdout}{res.stderr}")
+    return folder / "libapc.so"
+
+
+def _info_struct(real, nx: int, nu: int, nd: int, ny: int):
+    class QpInfo(ctypes.Structure):
+        _fields_ = [("status", ctypes.c_int), ("iterations", ctypes.c_int)]
+
+    class Info(ctypes.Structure):
+        _fields_ = [("p_d", QpInfo), ("p_r", QpInfo), ("p_n", QpInfo),
+                    ("fallback", ctypes.c_int), ("fallback_count", ctypes.c_int),
+                    ("t_observer_us", ctypes.c_double), ("t_reference_us", ctypes.c_double),
+                    ("t_controller_us", ctypes.c_double), ("t_step_us", ctypes.c_double),
+                    ("d_hat", real * nd), ("d_f", real * nd), ("r_f", real * ny),
+                    ("x_bar0", real * nx), ("u_bar0", real * nu), ("x_s", real * nx),
+                    ("u_s", real * nu)]
+    return Info
+
+
+class GeneratedController:
+    """A generated C controller of one design, with the interface of the Python reference.
+
+    Parameters
+    ----------
+    folder : path
+        ``generated/<design>/`` (built here if ``libapc.so`` is missing).
+    z0 : array, optional
+        Initial DOB state z(0).
+    """
+
+    def __init__(self, folder: str | Path, z0=None):
+        folder = Path(folder)
+        self.design = json.loads((folder / "design.json").read_text())
+        lib_path = folder / "libapc.so"
+        if not lib_path.exists():
+            build(folder)
+        self._copy = Path(tempfile.mkdtemp(prefix="apc_lib_")) / "libapc.so"
+        shutil.copy(lib_path, self._copy)
+        self.lib = ctypes.CDLL(str(self._copy))
+        self.lib.apc_design_hash.restype = ctypes.c_char_p
+        if self.lib.apc_design_hash().decode() != self.design["hash"]:
+            raise ApcError(f"{lib_path} was built from another design than {folder}/design.json")
+        dims = self.design["dims"]
+        self.nx, self.nu, self.nd, self.ny = dims["n"], dims["m"], dims["nd"], dims["p"]
+        self.real = ctypes.c_double if self.lib.apc_float_size() == 8 else ctypes.c_float
+        self.dtype = np.float64 if self.real is ctypes.c_double else np.float32
+        self.Info = _info_struct(self.real, self.nx, self.nu, self.nd, self.ny)
+        self.state = ctypes.create_string_buffer(self.lib.apc_state_size())
+        self.reset(z0)
+
+    def _vec(self, values, n):
+        return (self.real * n)(*np.asarray(values, float).reshape(n))
+
+    def reset(self, z0=None) -> None:
+        z = self._vec(np.zeros(self.nd) if z0 is None else z0, self.nd)
+        self.lib.apc_init(self.state, z)
+
+    def set_max_iter(self, qp: str, max_iter: int) -> None:
+        """Cap the iterations of ``"p_d"``, ``"p_r"`` or ``"p_n"`` (tests force failures)."""
+        if self.lib.apc_set_max_iter(("p_d", "p_r", "p_n").index(qp), int(max_iter)) != 0:
+            raise ValueError(f"bad max_iter {max_iter}")
+
+    def step(self, x, r):
+        """One control step: returns ``(u, info)`` with info a dict of arrays and numbers."""
+        u = (self.real * self.nu)()
+        info = self.Info()
+        rc = self.lib.apc_step(self.state, self._vec(x, self.nx), self._vec(r, self.ny), u,
+                               ctypes.byref(info))
+        out = {"rc": rc, "fallback": bool(info.fallback), "fallback_count": info.fallback_count}
+        for qp in ("p_d", "p_r", "p_n"):
+            q = getattr(info, qp)
+            out[qp] = {"status": q.status, "iterations": q.iterations}
+        for key in ("t_observer_us", "t_reference_us", "t_controller_us", "t_step_us"):
+            out[key] = getattr(info, key)
+        for key in ("d_hat", "d_f", "r_f", "x_bar0", "u_bar0", "x_s", "u_s"):
+            out[key] = np.array(getattr(info, key)[:], float)
+        return np.array(u[:], float), out
+
+    def close(self) -> None:
+        shutil.rmtree(self._copy.parent, ignore_errors=True)
