@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import ApcError
 
-__all__ = ["build", "GeneratedController", "BuildError"]
+__all__ = ["build", "GeneratedController", "BuildError", "write_trajectory"]
 
 
 class BuildError(ApcError):
@@ -35,6 +35,17 @@ def build(folder: str | Path, float_type: str | None = None) -> Path:
     if res.returncode != 0:
         raise BuildError(f"building {folder} failed:\n{res.stdout}{res.stderr}")
     return folder / "libapc.so"
+
+
+def write_trajectory(path: str | Path, z0, xs, rs) -> Path:
+    """The text trajectory that ``bench`` (and the allocation guard) replay: (x, r) per step."""
+    xs, rs = np.atleast_2d(xs), np.atleast_2d(rs)
+    lines = [f"{len(xs)} {xs.shape[1]} {rs.shape[1]} {len(z0)}",
+             " ".join(repr(float(v)) for v in z0)]
+    lines += [" ".join(repr(float(v)) for v in np.r_[x, r]) for x, r in zip(xs, rs)]
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def _info_struct(real, nx: int, nu: int, nd: int, ny: int):
