@@ -4,14 +4,14 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test design codegen clean
+.PHONY: setup demo test design codegen bench clean
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[test,bench]'
 	touch $(STAMP)
 
 # Until the bridge lands, the demo is the offline stage of the drone design.
@@ -27,6 +27,10 @@ design: setup
 codegen: setup
 	$(BIN)/apc codegen designs/paper_example.toml --out generated/paper_example
 	$(BIN)/apc codegen designs/drone.toml --out generated/drone
+
+# Timing evidence: per-module histogram of the drone's generated C and the peers (JSON + PNG).
+bench: codegen
+	$(BIN)/apc bench generated/drone --steps 10000 --peers --out build/bench
 
 # pytest exits 5 when it collected nothing; that must fail, and it does (non-zero).
 test: setup

@@ -121,6 +121,25 @@ def cmd_codegen(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import bench
+    result = bench(args.generated, steps=args.steps, with_peers=args.peers, out_dir=args.out,
+                   repeats=args.repeats)
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"apc bench {result['design']} ({result['backend']}), {result['steps']} steps")
+        for module, st in result["modules"].items():
+            print(f"  {module:<11} p50 {st['p50_us']:8.2f} µs  p99 {st['p99_us']:8.2f} µs  "
+                  f"max {st['max_us']:9.2f} µs  unsolved {st['unsolved']}")
+        for row in result["peers"]:
+            t = row["internal_p50_us"]
+            print(f"  {row['solver']:<12} internal p50 {'—' if t is None else f'{t:9.2f} µs'}"
+                  f"  wall p50 {row['wall_p50_us']:9.2f} µs  failures {row['failures']}")
+        print(f"  figures: {', '.join(result['figures'])}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="apc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -148,6 +167,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-build", action="store_true", help="emit only, do not run make")
     c.add_argument("--force", action="store_true", help="emit code for an uncertified design")
     c.set_defaults(func=cmd_codegen)
+
+    b = sub.add_parser("bench", help="time each module of the generated C (paper Fig. 15)")
+    b.add_argument("generated", help="a generated controller folder, e.g. generated/drone")
+    b.add_argument("--steps", type=int, default=10000, help="length of the replayed trajectory")
+    b.add_argument("--repeats", type=int, default=3, help="replays (the first one warms up)")
+    b.add_argument("--peers", action="store_true", help="also solve the QPs with other solvers")
+    b.add_argument("--out", help="folder for bench.json and histogram.png")
+    b.add_argument("--json", action="store_true", help="print the result as JSON")
+    b.set_defaults(func=cmd_bench)
     return p
 
 

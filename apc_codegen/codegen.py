@@ -208,11 +208,21 @@ def _c_array(values) -> str:
     return "{\n    " + ",\n    ".join(lines) + "\n}"
 
 
+def _csr(G: np.ndarray) -> dict:
+    """A parameter map as CSR initialisers (most of its entries are zero)."""
+    M = sp.csr_matrix(np.where(np.abs(G) > 0, G, 0.0))
+    M.eliminate_zeros()
+    return {"p": "{" + ", ".join(map(str, M.indptr)) + "}",
+            "i": "{" + ", ".join(map(str, M.indices)) + "}" if M.nnz else "{0}",
+            "x": _c_array(M.data), "nnz": max(1, int(M.nnz))}
+
+
 def _qp_context(qp: Q.ParametricQP, prefix: str) -> dict:
     """Sizes, affine maps and (for DAQP) dense matrices of one QP, as C initialisers."""
     return {"prefix": prefix, "PREFIX": prefix.upper(), "n": qp.n_var, "m": qp.n_con,
             "nt": qp.n_theta, "H": _c_array(qp.P.toarray()), "A": _c_array(qp.A.toarray()),
-            **{k: _c_array(getattr(qp, k)) for k in ("q0", "Gq", "l0", "Gl", "u0", "Gu")}}
+            **{k: _c_array(getattr(qp, k)) for k in ("q0", "l0", "u0")},
+            **{k: _csr(getattr(qp, k)) for k in ("Gq", "Gl", "Gu")}}
 
 
 def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:

@@ -31,6 +31,8 @@ class QpResult:
     status: str
     solved: bool
     iters: int
+    #: OSQP's own run time of the solve (s).
+    seconds: float = 0.0
 
 
 class OsqpSolver:
@@ -51,7 +53,7 @@ class OsqpSolver:
         res = self.solver.solve(raise_error=False)
         solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
         return QpResult(res.x.copy() if solved else None, res.info.status, bool(solved),
-                        int(res.info.iter))
+                        int(res.info.iter), float(res.info.run_time))
 
 
 def solve_with_qpsolvers(qp: Q.ParametricQP, theta: np.ndarray, solver: str = "daqp"):

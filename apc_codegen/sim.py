@@ -16,7 +16,8 @@ from .controller import OsqpSolver, make_controller
 from .design import Artifact
 from .errors import DesignFileError
 
-__all__ = ["Scenario", "SimResult", "SCENARIOS", "scenario", "simulate", "reachable_reference"]
+__all__ = ["Scenario", "SimResult", "SCENARIOS", "scenario", "simulate", "random_scenario",
+           "reachable_reference"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,23 +83,32 @@ def _drone_steps(art: Artifact) -> Scenario:
                     np.zeros(art.n), np.zeros(art.nd), d, r)
 
 
-def _drone_random(art: Artifact, steps: int = 2400, seed: int = 7) -> Scenario:
-    """Random references (some unreachable) and disturbances drifting inside D_1 by D_2."""
+def random_scenario(art: Artifact, steps: int, seed: int, hold: int = 150) -> Scenario:
+    """Random references (some unreachable) and disturbances drifting inside D_1 by D_2.
+
+    References are drawn in the box of C X_s enlarged by 20 %; every ``hold`` steps a new one,
+    and a new disturbance target (a vertex of D_1, scaled by 0.3..1) approached at the D_2 rate.
+    """
     rng = np.random.default_rng(seed)
-    D1, D2 = art.D1, art.D2
+    dirs_y = np.vstack([np.eye(art.p), -np.eye(art.p)])
+    h = art.sets["X_s"].support(dirs_y @ art.C)
+    lo, hi = -1.2 * h[art.p:], 1.2 * h[:art.p]
+    step_max = art.D2.support(np.vstack([np.eye(art.nd), -np.eye(art.nd)]))[:art.nd]
     r, d = np.zeros((steps, art.p)), np.zeros((steps, art.nd))
-    ref = np.zeros(art.p)
-    dk = np.zeros(art.nd)
-    target = D1.vertices[rng.integers(len(D1.vertices))]
-    step_max = D2.support(np.vstack([np.eye(art.nd), -np.eye(art.nd)]))[:art.nd]
+    dk, ref, target = np.zeros(art.nd), np.zeros(art.p), np.zeros(art.nd)
     for k in range(steps):
-        if k % 150 == 0:
-            ref = rng.uniform([-2.4, -1.3], [2.4, 1.3])
-            target = D1.vertices[rng.integers(len(D1.vertices))] * rng.uniform(0.3, 1.0)
+        if k % hold == 0:
+            ref = rng.uniform(lo, hi)
+            target = art.D1.vertices[rng.integers(len(art.D1.vertices))] * rng.uniform(0.3, 1)
         dk = dk + np.clip(target - dk, -step_max, step_max)
         r[k], d[k] = ref, dk
-    return Scenario("drone-random", "drone", f"{steps} steps, seed {seed}",
+    return Scenario(f"random-{seed}", art.name, f"{steps} random steps, seed {seed}",
                     np.zeros(art.n), np.zeros(art.nd), d, r)
+
+
+def _drone_random(art: Artifact) -> Scenario:
+    sc = random_scenario(art, 2400, 7)
+    return Scenario("drone-random", "drone", sc.description, sc.x0, sc.z0, sc.d, sc.r)
 
 
 SCENARIOS = {

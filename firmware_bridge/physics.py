@@ -456,7 +456,7 @@ class Quadrotor:
 
     def _resting(self) -> bool:
         """On the ground with a net downward (or zero) force at zero velocity."""
-        return self._accel(self.p, np.zeros(3), self.att, self.t)[2] >= 0.0
+        return self._accel(self.p, np.zeros(3), self.att, self.t)[2] >= -1e-9
 
     def _deriv(self, t: float, x: np.ndarray, frozen: bool) -> np.ndarray:
         p, v, att = x[0:3], x[3:6], x[6:9]

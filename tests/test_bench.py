@@ -1,0 +1,38 @@
+"""The benchmark runs end to end; it asserts structure, never a time."""
+
+import numpy as np
+import pytest
+import qpsolvers
+
+from apc_codegen.bench import MODULES, bench
+from apc_codegen.binding import build
+from apc_codegen.codegen import generate
+
+
+@pytest.fixture(scope="module")
+def folder(paper_design, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "paper_example"
+    generate(paper_design.artifact(), out, backend="daqp")
+    build(out)
+    return out
+
+
+def test_bench_reports_every_module_and_every_installed_peer(folder, tmp_path):
+    result = bench(folder, steps=60, with_peers=True, out_dir=tmp_path, repeats=2)
+    assert result["backend"] == "daqp" and result["steps"] == 60
+    for module in MODULES:
+        st = result["modules"][module]
+        assert 0 < st["p50_us"] <= st["p99_us"] <= st["max_us"]
+        assert st["unsolved"] == 0
+    solvers = {row["solver"] for row in result["peers"]}
+    assert solvers == {"osqp-python"} | (set(qpsolvers.available_solvers) - {"osqp"})
+    for row in result["peers"]:
+        assert row["wall_p50_us"] > 0 and row["max_violation"] >= 0 and row["objective_gap"] >= 0
+    # Peers' accuracy is what it is (the report shows it); the exact solver must be exact.
+    for name in ("daqp", "quadprog"):
+        row = next(r for r in result["peers"] if r["solver"] == name)
+        assert row["failures"] == 0 and row["objective_gap"] < 1e-6, row
+    daqp = next(r for r in result["peers"] if r["solver"] == "daqp")
+    assert daqp["internal_p50_us"] > 0 and np.isfinite(daqp["ratio_to_step"])
+    assert (tmp_path / "histogram.png").stat().st_size > 10000
+    assert (tmp_path / "bench.json").exists()
