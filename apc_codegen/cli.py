@@ -141,7 +141,8 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="apc", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="apc", description="apc: certified augmented predictive "
+                                "control, from a design file to embedded C and a MAVLink bridge")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("design", help="compute and verify gains, sets and checks of a design")
     d.add_argument("design_file", help="design file (TOML), e.g. designs/drone.toml")
