@@ -16,11 +16,36 @@ import numpy as np
 from .errors import DesignFileError
 from .polytope import Polytope
 
-__all__ = ["DesignSpec", "load_design_file", "parse_design"]
+__all__ = ["Dimensions", "DesignSpec", "load_design_file", "parse_design"]
+
+
+class Dimensions:
+    """n, m, n_d, p read off the model matrices A, B, B_d, C of a design."""
+
+    A: np.ndarray
+    B: np.ndarray
+    Bd: np.ndarray
+    C: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def nd(self) -> int:
+        return self.Bd.shape[1]
+
+    @property
+    def p(self) -> int:
+        return self.C.shape[0]
 
 
 @dataclass(frozen=True, eq=False)
-class DesignSpec:
+class DesignSpec(Dimensions):
     """Everything a design file states: model (1), sets, weights (13), gains, horizon."""
 
     name: str
@@ -47,22 +72,6 @@ class DesignSpec:
     template_facets: int = 24
     #: Free-form tables passed through to later stages ([vehicle], [codegen], [scenarios]).
     extra: dict = field(default_factory=dict)
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def nd(self) -> int:
-        return self.Bd.shape[1]
-
-    @property
-    def p(self) -> int:
-        return self.C.shape[0]
 
 
 class _Reader:

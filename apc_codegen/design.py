@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import sets as S
-from .config import DesignSpec
+from .config import DesignSpec, Dimensions
 from .errors import DesignFileError
 from .gains import Gains, compute_gains
 from .invariance import invariance_margin
@@ -259,7 +259,7 @@ def load_design(path: str | Path) -> dict:
 
 
 @dataclass(frozen=True, eq=False)
-class Artifact:
+class Artifact(Dimensions):
     """What the QPs, the code generator and the bridge read: matrices and sets, no checks."""
 
     name: str
@@ -288,22 +288,6 @@ class Artifact:
     extra: dict
     #: The JSON body it was read from (written out again unchanged by code generation).
     body: dict
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def nd(self) -> int:
-        return self.Bd.shape[1]
-
-    @property
-    def p(self) -> int:
-        return self.C.shape[0]
 
 
 def artifact_from_dict(body: dict) -> Artifact:

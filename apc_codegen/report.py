@@ -159,28 +159,27 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def _state_tube(design: Design, path: Path) -> None:
-    """Fig. 5(a): X, X̄, X_s and S_K per channel."""
-    states, _ = _names(design)
+def _tube_figure(design: Design, path: Path, keys: tuple, space: str, title: str) -> None:
+    """One panel per channel with the sets ``keys`` in the channel's states or inputs."""
+    names = _names(design)[0 if space == "states" else 1]
     fig, axes = plt.subplots(1, len(design.channels), figsize=(5 * len(design.channels), 4),
                              squeeze=False)
     for i, (ax, ch) in enumerate(zip(axes[0], design.channels)):
-        regions = [(k, _factor(design, k, ch.states)) for k in ("X", "X_bar", "X_s", "S_K")]
-        _panel(ax, regions, [states[j] for j in ch.states],
-               "State tube " + _channel_title(design, i, states, ch.states))
+        index = getattr(ch, space)
+        regions = [(k, _factor(design, k, index)) for k in keys]
+        _panel(ax, regions, [names[j] for j in index],
+               f"{title} " + _channel_title(design, i, names, index))
     _save(fig, path)
+
+
+def _state_tube(design: Design, path: Path) -> None:
+    """Fig. 5(a): X, X̄, X_s and S_K per channel."""
+    _tube_figure(design, path, ("X", "X_bar", "X_s", "S_K"), "states", "State tube")
 
 
 def _control_tube(design: Design, path: Path) -> None:
     """Fig. 5(b): U, Ū, U_s and K S_K per channel."""
-    _, inputs = _names(design)
-    fig, axes = plt.subplots(1, len(design.channels), figsize=(5 * len(design.channels), 4),
-                             squeeze=False)
-    for i, (ax, ch) in enumerate(zip(axes[0], design.channels)):
-        regions = [(k, _factor(design, k, ch.inputs)) for k in ("U", "U_bar", "U_s", "K_S_K")]
-        _panel(ax, regions, [inputs[j] for j in ch.inputs],
-               "Control tube " + _channel_title(design, i, inputs, ch.inputs))
-    _save(fig, path)
+    _tube_figure(design, path, ("U", "U_bar", "U_s", "K_S_K"), "inputs", "Control tube")
 
 
 def _steady_sets(design: Design, path: Path) -> None:
