@@ -177,6 +177,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", help="folder for bench.json and histogram.png")
     b.add_argument("--json", action="store_true", help="print the result as JSON")
     b.set_defaults(func=cmd_bench)
+
+    from . import campaign, sweep
+    campaign.add_parsers(sub)
+    sweep.add_parsers(sub)
     return p
 
 

@@ -118,11 +118,21 @@ class _Reader:
             self.fail(key, "contains a non-finite number")
         return M
 
+    def only(self, key: str, allowed: set):
+        """Fail on keys of the table ``key`` that the schema does not know (likely typos)."""
+        table = self.data if not key else self.get(key, {})
+        if isinstance(table, dict):
+            unknown = sorted(set(table) - allowed)
+            if unknown:
+                self.fail(key or "(top level)", f"unknown key {unknown[0]!r} "
+                          f"(expected one of {sorted(allowed)})")
+
     def polytope(self, key: str, dim: int) -> Polytope:
         """A C-set given as a box (``lower``, ``upper``) or as ``A x <= b``."""
         val = self.get(key)
         if not isinstance(val, dict):
             self.fail(key, "expected a table {lower = [...], upper = [...]} or {A = [[...]], b = [...]}")
+        self.only(key, {"lower", "upper"} if ("lower" in val or "upper" in val) else {"A", "b"})
         if "lower" in val or "upper" in val:
             lo = self._numbers(key + ".lower", self.get(key + ".lower"), 1)
             hi = self._numbers(key + ".upper", self.get(key + ".upper"), 1)
@@ -175,9 +185,22 @@ def _positive_definite(r: _Reader, key: str, M: np.ndarray, semi: bool = False):
         r.fail(key, f"is not positive definite (smallest eigenvalue {lo:.3g})")
 
 
+#: Known keys per table; [vehicle], [codegen] and other tables pass through to later stages.
+_SCHEMA = {
+    "model": {"A", "B", "Bd", "C", "ts"},
+    "constraints": {"X", "U", "D1", "D2"},
+    "weights": {"Q", "R", "Py", "Pd"},
+    "gains": {"K", "L", "P", "K_bar"},
+    "horizon": {"N", "lambda"},
+    "sets": {"template_facets"},
+}
+
+
 def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
     """Validate a parsed TOML tree and build the :class:`DesignSpec`."""
     r = _Reader(source, data)
+    for table, allowed in _SCHEMA.items():
+        r.only(table, allowed)
     A = r.matrix("model.A", (None, None))
     n = A.shape[0]
     if A.shape[1] != n:

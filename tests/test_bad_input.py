@@ -41,6 +41,10 @@ def edit(old, new):
      r"weights\.Q: is not positive definite"),
     (edit("lambda = 0.99", "lambda = 1.0"), r"horizon\.lambda: is 1, must lie in \(0"),
     (edit('P = "dare"', 'P = "riccati"'), r'gains\.P: expected a matrix or "dare"'),
+    (edit("\nN = 3\n", "\nN = 3\nlamda = 0.9\n"), r"horizon: unknown key 'lamda'"),
+    (edit("D1 = { lower = [-0.4, -0.4], upper = [0.8, 0.8] }",
+          "D1 = { lower = [-0.4, -0.4], upper = [0.8, 0.8], b = [1.0] }"),
+     r"constraints\.D1: unknown key 'b'"),
 ])
 def test_malformed_design_exits_2(tmp_path, capsys, text, pattern):
     code, err = run(tmp_path, text, capsys)
