@@ -102,10 +102,11 @@ class Polytope:
     @classmethod
     def from_vertices(cls, V: np.ndarray) -> "Polytope":
         """The convex hull of the rows of ``V`` (full-dimensional or not)."""
-        V = np.unique(np.round(np.atleast_2d(np.asarray(V, float)), 12), axis=0)
-        # cdd works in floating point: give it coordinates of unit range around the centre.
+        V = np.atleast_2d(np.asarray(V, float))
+        # cdd works in floating point: give it coordinates of unit range around the centre,
+        # rounded to 1e-9 of that range (near-duplicate points otherwise yield wrong hulls).
         centre, scale = _frame(V.min(axis=0), V.max(axis=0))
-        Vs = (V - centre) / scale
+        Vs = np.unique(np.round((V - centre) / scale, 9), axis=0)
         gens = cdd.matrix_from_array(np.hstack([np.ones((len(Vs), 1)), Vs]).tolist(),
                                      rep_type=cdd.RepType.GENERATOR)
         # Floating-point cdd builds a wrong hull from many redundant points; drop them first.
@@ -116,6 +117,10 @@ class Polytope:
         # cdd rows read 0 <= b + A' y, i.e. -A' y <= b; equalities become two inequalities.
         A, b = -H[:, 1:], H[:, 0]
         A, b = np.vstack([A, -A[lin]]), np.r_[b, -b[lin]]
+        if A.size and np.max(A @ Vs.T - b[:, None]) > 1e-7 * max(1.0, np.abs(A).max()):
+            raise NumericalError(f"cdd's hull of {len(Vs)} points leaves some outside "
+                                 f"(by {np.max(A @ Vs.T - b[:, None]):.3g}); the set is too "
+                                 "degenerate for floating-point vertex enumeration")
         # Back to x = centre + scale * y:  (A / scale) x <= b + (A / scale) centre.
         A = A / scale
         P = cls.from_halfspaces(A, b + A @ centre)
