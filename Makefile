@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test design codegen bench clean
+.PHONY: setup demo test design codegen bench sitl clean
 
 setup: $(STAMP)
 
@@ -14,10 +14,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test,bench]'
 	touch $(STAMP)
 
-# Until the bridge lands, the demo is the offline stage of the drone design.
+# The main job: certify and generate the drone controller, fly the mocked vehicle through the
+# bridge (a shortened wind test over UDP on 127.0.0.1), write plots, the log and a summary.
 demo: setup
 	$(BIN)/apc design designs/drone.toml --out build/drone
-	@echo "report: build/drone/report.md"
+	$(BIN)/apc codegen designs/drone.toml --out generated/drone
+	$(BIN)/python -m firmware_bridge.demo
+	@echo "design report: build/drone/report.md"
+
+# Against a PX4 SITL the user started (docs/sitl.md): its offboard UDP port 14540.
+sitl: codegen
+	$(BIN)/apc bridge --connect udpin:127.0.0.1:14540 --design generated/drone --mission hover
 
 design: setup
 	$(BIN)/apc design designs/paper_example.toml --out build/paper_example

@@ -59,6 +59,8 @@ __all__ = [
     "FORCE_DISARM_MAGIC",
     "parse_address",
     "parse_signing_key",
+    "add_parsers",
+    "cmd_mock_vehicle",
     "main",
 ]
 
@@ -957,10 +959,26 @@ def _address(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+_DESCRIPTION = "Mocked PX4 quadrotor speaking MAVLink 2 over UDP (loopback only)."
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m firmware_bridge.mock_vehicle",
-                                description="Mocked PX4 quadrotor speaking MAVLink 2 over UDP "
-                                            "(loopback only).")
+                                description=_DESCRIPTION)
+    _add_arguments(p)
+    return p
+
+
+def add_parsers(subparsers) -> argparse.ArgumentParser:
+    """Add the ``mock-vehicle`` subcommand to an ``argparse`` subparsers object."""
+    p = subparsers.add_parser("mock-vehicle", help="run the mocked PX4-like vehicle on UDP",
+                              description=_DESCRIPTION)
+    _add_arguments(p)
+    p.set_defaults(func=cmd_mock_vehicle)
+    return p
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wind", choices=sorted(WIND_LEVELS, key=WIND_LEVELS.get), default="none",
                    help="desk-fan setting of the wind test (default: none)")
     p.add_argument("--bungee", action="store_true", help="attach the bungee (anchor at the origin)")
@@ -985,7 +1003,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many wall-clock seconds")
     p.add_argument("-v", "--verbose", action="store_true", help="log mode changes")
-    return p
 
 
 def main(argv=None) -> int:
@@ -996,8 +1013,11 @@ def main(argv=None) -> int:
     int
         Process exit status.
     """
-    parser = _parser()
-    args = parser.parse_args(argv)
+    return cmd_mock_vehicle(_parser().parse_args(argv))
+
+
+def cmd_mock_vehicle(args) -> int:
+    """``apc mock-vehicle``: run until Ctrl-C / SIGTERM (or ``--duration``); exit status."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s mock_vehicle %(message)s")
     try:
@@ -1012,7 +1032,7 @@ def main(argv=None) -> int:
                             initial_position=tuple(args.position))
         vehicle = MockVehicle(config)
     except (ValueError, OSError) as exc:
-        parser.error(str(exc))
+        print(f"mock vehicle: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
 

@@ -1,0 +1,200 @@
+"""What a flight leaves behind: the tlog, the per-step internals and the summary.
+
+Next to ``--log build/flight.tlog`` the bridge writes
+
+- ``flight.tlog``: every valid MAVLink packet received and every packet sent, each preceded by
+  its wall-clock time in µs as a big-endian uint64 (the format QGroundControl, MAVProxy and
+  ``pymavlink.mavutil.mavlink_connection`` read);
+- ``flight.steps.npz``: one row per bridge step (:data:`COLUMNS`), the phase names and the
+  run's configuration;
+- ``flight.summary.json``: :func:`summarize`.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .controllers import MODULES
+
+__all__ = ["TlogWriter", "StepLog", "COLUMNS", "summarize", "companion_paths", "load_steps"]
+
+#: Per-step columns and their widths.
+COLUMNS = {
+    "k": 1, "t": 1, "wall": 1, "phase": 1, "hold": 1, "stamp_ms": 1, "state_age": 1,
+    "p_ned": 3, "v_ned": 3, "att": 3, "x_raw": 4, "x": 4, "a_y": 1, "r": 2,
+    "sent": 1, "reset": 1, "d_hat0": 4, "stepped": 1, "apc": 1, "ok": 1, "fallback": 1,
+    "fallback_count": 1, "iterations": 1,
+    "u": 2, "d_hat": 4, "d_f": 4, "r_f": 2, "x_s": 4, "u_s": 2,
+    "t_observer_us": 1, "t_reference_us": 1, "t_controller_us": 1, "t_step_us": 1,
+    "sp_roll": 1, "sp_pitch": 1, "sp_yaw": 1, "sp_throttle": 1, "sp_time_boot_ms": 1,
+}
+
+
+def companion_paths(log: str | Path) -> dict[str, Path]:
+    """The files written next to a tlog: steps, summary and figure stem."""
+    log = Path(log)
+    stem = log.with_suffix("")
+    return {"steps": stem.with_name(stem.name + ".steps.npz"),
+            "summary": stem.with_name(stem.name + ".summary.json"),
+            "figures": stem}
+
+
+class TlogWriter:
+    """Append raw packets with their time to a tlog.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (created, parent folders too).
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self.packets = 0
+
+    def __call__(self, packet: bytes) -> None:
+        """Write one packet stamped with the current wall-clock time."""
+        if self._f.closed:
+            return
+        self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + packet)
+        self.packets += 1
+
+    def close(self) -> None:
+        """Flush and close (idempotent)."""
+        if not self._f.closed:
+            self._f.close()
+
+
+class StepLog:
+    """Rows of :data:`COLUMNS`; a missing value is NaN."""
+
+    def __init__(self):
+        self._rows: list[dict] = []
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def append(self, **values) -> None:
+        """Add one step; unknown keys are an error."""
+        unknown = set(values) - set(COLUMNS)
+        if unknown:
+            raise KeyError(f"unknown step-log columns {sorted(unknown)}")
+        self._rows.append(values)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every column as an array of shape (steps,) or (steps, width)."""
+        out = {}
+        for name, width in COLUMNS.items():
+            col = np.full((len(self._rows), width), np.nan)
+            for i, row in enumerate(self._rows):
+                if name in row and row[name] is not None:
+                    col[i] = row[name]
+            out[name] = col[:, 0] if width == 1 else col
+        return out
+
+    def save(self, path: str | Path, phases: list[str], meta: dict) -> Path:
+        """Write the arrays, the phase names and ``meta`` (as JSON) to an ``.npz``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, phase_names=np.array(phases), meta=json.dumps(meta), **self.arrays())
+        return path
+
+
+def load_steps(path: str | Path) -> tuple[dict[str, np.ndarray], list[str], dict]:
+    """Read a ``.steps.npz``: (arrays, phase names, meta)."""
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files if k not in ("phase_names", "meta")}
+        return arrays, [str(p) for p in f["phase_names"]], json.loads(str(f["meta"]))
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "max": float(np.max(v))}
+
+
+def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
+    """Tracking error at the last mission step of each hold."""
+    out = []
+    for i, hold in enumerate(mission.holds):
+        idx = np.flatnonzero(a["hold"] == i)
+        if idx.size == 0:
+            out.append({"reference": [hold.p_y, hold.altitude], "reached": False})
+            continue
+        j = idx[-1]
+        r = hold.reference(hover_altitude)
+        y = a["x_raw"][j, :2]
+        out.append({"reference": [hold.p_y, hold.altitude], "reached": True,
+                    "t": float(a["t"][j]), "error_m": float(np.linalg.norm(y - r)),
+                    "error_y_m": float(y[0] - r[0]), "error_altitude_m": float(r[1] - y[1]),
+                    "position": [float(y[0]), float(hover_altitude - y[1])],
+                    "distance_from_origin_m": float(np.linalg.norm(a["p_ned"][j])),
+                    "throttle": float(a["sp_throttle"][j]),
+                    "thrust_ratio": float(curve.ratio(a["sp_throttle"][j])),
+                    "u": a["u"][j].tolist(), "r_f": a["r_f"][j].tolist(),
+                    "d_hat_accel": (a["d_hat"][j, 2:] / _period(a)).tolist()})
+    return out
+
+
+def _period(a: dict) -> float:
+    """The step period of a log (median of the bridge-time differences)."""
+    dt = np.diff(a["t"])
+    dt = dt[dt > 0]
+    return float(np.median(dt)) if dt.size else 1.0 / 30.0
+
+
+def _violation(a: dict, art) -> float:
+    m = a["stepped"] == 1
+    if not m.any():
+        return 0.0
+    x, u = a["x_raw"][m], a["u"][m]
+    vx = x @ art.X.A.T - art.X.b
+    vu = u @ art.U.A.T - art.U.b
+    return float(max(0.0, np.nanmax(vx), np.nanmax(vu)))
+
+
+def summarize(a: dict, art, mission, curve, run: dict) -> dict:
+    """The summary JSON of a flight.
+
+    Parameters
+    ----------
+    a : dict
+        :meth:`StepLog.arrays`.
+    art : Artifact
+        The design (constraint sets, hover altitude).
+    mission : Mission
+        The mission flown.
+    curve : ThrustCurve
+        The thrust curve (relative thrust of the reported throttles).
+    run : dict
+        Run-level facts: overruns, failsafes, result, link statistics, ...
+
+    Returns
+    -------
+    dict
+        ``mission, steps, period_ms, overruns, modules_us, fallback_steps, failsafes,
+        tracking_error_end_of_each_hold, max_constraint_violation`` and the run facts.
+    """
+    hover = art.extra.get("vehicle", {}).get("hover_altitude", 0.0)
+    stepped = a["stepped"] == 1
+    streaming = a["phase"] > 0
+    period_ms = np.diff(a["wall"][streaming]) * 1e3 if streaming.sum() > 1 else []
+    modules = {m: _stats(a[f"t_{m}_us"][stepped]) for m in MODULES}
+    return {"mission": mission.name, "steps": int(len(a["k"])),
+            "controller_steps": int(stepped.sum()), "period_ms": _stats(period_ms),
+            "overruns": int(run.get("overruns", 0)), "modules_us": modules,
+            "fallback_steps": int(np.nansum(a["fallback"][stepped])),
+            "failsafes": run.get("failsafes", []),
+            "tracking_error_end_of_each_hold": _holds(a, mission, hover, curve),
+            "max_constraint_violation": _violation(a, art),
+            **{k: v for k, v in run.items() if k not in ("overruns", "failsafes")}}

@@ -1,0 +1,295 @@
+"""Replay a MAVLink log: the controller open loop over the recorded vehicle state.
+
+``apc replay build/flight.tlog --design generated/drone --json``
+
+1. The tlog is read with pymavlink (``mavutil.mavlink_connection``), keeping the autopilot's
+   LOCAL_POSITION_NED and ATTITUDE and the bridge's SET_ATTITUDE_TARGET in file order.
+2. Open loop: the state is resampled to the design's rate (30 Hz) by linear interpolation on
+   the vehicle's ``time_boot_ms`` and the controller is stepped on every sample inside X (it is
+   reset at the first one; the ground is outside X); the per-module times and fallbacks are
+   reported. The reference
+   is the recorded one for a bridge-written log, else ``--reference`` (default the hover point).
+3. Regression, for a log the bridge wrote (its ``.steps.npz`` beside it): every bridge step is
+   re-run on the state rebuilt from the messages that had arrived before its setpoint, with the
+   recorded references and controller resets, and the recomputed roll and throttle are compared
+   with the SET_ATTITUDE_TARGET in the tlog.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+from pymavlink import mavutil
+
+from .controllers import CONTROLLER_KINDS, MODULES, make_controller
+from .guidance import ThrustCurve
+from .physics import euler_from_quaternion
+from .records import companion_paths, load_steps
+from .state import StateConfig, StateMap
+
+__all__ = ["Flight", "read_tlog", "open_loop", "regression", "replay", "add_parsers",
+           "cmd_replay", "main", "TOLERANCE"]
+
+#: Largest difference of a recomputed setpoint from the recorded one (float32 on the wire).
+TOLERANCE = 1e-6
+
+
+@dataclass
+class Flight:
+    """What a tlog holds for the replay.
+
+    Attributes
+    ----------
+    positions, attitudes : list
+        The autopilot's LOCAL_POSITION_NED and ATTITUDE messages in file order.
+    setpoints : list of tuple
+        ``(SET_ATTITUDE_TARGET, newest position, newest attitude)`` per bridge setpoint.
+    counts : dict
+        Messages per type (all systems).
+    """
+
+    positions: list = field(default_factory=list)
+    attitudes: list = field(default_factory=list)
+    setpoints: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+
+
+def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
+    """Read a tlog with pymavlink (the bridge's, QGroundControl's or MAVProxy's)."""
+    conn = mavutil.mavlink_connection(str(path))
+    flight, pos, att = Flight(), None, None
+    try:
+        while (msg := conn.recv_match(blocking=False)) is not None:
+            kind = msg.get_type()
+            flight.counts[kind] = flight.counts.get(kind, 0) + 1
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
+            if src == tuple(autopilot) and kind == "LOCAL_POSITION_NED":
+                pos = msg
+                flight.positions.append(msg)
+            elif src == tuple(autopilot) and kind == "ATTITUDE":
+                att = msg
+                flight.attitudes.append(msg)
+            elif src == tuple(bridge) and kind == "SET_ATTITUDE_TARGET":
+                flight.setpoints.append((msg, pos, att))
+    finally:
+        conn.close()
+    return flight
+
+
+def _resample(flight: Flight, ts: float) -> tuple[np.ndarray, list, list]:
+    """Positions and attitudes interpolated on a grid of period ``ts`` (vehicle time)."""
+    tp = np.array([m.time_boot_ms for m in flight.positions], float) * 1e-3
+    ta = np.array([m.time_boot_ms for m in flight.attitudes], float) * 1e-3
+    if tp.size < 2 or ta.size < 2:
+        return np.zeros(0), [], []
+    tp, ip = np.unique(tp, return_index=True)
+    ta, ia = np.unique(ta, return_index=True)
+    grid = np.arange(max(tp[0], ta[0]), min(tp[-1], ta[-1]), ts)
+    P = np.array([[getattr(flight.positions[i], k) for k in ("x", "y", "z", "vx", "vy", "vz")]
+                  for i in ip])
+    A = np.array([[flight.attitudes[i].roll, flight.attitudes[i].pitch, flight.attitudes[i].yaw]
+                  for i in ia])
+    A[:, 2] = np.unwrap(A[:, 2])
+    Pg = np.column_stack([np.interp(grid, tp, P[:, j]) for j in range(6)])
+    Ag = np.column_stack([np.interp(grid, ta, A[:, j]) for j in range(3)])
+    pos = [SimpleNamespace(time_boot_ms=int(round(t * 1e3)), x=p[0], y=p[1], z=p[2], vx=p[3],
+                           vy=p[4], vz=p[5]) for t, p in zip(grid, Pg)]
+    att = [SimpleNamespace(roll=a[0], pitch=a[1], yaw=a[2]) for a in Ag]
+    return grid, pos, att
+
+
+def _module_stats(times: list[dict]) -> dict:
+    out = {}
+    for key in MODULES:
+        v = np.array([t[key] for t in times], float)
+        v = v[np.isfinite(v)]
+        out[key] = ({"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+                     "max": float(v.max())} if v.size else {"p50": None, "p99": None, "max": None})
+    return out
+
+
+def _reference_fn(steps, reference: np.ndarray):
+    """r(vehicle time): the recorded reference of the nearest bridge step, else constant."""
+    if steps is None:
+        return lambda t: reference
+    a = steps[0]
+    ok = np.isfinite(a["stamp_ms"]) & np.all(np.isfinite(a["r"]), axis=1)
+    if not ok.any():
+        return lambda t: reference
+    t_rec, r_rec = a["stamp_ms"][ok] * 1e-3, a["r"][ok]
+
+    def r_at(t: float) -> np.ndarray:
+        return r_rec[min(np.searchsorted(t_rec, t), len(t_rec) - 1)]
+    return r_at
+
+
+def open_loop(flight: Flight, controller, state_map: StateMap, reference_fn) -> dict:
+    """Run ``controller`` over the resampled state from the first sample inside X."""
+    art = controller.art
+    grid, pos, att = _resample(flight, art.ts)
+    times, fallbacks, unsolved, started = [], 0, 0, False
+    for t, p, a in zip(grid, pos, att):
+        st = state_map.build(p, a)
+        if not np.all(art.X.A @ st.x <= art.X.b):
+            continue
+        if not started:
+            controller.reset(st.x)
+            started = True
+        step = controller.step(st.x, reference_fn(t))
+        times.append(step.modules_us)
+        fallbacks += step.fallback
+        unsolved += step.no_solution
+    return {"samples": int(grid.size), "steps": len(times),
+            "outside_x": int(grid.size) - len(times),
+            "fallback_steps": int(fallbacks), "no_solution_steps": int(unsolved),
+            "modules_us": _module_stats(times),
+            "duration_s": float(grid[-1] - grid[0]) if grid.size else 0.0}
+
+
+def _setpoint_values(msg) -> tuple[float, float]:
+    return float(euler_from_quaternion(msg.q)[0]), float(msg.thrust)
+
+
+def regression(flight: Flight, steps, controller, state_map: StateMap, curve) -> dict:
+    """Re-run every recorded bridge step and compare the setpoints (see the module doc)."""
+    a, _, _ = steps
+    rows = np.flatnonzero(a["sent"] == 1)
+    n = min(len(rows), len(flight.setpoints))
+    worst = {"roll": 0.0, "throttle": 0.0, "state": 0.0}
+    compared = misaligned = 0
+    for j, i in zip(range(n), rows):
+        msg, pos, att = flight.setpoints[j]
+        misaligned += int(msg.time_boot_ms) != int(a["sp_time_boot_ms"][i])
+        if not np.isfinite(a["stamp_ms"][i]) or pos is None or att is None:
+            continue
+        st = state_map.build(pos, att)
+        worst["state"] = max(worst["state"], float(np.nanmax(np.abs(st.x - a["x"][i]))))
+        if a["reset"][i] == 1:
+            controller.reset(st.x, a["d_hat0"][i])
+        if a["stepped"][i] != 1:
+            continue
+        step = controller.step(st.x, a["r"][i])
+        if a["apc"][i] != 1:
+            continue
+        roll, thr = _setpoint_values(msg)
+        worst["roll"] = max(worst["roll"], abs(float(step.u[0]) - roll))
+        worst["throttle"] = max(worst["throttle"],
+                                abs(float(np.float32(curve.throttle_of_input(step.u[1]))) - thr))
+        compared += 1
+    ok = (compared > 0 and misaligned == 0 and len(rows) == len(flight.setpoints)
+          and max(worst["roll"], worst["throttle"]) <= TOLERANCE)
+    return {"compared_steps": compared, "recorded_setpoints": len(flight.setpoints),
+            "logged_steps_with_setpoint": int(len(rows)), "misaligned": int(misaligned),
+            "max_roll_error": worst["roll"], "max_throttle_error": worst["throttle"],
+            "max_state_error": worst["state"], "tolerance": TOLERANCE, "reproduced": bool(ok)}
+
+
+def replay(log: str | Path, design: str | Path, controller: str | None = None,
+           reference=None, autopilot=(1, 1)) -> dict:
+    """Open-loop replay of ``log`` and, for a bridge-written log, the regression.
+
+    Parameters
+    ----------
+    log : path
+        The tlog.
+    design : path
+        Generated controller folder (the one the flight used, for the regression).
+    controller : str, optional
+        ``c``, ``python`` or ``zero-estimate``; default the recorded one, else ``c``.
+    reference : sequence of float, optional
+        (p_y, altitude) for logs without a step log (default the hover point).
+    autopilot : tuple of int
+        The autopilot's (system, component) id.
+
+    Returns
+    -------
+    dict
+        The JSON report.
+    """
+    steps_path = companion_paths(log)["steps"]
+    steps = load_steps(steps_path) if steps_path.exists() else None
+    cfg = steps[2]["config"] if steps else {}
+    kind = controller or cfg.get("controller", "c")
+    flight = read_tlog(log, autopilot, (cfg.get("system_id", 255), cfg.get("component_id", 191)))
+    ctrl = make_controller(kind, design)
+    vehicle = ctrl.art.extra.get("vehicle", {})
+    hover, g = float(vehicle.get("hover_altitude", 0.0)), float(vehicle.get("g", 9.8))
+    smap = lambda: StateMap(StateConfig(hover, g, cfg.get("attitude_tau", 0.27),  # noqa: E731
+                                        cfg.get("accel_filter_s", 0.3)))
+    ref = np.array([0.0, 0.0]) if reference is None else \
+        np.array([reference[0], -(reference[1] - hover)])
+    report = {"tlog": str(log), "controller": kind, "design": ctrl.art.name,
+              "messages": flight.counts,
+              "open_loop": open_loop(flight, ctrl, smap(), _reference_fn(steps, ref))}
+    report["regression"] = None
+    if steps is not None:
+        if steps[2].get("design_hash") != ctrl.art.hash:
+            report["regression"] = {"reproduced": False,
+                                    "error": "the log was flown with another design"}
+        else:
+            curve = ThrustCurve(cfg.get("hover_thrust", 0.5), cfg.get("thrust_model_factor", 0.0))
+            report["regression"] = regression(flight, steps, make_controller(kind, design),
+                                              smap(), curve)
+    ctrl.close()
+    return report
+
+
+# -- command line -------------------------------------------------------------------------------
+
+def add_parsers(subparsers) -> argparse.ArgumentParser:
+    """Add the ``replay`` subcommand to an ``argparse`` subparsers object."""
+    p = subparsers.add_parser("replay", help="run the controller open loop over a tlog",
+                              description=__doc__.splitlines()[0])
+    _add_arguments(p)
+    p.set_defaults(func=cmd_replay)
+    return p
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="a tlog (the bridge's --log, or any MAVLink telemetry log)")
+    p.add_argument("--design", default="generated/drone", help="generated controller folder")
+    p.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
+                   help="default: the one the log was flown with (else c)")
+    p.add_argument("--reference", type=float, nargs=2, metavar=("P_Y", "ALTITUDE"),
+                   help="reference for logs without a step log (default the hover point)")
+    p.add_argument("--target-system", type=int, default=1, help="autopilot system id")
+    p.add_argument("--target-component", type=int, default=1, help="autopilot component id")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def cmd_replay(args) -> int:
+    """``apc replay``: 0 when the replay ran (and the regression, if any, reproduced)."""
+    if not Path(args.log).is_file():
+        print(f"apc replay: error: no such log {args.log}", file=sys.stderr)
+        return 2
+    report = replay(args.log, args.design, args.controller, args.reference,
+                    (args.target_system, args.target_component))
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        ol = report["open_loop"]
+        st = ol["modules_us"]["step"]
+        print(f"apc replay {args.log}: {ol['steps']} open-loop steps of {ol['samples']} samples,"
+              f" {ol['fallback_steps']} fallbacks, step p50 {st['p50']} µs")
+        if report["regression"] is not None:
+            print(f"  regression: {report['regression']}")
+    reg = report["regression"]
+    return 0 if reg is None or reg.get("reproduced") else 1
+
+
+def main(argv=None) -> int:
+    """``python -m firmware_bridge.replay``: the ``apc replay`` command on its own."""
+    p = argparse.ArgumentParser(prog="python -m firmware_bridge.replay",
+                                description=__doc__.splitlines()[0])
+    _add_arguments(p)
+    return cmd_replay(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""What the bridge knows about the autopilot: the newest of each message, with a stamp.
+
+:class:`Telemetry` keeps the newest HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE,
+LOCAL_POSITION_NED and ATTITUDE of the autopilot and the COMMAND_ACKs addressed to the bridge,
+each stamped with the bridge's clock (:mod:`firmware_bridge.clock`). Mode and armed state are
+read from the newest HEARTBEAT only; callers that must not act on an old one ask for a
+heartbeat *received after* a given message (:meth:`Telemetry.heartbeat_after`), by the order
+of arrival, which is exact in real time and in lockstep alike.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+__all__ = ["Stamped", "Telemetry", "OFFBOARD_MAIN_MODE", "px4_main_mode"]
+
+OFFBOARD_MAIN_MODE = 6
+"""PX4's custom main mode of OFFBOARD (``custom_mode = 6 << 16``)."""
+
+_KEPT = {"HEARTBEAT": "heartbeat", "SYS_STATUS": "sys_status",
+         "EXTENDED_SYS_STATE": "ext_state", "LOCAL_POSITION_NED": "position",
+         "ATTITUDE": "attitude"}
+
+
+def px4_main_mode(custom_mode: int) -> int:
+    """PX4's main mode from HEARTBEAT.custom_mode (bits 16..23)."""
+    return (int(custom_mode) >> 16) & 0xFF
+
+
+@dataclass(frozen=True)
+class Stamped:
+    """A message with the bridge-clock time ``t`` [s] and the order ``n`` of its arrival."""
+
+    msg: object
+    t: float
+    n: int
+
+
+class Telemetry:
+    """The newest autopilot messages and the acknowledgements addressed to the bridge.
+
+    Parameters
+    ----------
+    own_system : int
+        The bridge's system id (COMMAND_ACKs for other systems are ignored).
+    """
+
+    def __init__(self, own_system: int):
+        self.own_system = own_system
+        self.heartbeat: Stamped | None = None
+        self.sys_status: Stamped | None = None
+        self.ext_state: Stamped | None = None
+        self.position: Stamped | None = None
+        self.attitude: Stamped | None = None
+        self.acks: list[Stamped] = []
+        self.received = 0
+        self.counts: dict[str, int] = {}
+
+    def update(self, msg, t: float) -> None:
+        """Take one message of the autopilot received at bridge time ``t``."""
+        kind = msg.get_type()
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        self.received += 1
+        if kind in _KEPT:
+            setattr(self, _KEPT[kind], Stamped(msg, t, self.received))
+        elif kind == "COMMAND_ACK" and msg.target_system in (0, self.own_system):
+            self.acks.append(Stamped(msg, t, self.received))
+
+    # -- heartbeat-derived state --------------------------------------------------------------
+    def heartbeat_after(self, n: int) -> Stamped | None:
+        """The newest HEARTBEAT if it arrived after message number ``n``, else None."""
+        hb = self.heartbeat
+        return hb if hb is not None and hb.n > n else None
+
+    @property
+    def armed(self) -> bool:
+        """SAFETY_ARMED in the newest HEARTBEAT."""
+        hb = self.heartbeat
+        return bool(hb and hb.msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def main_mode(self) -> int | None:
+        """PX4 main mode of the newest HEARTBEAT (None before the first)."""
+        return None if self.heartbeat is None else px4_main_mode(self.heartbeat.msg.custom_mode)
+
+    @property
+    def offboard(self) -> bool:
+        """The newest HEARTBEAT reports OFFBOARD."""
+        return self.main_mode == OFFBOARD_MAIN_MODE
+
+    @property
+    def prearm_ok(self) -> bool:
+        """The pre-arm check bit of the newest SYS_STATUS is present, enabled and healthy."""
+        st = self.sys_status
+        bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        if st is None or not st.msg.onboard_control_sensors_present & bit:
+            return False
+        m = st.msg
+        return bool(m.onboard_control_sensors_enabled & bit
+                    and m.onboard_control_sensors_health & bit)
+
+    @property
+    def on_ground(self) -> bool:
+        """EXTENDED_SYS_STATE says ON_GROUND."""
+        st = self.ext_state
+        return bool(st and st.msg.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND)
+
+    # -- acknowledgements ---------------------------------------------------------------------
+    def take_ack(self, command: int, since: float) -> Stamped | None:
+        """Remove and return the first COMMAND_ACK of ``command`` received at/after ``since``."""
+        for i, st in enumerate(self.acks):
+            if st.msg.command == command and st.t >= since:
+                del self.acks[i]
+                return st
+        self.acks = [a for a in self.acks if a.t >= since - 5.0][-32:]
+        return None
+
+    # -- state --------------------------------------------------------------------------------
+    def state_age(self, now: float) -> float:
+        """Seconds since the newest LOCAL_POSITION_NED (inf before the first)."""
+        return math.inf if self.position is None else now - self.position.t

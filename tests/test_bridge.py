@@ -1,0 +1,535 @@
+"""The bridge against the mocked vehicle over loopback UDP (lockstep), and the paper's flights.
+
+Every socket is bound to 127.0.0.1 on a free port; every flight has a wall-clock guard. Faults
+are injected from ``on_step`` hooks in the bridge's thread: MAVLink commands to the mock from a
+separate client (stream rates, mode changes), spoofed or random datagrams at the bridge's port,
+or a patched sender of the mock (non-finite state).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from apc_codegen.binding import build
+from apc_codegen.codegen import generate
+from firmware_bridge import bridge as bridge_cli
+from firmware_bridge import mock_vehicle as mock_cli
+from firmware_bridge import replay as replay_cli
+from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
+from firmware_bridge.demo import run_demo
+from firmware_bridge.guidance import RATES_IGNORED
+from firmware_bridge.link import Endpoint
+from firmware_bridge.missions import BUILTIN_MISSIONS, MissionError, load_mission
+from firmware_bridge.mock_vehicle import MockConfig, MockVehicle, parse_signing_key
+from firmware_bridge.replay import replay
+
+LOOPBACK = "127.0.0.1"
+ROOT = Path(__file__).resolve().parents[1]
+CMD_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+TOL = 0.05                                       # |y - r| at the end of a hold [m]
+
+
+@pytest.fixture(scope="module")
+def generated(drone_design, tmp_path_factory):
+    """The drone's C controller (DAQP), built once for this module."""
+    out = tmp_path_factory.mktemp("bridge") / "drone"
+    generate(drone_design.artifact(), out, backend="daqp")
+    build(out)
+    return out
+
+
+# -- harness ------------------------------------------------------------------------------------
+
+class Injector:
+    """A third MAVLink endpoint on loopback: commands to the mock, forged packets anywhere."""
+
+    def __init__(self, system: int = 250, component: int = 190, key: bytes | None = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((LOOPBACK, 0))
+        self.peer = None
+        self.mav = mavlink.MAVLink(self, srcSystem=system, srcComponent=component)
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendto(buf, self.peer)
+
+    def to(self, address) -> "Injector":
+        self.peer = tuple(address)
+        return self
+
+    def command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.mav.command_long_send(1, 1, command, 0, *p)
+
+    def position(self, y: float) -> None:
+        self.mav.local_position_ned_send(0, 0.0, y, -1.0, 0.0, 0.0, 0.0)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@dataclass
+class Ctx:
+    """What a fault-injecting action sees: the bridge, the mock and a client aimed at it."""
+
+    bridge: Bridge
+    vehicle: MockVehicle
+    mock: Injector
+
+
+@dataclass
+class Flight:
+    summary: dict
+    bridge: Bridge
+    vehicle: MockVehicle
+    traj: dict
+    steps: dict
+    log: Path
+
+    def phases(self) -> list[str]:
+        """Distinct phases in the order they were entered."""
+        codes = self.steps["phase"].astype(int)
+        keep = np.r_[True, codes[1:] != codes[:-1]]
+        return [Phase(c).name for c in codes[keep]]
+
+    def events(self) -> list[str]:
+        return [f["kind"] for f in self.summary["failsafes"]]
+
+    def rows(self, phase: Phase) -> np.ndarray:
+        return np.flatnonzero(self.steps["phase"] == int(phase))
+
+
+def in_mission(actions: dict, ctx: Ctx):
+    """on_step hook: run ``actions[n](ctx)`` at the n-th step after the hand-over to APC."""
+    seen = {"n": None}
+
+    def hook(b: Bridge) -> None:
+        if seen["n"] is None and b.phase is Phase.MISSION:
+            seen["n"] = 0
+        if seen["n"] is None:
+            return
+        if seen["n"] in actions:
+            actions[seen["n"]](ctx)
+        seen["n"] += 1
+    return hook
+
+
+def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=False,
+        controller="c", actions=None, mock=None, name="flight", **config) -> Flight:
+    """One flight of the bridge against the lockstep mock, in this process."""
+    log = tmp_path / f"{name}.tlog"
+    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), mission=mission,
+                       duration_scale=scale, controller=controller, lockstep=True, log=str(log),
+                       max_wall_s=150.0, **config)
+    bridge = Bridge(cfg)
+    vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=bridge.address, lockstep=True,
+                                     wind=wind, bungee=bungee, record_period_s=0.02,
+                                     **(mock or {})))
+    ctx = Ctx(bridge, vehicle, Injector().to(vehicle.address))
+    bridge.on_step = in_mission(actions, ctx) if actions else None
+    stop = threading.Event()
+    thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        summary = bridge.run()
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        vehicle.close()
+        ctx.mock.close()
+    return Flight(summary, bridge, vehicle, vehicle.trajectory(), bridge.steps.arrays(), log)
+
+
+def landed_and_disarmed(f: Flight) -> bool:
+    snap = f.vehicle.snapshot()
+    return (not snap["armed"]) and snap["landed"] and snap["p"][2] == 0.0
+
+
+# -- the paper's flights (cached: the sequence and replay tests reuse the middle-wind one) ------
+
+_FLIGHTS: dict = {}
+
+
+def paper_flight(generated, tmp_path_factory, key: tuple, hover_throttle: float = 0.5) -> Flight:
+    """A mission at half the paper's durations (cached per key and mock hover throttle)."""
+    if (key, hover_throttle) not in _FLIGHTS:
+        mission, wind, controller = key
+        tmp = tmp_path_factory.mktemp("paper")
+        _FLIGHTS[key, hover_throttle] = fly(
+            generated, tmp, mission=mission, scale=0.5, wind=wind,
+            bungee=mission == "bungee-test", controller=controller,
+            mock={"hover_throttle": hover_throttle}, name=f"{mission}-{wind}-{controller}")
+        s = _FLIGHTS[key, hover_throttle].summary
+        holds = [(h["reference"], round(100 * h["error_m"], 2), round(h["throttle"], 4),
+                  h["position"]) for h in s["tracking_error_end_of_each_hold"]]
+        print(f"\n{key} hover throttle {hover_throttle}: holds (ref, cm, throttle, position) "
+              f"{holds}, fallback steps {s['fallback_steps']}, U_s {s['u_s_thrust_max']}")
+    return _FLIGHTS[key, hover_throttle]
+
+
+@pytest.fixture(scope="module")
+def middle(generated, tmp_path_factory) -> Flight:
+    return paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "c"))
+
+
+# -- the sequence -------------------------------------------------------------------------------
+
+def test_full_sequence_arms_enters_offboard_flies_and_lands(middle):
+    f = middle
+    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.phases() == ["CONNECTING", "STREAMING", "OFFBOARD", "ARMING", "TAKEOFF", "MISSION",
+                          "LANDING", "DISARMING"]
+    commands = [(c["command"], c["result"]) for c in f.summary["commands"]]
+    accepted = [c for c, r in commands if r == "MAV_RESULT_ACCEPTED"]
+    assert accepted == ["MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_SET_MESSAGE_INTERVAL",
+                        "MAV_CMD_DO_SET_MODE", "MAV_CMD_COMPONENT_ARM_DISARM",
+                        "MAV_CMD_COMPONENT_ARM_DISARM"]
+    assert all(r in ("MAV_RESULT_ACCEPTED", "MAV_RESULT_TEMPORARILY_REJECTED")
+               for _, r in commands)
+    t = f.steps["t"]
+    assert t[f.rows(Phase.OFFBOARD)[0]] - t[f.rows(Phase.STREAMING)[0]] >= 1.0
+    modes = set(f.traj["mode"][f.traj["armed"]])
+    assert modes == {"OFFBOARD"}                              # no failsafe of the autopilot
+    assert landed_and_disarmed(f)
+    s = f.summary
+    for key in ("mission", "steps", "period_ms", "overruns", "modules_us", "fallback_steps",
+                "failsafes", "tracking_error_end_of_each_hold", "max_constraint_violation"):
+        assert key in s
+    assert set(s["modules_us"]) == {"observer", "reference", "controller", "step"}
+    assert s["max_constraint_violation"] == 0.0
+
+
+def test_one_setpoint_per_step_with_body_rates_ignored(middle):
+    conn = mavutil.mavlink_connection(str(middle.log))
+    sent = []
+    while (msg := conn.recv_match(blocking=False)) is not None:
+        if msg.get_type() == "SET_ATTITUDE_TARGET":
+            sent.append(msg)
+    conn.close()
+    assert len(sent) == int(np.nansum(middle.steps["sent"])) > 1000
+    assert {m.type_mask for m in sent} == {RATES_IGNORED}
+    assert {(m.target_system, m.target_component) for m in sent} == {(1, 1)}
+    assert all(0.0 <= m.thrust <= 1.0 for m in sent)
+    streaming = middle.steps["phase"] >= int(Phase.STREAMING)
+    assert np.all(middle.steps["sent"][streaming] == 1)      # the stream never pauses
+
+
+def test_replay_reproduces_the_recorded_setpoints(middle, generated):
+    report = replay(middle.log, generated)
+    reg = report["regression"]
+    assert reg["reproduced"], reg
+    assert reg["compared_steps"] == int(np.nansum(middle.steps["apc"]))
+    assert reg["max_throttle_error"] == 0.0 and reg["max_roll_error"] < 1e-6
+    assert reg["max_state_error"] == 0.0
+    ol = report["open_loop"]
+    assert ol["steps"] > 1000 and ol["no_solution_steps"] == 0
+    assert ol["modules_us"]["step"]["p50"] > 0
+
+
+def test_cli_glue_parses_the_issue_commands(middle, generated, capsys):
+    parser = argparse.ArgumentParser(prog="apc")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for module in (bridge_cli, replay_cli, mock_cli):
+        module.add_parsers(sub)
+    args = parser.parse_args(["bridge", "--connect", "udpin:127.0.0.1:14540", "--design",
+                              "generated/drone", "--mission", "wind-test", "--log",
+                              "build/flight.tlog"])
+    assert args.func is bridge_cli.cmd_bridge and args.mission == "wind-test"
+    args = parser.parse_args(["mock-vehicle", "--wind", "middle"])
+    assert args.func is mock_cli.cmd_mock_vehicle and args.wind == "middle"
+    args = parser.parse_args(["replay", str(middle.log), "--design", str(generated), "--json"])
+    assert args.func(args) == 0
+    assert json.loads(capsys.readouterr().out)["regression"]["reproduced"]
+
+
+def test_demo_flies_and_draws_the_figures(generated, tmp_path):
+    """``make demo``'s flight, shortened and in lockstep: the mock runs as a subprocess."""
+    out = tmp_path / "demo"
+    summary, figures = run_demo(str(generated), str(out), "middle", 0.1, lockstep=True)
+    assert summary["result"] == "completed"
+    assert [p.name for p in figures] == ["flight_phase.png", "flight_signals.png"]
+    assert all(p.stat().st_size > 10_000 for p in figures)
+    for name in ("flight.tlog", "flight.steps.npz", "flight.summary.json", "truth.npz"):
+        assert (out / name).exists(), name
+
+
+def test_bad_configuration_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="loopback"):
+        Endpoint.parse("udpin:10.0.0.2:14540")
+    with pytest.raises(ValueError, match="udpin"):
+        Endpoint.parse("tcp:127.0.0.1:5760")
+    with pytest.raises(ValueError, match="COM_OF_LOSS_T"):
+        BridgeConfig(state_loss_land_s=1.5)
+    with pytest.raises(MissionError, match="no such file"):
+        load_mission("no-such-mission")
+    bad = tmp_path / "m.toml"
+    bad.write_text("[[holds]]\np_y = 0.0\naltitude = 1.0\n")
+    with pytest.raises(MissionError, match="missing"):
+        load_mission(str(bad))
+    good = tmp_path / "box.toml"
+    good.write_text('name = "box"\n[[holds]]\np_y = 0.5\naltitude = 1.2\nduration = 10\n')
+    m = load_mission(str(good), duration_scale=0.5)
+    assert m.name == "box" and m.holds[0].duration == 5.0
+    assert BUILTIN_MISSIONS["wind-test"].duration == 120.0
+
+
+# -- failsafes ----------------------------------------------------------------------------------
+
+def _position_stream(rate_hz: float):
+    return lambda c: c.mock.command(CMD_INTERVAL, LPN, 1e6 / rate_hz if rate_hz > 0 else -1)
+
+
+def test_stale_state_levels_then_resumes(generated, tmp_path):
+    f = fly(generated, tmp_path, actions={60: _position_stream(0), 70: _position_stream(30)})
+    assert f.summary["result"] == "completed"
+    assert f.events() == ["stale-state", "state-recovered"]
+    hold = f.rows(Phase.HOLD)
+    assert 1 <= hold.size <= 8
+    assert np.all(f.steps["sp_roll"][hold] == 0.0) and np.all(f.steps["sp_pitch"][hold] == 0.0)
+    detected = hold[0] - 1                                   # the step that switched to HOLD
+    assert 3 / 30 < f.steps["state_age"][detected] <= 4.5 / 30   # > 3 periods, at once
+    assert f.steps["sp_roll"][detected] == 0.0
+    assert "MISSION" in f.phases()[f.phases().index("HOLD"):]
+    assert landed_and_disarmed(f)
+
+
+def test_stale_state_that_persists_makes_the_autopilot_land(generated, tmp_path):
+    f = fly(generated, tmp_path, actions={60: _position_stream(0)})
+    assert f.summary["result"] == "autopilot-landed"
+    assert f.events() == ["stale-state", "state-lost"]
+    t_hold = f.steps["t"][f.rows(Phase.HOLD)[0]]
+    t_land = f.steps["t"][f.rows(Phase.AUTOPILOT_LAND)[0]]
+    assert 0.45 <= t_land - t_hold < 1.0                     # shorter than COM_OF_LOSS_T
+    modes = set(f.traj["mode"])
+    assert "AUTO_LAND" in modes and "AUTO_LOITER" not in modes   # PX4's own failsafe not needed
+    assert landed_and_disarmed(f)
+
+
+def _poison_position(c: Ctx, count: int = 6) -> None:
+    """The mock's next ``count`` LOCAL_POSITION_NED carry a NaN."""
+    v, left = c.vehicle, {"n": count}
+    good = v._senders[LPN]
+
+    def nan_position():
+        left["n"] -= 1
+        if left["n"] <= 0:
+            v._senders[LPN] = good
+        v.mav.local_position_ned_send(v._time_boot_ms(), math.nan, 0.0, -1.0, 0.0, 0.0, 0.0)
+    v._senders[LPN] = nan_position
+
+
+def test_non_finite_state_levels_then_resumes(generated, tmp_path):
+    f = fly(generated, tmp_path, actions={60: _poison_position})
+    assert f.summary["result"] == "completed"
+    assert f.events() == ["non-finite-state", "state-recovered"]
+    stepped = f.steps["stepped"] == 1
+    assert np.all(np.isfinite(f.steps["x"][stepped]))        # the controller never saw a NaN
+    assert landed_and_disarmed(f)
+
+
+def test_controller_fallback_is_flown_then_lands(generated, tmp_path):
+    f = fly(generated, tmp_path, actions={30: lambda c: c.bridge.controller.set_max_iter("p_n", 1)})
+    assert f.summary["result"] == "landed-after-failsafe"
+    assert f.events() == ["controller-fallback"]
+    fb = (f.steps["fallback"] == 1) & (f.steps["apc"] == 1)
+    assert fb.sum() == f.bridge.config.max_fallback_steps    # flown on the shifted solution
+    art = f.bridge.art
+    u = f.steps["u"][fb]
+    assert np.all(u @ art.U.A.T <= art.U.b + 1e-9)
+    assert f.phases()[-2:] == ["LANDING", "DISARMING"]
+    assert landed_and_disarmed(f)
+
+
+def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_path):
+    def lose(c: Ctx) -> None:
+        c.mock.command(CMD_INTERVAL, HEARTBEAT, -1)
+        c.mock.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)
+
+    def restore(c: Ctx) -> None:
+        c.mock.command(CMD_INTERVAL, HEARTBEAT, 0)
+    f = fly(generated, tmp_path, scale=0.3, actions={30: lose, 150: restore})
+    assert f.summary["result"] == "completed"
+    assert f.events() == ["heartbeat-lost", "heartbeat-returned", "offboard-reengaged"]
+    modes = f.traj["mode"][f.traj["armed"]]
+    changes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+    assert changes == ["OFFBOARD", "AUTO_LOITER", "OFFBOARD"]
+    streaming = f.steps["phase"] >= int(Phase.STREAMING)
+    assert np.all(f.steps["sent"][streaming] == 1)
+    assert landed_and_disarmed(f)
+
+
+def test_stop_request_lands_then_exits(generated, tmp_path):
+    f = fly(generated, tmp_path, actions={30: lambda c: c.bridge.request_stop()})
+    assert f.summary["result"] == "stopped" and f.events() == ["stop-requested"]
+    assert f.rows(Phase.MISSION).size < 0.5 * 0.2 * 60 * 30
+    assert landed_and_disarmed(f)
+
+
+def test_sigterm_lands_then_exits(generated, tmp_path):
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind((LOOPBACK, 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=(LOOPBACK, port),
+                                     lockstep=True))
+    stop = threading.Event()
+    threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True).start()
+    log = tmp_path / "sigterm.tlog"
+    cmd = [sys.executable, "-m", "firmware_bridge.bridge", "--connect", f"udpin:{LOOPBACK}:{port}",
+           "--design", str(generated), "--mission", "hover", "--lockstep", "--no-plots",
+           "--log", str(log)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0:
+            time.sleep(0.05)
+        assert -vehicle.snapshot()["p"][2] >= 1.0, "the bridge did not take off"
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+        stop.set()
+        vehicle.close()
+    assert proc.returncode == 0
+    summary = json.loads((tmp_path / "sigterm.summary.json").read_text())
+    assert summary["result"] == "stopped"
+    assert [e["kind"] for e in summary["failsafes"]] == ["stop-requested"]
+    snap = vehicle.snapshot()
+    assert not snap["armed"] and snap["landed"]
+
+
+# -- security -----------------------------------------------------------------------------------
+
+def test_spoofed_packets_from_another_system_are_ignored(generated, tmp_path):
+    spoofers = [Injector(system=2, component=1), Injector(system=1, component=42)]
+
+    def spoof(c: Ctx) -> None:
+        for s in spoofers:
+            s.to(c.bridge.address).position(50.0)
+            s.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                 mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4 << 16 | 3 << 24,
+                                 mavlink.MAV_STATE_STANDBY)
+    f = fly(generated, tmp_path, actions={n: spoof for n in range(20, 60)})
+    for s in spoofers:
+        s.close()
+    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["link"]["foreign"] >= 2 * 2 * 40
+    assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
+    assert landed_and_disarmed(f)
+
+
+def test_signing_drops_unsigned_and_badly_signed_packets(generated, tmp_path):
+    key = parse_signing_key("apc bridge test key")
+    unsigned = Injector(system=1, component=1)
+    wrong = Injector(system=1, component=1, key=parse_signing_key("another key"))
+
+    def spoof(c: Ctx) -> None:
+        for s in (unsigned, wrong):
+            s.to(c.bridge.address).position(50.0)
+    f = fly(generated, tmp_path, actions={n: spoof for n in range(20, 50)},
+            mock={"signing_key": key}, signing_key=key)
+    unsigned.close()
+    wrong.close()
+    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["link"]["rejected_signature"] >= 60
+    assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
+    assert f.vehicle.stats["rejected_signature"] == 0       # everything the bridge sent was signed
+    assert landed_and_disarmed(f)
+
+
+def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
+    rng = np.random.default_rng(11)
+    noise = Injector()
+    prefixes = [b"", b"\xfd", b"\xfe", b"\xfd\x09\x00\x00\x00\x01\x01"]
+
+    def flood(c: Ctx) -> None:
+        for i in range(200):
+            blob = prefixes[i % 4] + rng.bytes(int(rng.integers(1, 280)))
+            noise.sock.sendto(blob, c.bridge.address)
+    f = fly(generated, tmp_path, actions={n: flood for n in range(10, 60)})
+    noise.close()
+    assert f.summary["result"] == "completed" and f.events() == []
+    link = f.summary["link"]
+    assert link["garbage"] >= 10_000 and link["datagrams"] >= 10_000
+    assert landed_and_disarmed(f)
+
+
+# -- the paper's results against the mock -------------------------------------------------------
+
+@pytest.mark.parametrize("wind", ["none", "small", "middle", "large"])
+def test_wind_test_is_offset_free(generated, tmp_path_factory, wind):
+    """Section 4.2.1: |y - r| <= 5 cm at the end of each hold, for each wind level."""
+    f = paper_flight(generated, tmp_path_factory, ("wind-test", wind, "c"))
+    holds = f.summary["tracking_error_end_of_each_hold"]
+    assert f.summary["result"] == "completed"
+    assert [h["reached"] for h in holds] == [True] * 3
+    errors = [h["error_m"] for h in holds]
+    assert max(errors) <= TOL, errors
+    assert f.summary["max_constraint_violation"] == 0.0
+
+
+def test_zero_estimate_keeps_an_offset_under_the_middle_wind(generated, tmp_path_factory):
+    """With d̂ ≡ 0 the offset at the end of hold C (the closest to the fan) is set by the
+    paper's K: |e| ≈ |a_y| / (g |K_py|) laterally (0.38 m/s² of middle wind there -> ~6.5 cm)
+    plus the down push over K_pz. It is measured here, against APC's error on the same flight."""
+    zero = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"))
+    apc = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "c"))
+    e_zero = [h["error_m"] for h in zero.summary["tracking_error_end_of_each_hold"]]
+    e_apc = [h["error_m"] for h in apc.summary["tracking_error_end_of_each_hold"]]
+    assert e_zero[2] > 0.05 and e_zero[2] > 5 * e_apc[2], (e_zero, e_apc)
+    assert all(z > a for z, a in zip(e_zero, e_apc))
+
+
+@pytest.mark.parametrize("controller", ["c", "zero-estimate"])
+def test_a_thrust_model_error_is_rejected_only_with_the_estimate(generated, tmp_path_factory,
+                                                                 controller):
+    """The paper saw large zero-estimate offsets even without wind (its model was not exact).
+    Here the mock's hover throttle is 0.52 while the bridge assumes 0.5 (a 4 % weaker vehicle:
+    0.38 m/s² of downward pull, inside D_1), under the middle wind: APC stays offset-free, the
+    zero-estimate variant keeps an offset of more than 10 cm at every hold."""
+    f = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", controller), 0.52)
+    errors = [h["error_m"] for h in f.summary["tracking_error_end_of_each_hold"]]
+    if controller == "c":
+        assert max(errors) <= TOL, errors
+    else:
+        assert min(errors) > 0.10, errors
+
+
+def test_bungee_test_holds_at_the_limit_then_tracks(generated, tmp_path_factory):
+    """Section 4.2.2: D and E are unreachable (the band's pull exceeds what U_s's thrust bound
+    can hold); the drone holds at the limit with the throttle at that bound; F is tracked."""
+    f = paper_flight(generated, tmp_path_factory, ("bungee-test", "none", "c"))
+    s = f.summary
+    d, e, last = s["tracking_error_end_of_each_hold"]
+    bound = s["u_s_thrust_max"]
+    mass, k_c, l_c, w = 1.87, 17.45, 1.7, 0.1                 # the mock's band
+    a_max = 9.8 * (bound["thrust_ratio"] - 1.0)              # the pull U_s's thrust can hold
+    limit = l_c + mass * (a_max - w) / k_c                   # |p| where the vertical pull is a_max
+    for hold in (d, e):
+        assert hold["error_m"] > TOL and hold["position"][1] < hold["reference"][1] - TOL
+        assert hold["throttle"] >= bound["throttle"] - 0.01
+    assert abs(d["distance_from_origin_m"] - limit) < 0.03
+    assert last["error_m"] <= TOL
+    assert s["result"] == "completed"
