@@ -51,9 +51,9 @@ PREFIXES = (("p_d", "pd"), ("p_r", "pr"), ("p_n", "pn"))
 
 #: OSQP settings baked into each generated workspace (embedded mode fixes rho). The static
 #: QPs are tiny projections, solved tightly; P_N's tolerance pairs with the back-off.
-OSQP_SETTINGS = dict(eps_abs=1e-5, eps_rel=1e-5, rho=0.1, sigma=1e-6, alpha=1.6,
-                     adaptive_rho=False, polishing=False, max_iter=4000, scaling=10,
-                     check_termination=10, warm_starting=True, verbose=False)
+OSQP_SETTINGS = Q.EMBEDDED_OSQP_SETTINGS
+#: Single precision cannot resolve eps_rel = 1e-8: P_N then stops at 1e-5.
+OSQP_SETTINGS_FLOAT = {**OSQP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
 STATIC_QP_SETTINGS = {**OSQP_SETTINGS, "eps_abs": 1e-8, "eps_rel": 1e-8, "rho": 1.0}
 #: Single precision cannot resolve 1e-8: the static QPs then stop at 1e-5.
 STATIC_QP_SETTINGS_FLOAT = {**STATIC_QP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
@@ -70,10 +70,11 @@ class CodegenOptions:
     #: Rows of P_N are backed off by this much (in the units of each set's row), so an
     #: approximate solution still satisfies the certified constraints; every solution is
     #: then checked against the certified rows in C before it is used. Default: 1e-4 for
-    #: OSQP (above its primal tolerance), 1e-5 for DAQP (above its primal_tol of 1e-6).
+    #: OSQP (above its primal tolerance), 1e-8 for DAQP (run with primal_tol 1e-9).
     backoff: float | None = None
-    #: Largest violation of a certified row that the check in C accepts (floating point).
-    accept_tol: float = 1e-9
+    #: Largest violation of a certified row that the check in C accepts (rounding): 1e-9 in
+    #: double, 1e-6 in single precision (where the back-off defaults to 1e-4 for both).
+    accept_tol: float | None = None
 
     @classmethod
     def from_artifact(cls, art: Artifact, **override) -> "CodegenOptions":
@@ -83,8 +84,11 @@ class CodegenOptions:
         if unknown:
             raise DesignFileError(f"[codegen]: unknown keys {sorted(unknown)}")
         opts = cls(**table)
+        single = opts.float_type == "float"
         if opts.backoff is None:
-            opts = replace(opts, backoff=1e-4 if opts.backend == "osqp" else 1e-5)
+            opts = replace(opts, backoff=1e-4 if single or opts.backend == "osqp" else 1e-8)
+        if opts.accept_tol is None:
+            opts = replace(opts, accept_tol=1e-6 if single else 1e-9)
         if opts.backend not in BACKENDS:
             raise DesignFileError(f"[codegen].backend = {opts.backend!r}: expected one of "
                                   f"{list(BACKENDS)}")
@@ -137,8 +141,11 @@ def emit_osqp(qps: dict, out: Path, opts: CodegenOptions, design_hash: str) -> l
             qp = qps[name]
             q, l, u = qp.vectors(np.zeros(qp.n_theta))
             solver = osqp.OSQP()
-            settings = (OSQP_SETTINGS if name == "p_n" else STATIC_QP_SETTINGS_FLOAT
-                        if opts.float_type == "float" else STATIC_QP_SETTINGS)
+            single = opts.float_type == "float"
+            if name == "p_n":
+                settings = OSQP_SETTINGS_FLOAT if single else OSQP_SETTINGS
+            else:
+                settings = STATIC_QP_SETTINGS_FLOAT if single else STATIC_QP_SETTINGS
             solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u, **settings)
             folder = Path(tmp) / prefix
             solver.codegen(str(folder), parameters="vectors", prefix=f"{prefix}_",

@@ -27,10 +27,27 @@ from .polytope import Polytope
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "backed_off",
            "backoff_vector", "steady_map",
-           "conventional_mpc", "INF"]
+           "conventional_mpc", "INF", "EMBEDDED_OSQP_SETTINGS"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
 INF = 1e30
+
+#: OSQP settings for P_N in embedded mode (osqp codegen, parameters="vectors"): rho fixed,
+#: no polishing, warm start from the previous iterate. The tolerance is set by the accuracy
+#: of u: the drone's Hessian has a soft direction (x̄(0)_v and x_s_v moving together, Pd t_s²
+#: ≈ 1.1 against 2.2e3) that u = K(x - x̄(0)) + ū(0) feels through K_v, so eps_rel = 1e-5
+#: leaves |u - u*| up to 1e-2; eps_rel = 1e-8 keeps it below 1e-4 (double precision only).
+#: Known limit: on the drone the steps right after a large reference jump still reach
+#: max_iter. The optimum there is a vertex whose active rows (two adjacent tube facets, Ū at
+#: i = 0..2, one Θ row, two D_s rows) are nearly dependent in the P⁻¹ metric:
+#: A_act P⁻¹ A_actᵀ has a condition number of 2e7, or 5e4 after the best diagonal scaling.
+#: No fixed per-row rho (= row scaling) or rho/sigma/alpha setting fixes that. The facets
+#: of the feasible set are unique, and ADMM does not change under a change of variables.
+#: For the drone, use the DAQP backend.
+EMBEDDED_OSQP_SETTINGS = dict(
+    rho=0.1, sigma=1e-6, alpha=1.6, adaptive_rho=False, polishing=False, scaling=10,
+    eps_abs=1e-6, eps_rel=1e-8, max_iter=4000,
+    check_termination=10, warm_starting=True, verbose=False)
 
 
 @dataclass(frozen=True, eq=False)
