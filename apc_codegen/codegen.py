@@ -51,9 +51,11 @@ PREFIXES = (("p_d", "pd"), ("p_r", "pr"), ("p_n", "pn"))
 
 #: OSQP settings baked into each generated workspace (embedded mode fixes rho). The static
 #: QPs are tiny projections, solved tightly; P_N's tolerance pairs with the back-off.
-OSQP_SETTINGS = Q.EMBEDDED_OSQP_SETTINGS
-#: Single precision cannot resolve eps_rel = 1e-8: P_N then stops at 1e-5.
-OSQP_SETTINGS_FLOAT = {**OSQP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
+#: eps 1e-5 rather than qp.EMBEDDED_OSQP_SETTINGS' accurate 1e-8: in the generated C the
+#: latter left 47 % of the drone's steps at the iteration cap (1e-5: ~4 %); either way the
+#: drone's default backend is DAQP, and u is checked against the certified rows.
+OSQP_SETTINGS = {**Q.EMBEDDED_OSQP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
+OSQP_SETTINGS_FLOAT = OSQP_SETTINGS
 STATIC_QP_SETTINGS = {**OSQP_SETTINGS, "eps_abs": 1e-8, "eps_rel": 1e-8, "rho": 1.0}
 #: Single precision cannot resolve 1e-8: the static QPs then stop at 1e-5.
 STATIC_QP_SETTINGS_FLOAT = {**STATIC_QP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
