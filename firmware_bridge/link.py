@@ -25,6 +25,8 @@ from typing import Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from .mavlink_io import parse_datagram
+
 __all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH"]
 
 SIGNING_EPOCH = 1420070400
@@ -222,17 +224,8 @@ class UdpPort:
 
     def _datagram(self, data: bytes, addr) -> list:
         self.stats.datagrams += 1
-        mav = self.mav
-        mav.buf, mav.buf_index = bytearray(), 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        mav.have_prefix_error = False
-        try:
-            msgs = mav.parse_buffer(data) or []
-        except Exception:                                 # noqa: BLE001 - garbage must not crash
-            self.stats.garbage += 1
-            return []
-        if mav.buf_len() > 0:
-            self.stats.garbage += 1                       # a truncated packet at the end
+        msgs, garbage = parse_datagram(self.mav, data)
+        self.stats.garbage += garbage
         return [m for m in msgs if self._accept(m, addr)]
 
     def _accept(self, msg, addr) -> bool:

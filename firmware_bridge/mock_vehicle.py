@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from .mavlink_io import parse_datagram
 from .physics import Bungee, Disturbance, Quadrotor, Sensor, VehicleParams, Wind, WIND_LEVELS
 from .physics import euler_from_quaternion
 
@@ -718,19 +719,8 @@ class MockVehicle:
     # -- receiving ----------------------------------------------------------------------------
     def _on_datagram(self, data: bytes, addr) -> None:
         self.stats["datagrams"] += 1
-        mav = self.mav
-        # A datagram holds whole packets: restart pymavlink's (2.4.50) parser on each one, so
-        # a truncated packet cannot swallow the start of the next datagram.
-        mav.buf, mav.buf_index = bytearray(), 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        mav.have_prefix_error = False
-        try:
-            msgs = mav.parse_buffer(data) or []
-        except Exception:                                 # noqa: BLE001 - garbage must not crash
-            self.stats["garbage"] += 1
-            return
-        if mav.buf_len() > 0:
-            self.stats["garbage"] += 1                    # a truncated packet at the end
+        msgs, garbage = parse_datagram(self.mav, data)
+        self.stats["garbage"] += garbage
         for msg in msgs:
             if isinstance(msg, mavlink.MAVLink_bad_data):
                 key = "rejected_signature" if "signature" in str(msg.reason).lower() else "garbage"
