@@ -27,7 +27,7 @@ class BuildError(ApcError):
     exit_code = 4
 
 
-def build(folder: str | Path, float_type: str | None = None) -> Path:
+def build(folder: str | Path) -> Path:
     """Run the generated Makefile; returns the path of ``libapc.so``."""
     folder = Path(folder)
     cmd = ["make", "-s", "-C", str(folder), "-j2"]

@@ -231,11 +231,10 @@ class Polytope:
             keep[i] = val > self.b[i] + LP_TOL
         return Polytope(self.A[keep], self.b[keep])
 
-    def containment_margin(self, other: "Polytope", M: np.ndarray | None = None,
-                           use_lp: bool = True) -> float:
+    def containment_margin(self, other: "Polytope", M: np.ndarray | None = None) -> float:
         """``min_i b_i - h_{M Q}(a_i)``: ``>= 0`` iff ``M Q ⊆ P`` (Q = ``other``)."""
         dirs = self.A if M is None else self.A @ M
-        h = other.support_lp(dirs) if use_lp else other.support(dirs)
+        h = other.support_lp(dirs)
         return float(np.min(self.b - h))
 
     def embed(self, n: int, index: Sequence[int]) -> "Polytope":

@@ -7,6 +7,7 @@ run them on the whole system or on each decoupled channel of it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import reduce
 
 import numpy as np
 
@@ -122,24 +123,19 @@ def minkowski_margin(total: Polytope, parts: list[Polytope], maps: list[np.ndarr
     """
     maps = maps or [np.eye(total.dim)] * len(parts)
     outer = sum_margin(total, parts, maps)
-    A_ub = np.zeros((sum(P.n_facets for P in parts), sum(P.dim for P in parts)))
-    b_ub = np.concatenate([P.b for P in parts])
-    r = c = 0
-    for P in parts:
-        A_ub[r:r + P.n_facets, c:c + P.dim] = P.A
-        r, c = r + P.n_facets, c + P.dim
+    product = reduce(Polytope.cartesian, parts)
     A_eq = np.hstack(maps)
+    k = A_eq.shape[0]
+    # Feasibility with slack: minimise the residual t of |Σ M_i p_i - v| <= t, per vertex v.
+    A_full = np.block([
+        [product.A, np.zeros((product.n_facets, 1))],
+        [A_eq, -np.ones((k, 1))],
+        [-A_eq, -np.ones((k, 1))],
+    ])
+    cost = np.r_[np.zeros(A_eq.shape[1]), -1.0]
     worst = 0.0
     for v in total.vertices:
-        # Feasibility with slack: minimise the residual t of |Σ M_i p_i - v| <= t.
-        k = A_eq.shape[0]
-        A_full = np.block([
-            [A_ub, np.zeros((len(b_ub), 1))],
-            [A_eq, -np.ones((k, 1))],
-            [-A_eq, -np.ones((k, 1))],
-        ])
-        b_full = np.r_[b_ub, v, -v]
-        val, _ = lp_max(np.r_[np.zeros(A_eq.shape[1]), -1.0], A_full, b_full)
+        val, _ = lp_max(cost, A_full, np.r_[product.b, v, -v])
         worst = max(worst, -val)
     return min(outer, -worst)
 
