@@ -65,7 +65,7 @@ from .clock import LockstepClock, RealTimeClock
 from .commands import Commander, Status
 from .controllers import CONTROLLER_KINDS, ControlStep, make_controller
 from .guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
-from .link import UdpPort
+from .link import Endpoint, UdpPort
 from .missions import load_mission
 from .mock_vehicle import parse_signing_key
 from .records import StepLog, TlogWriter, companion_paths, summarize
@@ -120,7 +120,9 @@ class BridgeConfig:
     ----------
     connect : str
         ``udpin:HOST:PORT`` (PX4 SITL's offboard port 14540, the mock's default target) or
-        ``udpout:HOST:PORT``; loopback only.
+        ``udpout:HOST:PORT``; loopback only unless ``allow_remote``.
+    allow_remote : bool
+        Accept a non-loopback ``connect`` host (a real vehicle or a remote SITL).
     design : str
         Generated controller folder (``generated/drone``).
     mission : str
@@ -163,6 +165,7 @@ class BridgeConfig:
     """
 
     connect: str = "udpin:127.0.0.1:14540"
+    allow_remote: bool = False
     design: str = "generated/drone"
     mission: str = "hover"
     duration_scale: float = 1.0
@@ -234,7 +237,7 @@ class Bridge:
         self.g = float(vehicle.get("g", 9.8))
         self.period = float(self.art.ts)
         self.tlog = TlogWriter(config.log) if config.log else None
-        self.port = UdpPort(config.connect, config.system_id, config.component_id,
+        self.port = UdpPort(Endpoint.parse(config.connect, config.allow_remote), config.system_id, config.component_id,
                             config.autopilot, config.signing_key, tap=self.tlog)
         self.telemetry = Telemetry(config.system_id)
         self.clock = LockstepClock(self.period) if config.lockstep else RealTimeClock(self.period)
@@ -782,7 +785,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     d = BridgeConfig
     p.add_argument("--connect", default=d.connect,
                    help="udpin:HOST:PORT (PX4 SITL's offboard port) or udpout:HOST:PORT; "
-                        "loopback only (default %(default)s)")
+                        "loopback only unless --allow-remote (default %(default)s)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="accept a --connect host that is not loopback (a real vehicle)")
     p.add_argument("--design", default=d.design, help="generated controller folder")
     p.add_argument("--mission", default=d.mission,
                    help="hover, wind-test, bungee-test or a mission file (TOML/JSON)")
@@ -819,7 +824,7 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
 
 
 def _config(args) -> BridgeConfig:
-    return BridgeConfig(connect=args.connect, design=args.design, mission=args.mission,
+    return BridgeConfig(connect=args.connect, allow_remote=args.allow_remote, design=args.design, mission=args.mission,
                         duration_scale=args.duration_scale, controller=args.controller,
                         log=args.log, hover_thrust=args.hover_thrust,
                         thrust_model_factor=args.thrust_model_factor,

@@ -44,7 +44,7 @@ class Endpoint:
     mode : {"udpin", "udpout"}
         Bind to the address and reply to the autopilot, or send to the address.
     host : str
-        A loopback address (the bridge talks to loopback only).
+        An IPv4 address: loopback unless the caller allowed a remote one.
     port : int
         UDP port; 0 with ``udpin`` picks a free one.
     """
@@ -54,14 +54,22 @@ class Endpoint:
     port: int
 
     @classmethod
-    def parse(cls, text: str) -> "Endpoint":
+    def parse(cls, text: str, allow_remote: bool = False) -> "Endpoint":
         """Parse ``udpin:127.0.0.1:14540`` or ``udpout:127.0.0.1:14580``.
+
+        Parameters
+        ----------
+        text : str
+            The address.
+        allow_remote : bool
+            Accept a non-loopback host (a real vehicle's radio or a SITL on another machine);
+            off by default, so a typo cannot send attitude setpoints across a network.
 
         Raises
         ------
         ValueError
             If the scheme is not udpin/udpout, the port is not a number in 0..65535 or the
-            host is not a loopback address.
+            host is not an IP address (or not a loopback one without ``allow_remote``).
         """
         mode, _, rest = str(text).partition(":")
         host, sep, port = rest.rpartition(":")
@@ -71,10 +79,10 @@ class Endpoint:
         try:
             loopback = ipaddress.ip_address(host).is_loopback
         except ValueError:
-            loopback = False
-        if not loopback:
-            raise ValueError(f"--connect {text!r}: {host} is not a loopback address; the bridge "
-                             "talks to loopback only")
+            raise ValueError(f"--connect {text!r}: {host!r} is not an IP address") from None
+        if not loopback and not allow_remote:
+            raise ValueError(f"--connect {text!r}: {host} is not a loopback address; pass "
+                             "--allow-remote to fly a vehicle on another host")
         if not port.isdigit() or not 0 <= int(port) <= 65535:
             raise ValueError(f"--connect {text!r}: port {port!r} is not in 0..65535")
         if mode == "udpout" and int(port) == 0:

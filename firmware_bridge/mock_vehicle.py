@@ -202,7 +202,10 @@ class MockConfig:
     bungee_k, bungee_l, bungee_weight_accel : float
         Band stiffness k_c [N/m], nominal length l_c [m], weight as an acceleration [m/s^2].
     mass, g, hover_throttle, thrust_model_factor, attitude_tau, drag : float
-        Vehicle parameters, see :class:`firmware_bridge.physics.VehicleParams`.
+        Vehicle parameters, see :class:`firmware_bridge.physics.VehicleParams`. The default
+        hover throttle is 0.52, not the bridge's assumed 0.5: like a real airframe, the mock
+        is 4 % weaker than the controller's thrust model (0.38 m/s² of unmodelled downward
+        pull, inside D_1), so a flight shows what the disturbance estimate is for.
     listen, target : tuple of (str, int)
         Address the mock binds (port 0 picks a free port) and the address it sends to.
     reply_to_sender : bool
@@ -243,7 +246,7 @@ class MockConfig:
     bungee_weight_accel: float = 0.1
     mass: float = 1.87
     g: float = 9.8
-    hover_throttle: float = 0.5
+    hover_throttle: float = 0.52
     thrust_model_factor: float = 0.0
     attitude_tau: float = 0.27
     drag: float = 0.0

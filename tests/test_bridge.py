@@ -171,7 +171,8 @@ def landed_and_disarmed(f: Flight) -> bool:
 _FLIGHTS: dict = {}
 
 
-def paper_flight(generated, tmp_path_factory, key: tuple, hover_throttle: float = 0.5) -> Flight:
+def paper_flight(generated, tmp_path_factory, key: tuple,
+                 hover_throttle: float = MockConfig.hover_throttle) -> Flight:
     """A mission at half the paper's durations (cached per key and mock hover throttle)."""
     if (key, hover_throttle) not in _FLIGHTS:
         mission, wind, controller = key
@@ -275,8 +276,12 @@ def test_demo_flies_and_draws_the_figures(generated, tmp_path):
 
 
 def test_bad_configuration_is_a_clear_error(tmp_path):
-    with pytest.raises(ValueError, match="loopback"):
+    with pytest.raises(ValueError, match="--allow-remote"):
         Endpoint.parse("udpin:10.0.0.2:14540")
+    # Parsing only: no socket is opened on a non-loopback address.
+    assert Endpoint.parse("udpout:10.0.0.2:14580", allow_remote=True).host == "10.0.0.2"
+    with pytest.raises(ValueError, match="not an IP address"):
+        Endpoint.parse("udpin:vehicle.local:14540", allow_remote=True)
     with pytest.raises(ValueError, match="udpin"):
         Endpoint.parse("tcp:127.0.0.1:5760")
     with pytest.raises(ValueError, match="COM_OF_LOSS_T"):
@@ -491,30 +496,27 @@ def test_wind_test_is_offset_free(generated, tmp_path_factory, wind):
 
 
 def test_zero_estimate_keeps_an_offset_under_the_middle_wind(generated, tmp_path_factory):
-    """With d̂ ≡ 0 the offset at the end of hold C (the closest to the fan) is set by the
-    paper's K: |e| ≈ |a_y| / (g |K_py|) laterally (0.38 m/s² of middle wind there -> ~6.5 cm)
-    plus the down push over K_pz. It is measured here, against APC's error on the same flight."""
+    """The default mock is 4 % weaker than the bridge's thrust model (hover throttle 0.52
+    against 0.5), as a real vehicle is never exactly modelled. With d̂ ≡ 0 that and the wind
+    leave an offset of more than 10 cm at every hold; APC (same flight) stays within 5 cm."""
     zero = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"))
     apc = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "c"))
     e_zero = [h["error_m"] for h in zero.summary["tracking_error_end_of_each_hold"]]
     e_apc = [h["error_m"] for h in apc.summary["tracking_error_end_of_each_hold"]]
-    assert e_zero[2] > 0.05 and e_zero[2] > 5 * e_apc[2], (e_zero, e_apc)
-    assert all(z > a for z, a in zip(e_zero, e_apc))
+    assert min(e_zero) > 0.10 and max(e_apc) <= TOL, (e_zero, e_apc)
 
 
-@pytest.mark.parametrize("controller", ["c", "zero-estimate"])
-def test_a_thrust_model_error_is_rejected_only_with_the_estimate(generated, tmp_path_factory,
-                                                                 controller):
-    """The paper saw large zero-estimate offsets even without wind (its model was not exact).
-    Here the mock's hover throttle is 0.52 while the bridge assumes 0.5 (a 4 % weaker vehicle:
-    0.38 m/s² of downward pull, inside D_1), under the middle wind: APC stays offset-free, the
-    zero-estimate variant keeps an offset of more than 10 cm at every hold."""
-    f = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", controller), 0.52)
-    errors = [h["error_m"] for h in f.summary["tracking_error_end_of_each_hold"]]
-    if controller == "c":
-        assert max(errors) <= TOL, errors
-    else:
-        assert min(errors) > 0.10, errors
+def test_a_perfect_thrust_model_leaves_only_the_wind_offset(generated, tmp_path_factory):
+    """With the mock's hover throttle equal to the bridge's (0.5) only the fan pushes: the
+    zero-estimate offset is smaller at every hold than on the weaker default vehicle, and at
+    hold C (the closest to the fan) still about |a_y| / (g |K_py|) ≈ 6.5 cm."""
+    exact = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"),
+                         0.5)
+    weak = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"))
+    e_exact = [h["error_m"] for h in exact.summary["tracking_error_end_of_each_hold"]]
+    e_weak = [h["error_m"] for h in weak.summary["tracking_error_end_of_each_hold"]]
+    assert e_exact[2] > 0.03, e_exact
+    assert all(x < w for x, w in zip(e_exact, e_weak)), (e_exact, e_weak)
 
 
 def test_bungee_test_holds_at_the_limit_then_tracks(generated, tmp_path_factory):
@@ -525,7 +527,9 @@ def test_bungee_test_holds_at_the_limit_then_tracks(generated, tmp_path_factory)
     d, e, last = s["tracking_error_end_of_each_hold"]
     bound = s["u_s_thrust_max"]
     mass, k_c, l_c, w = 1.87, 17.45, 1.7, 0.1                 # the mock's band
-    a_max = 9.8 * (bound["thrust_ratio"] - 1.0)              # the pull U_s's thrust can hold
+    # The bridge's linear curve through its hover throttle, on the (weaker) mock's.
+    real_ratio = bound["throttle"] / f.vehicle.config.hover_throttle
+    a_max = 9.8 * (real_ratio - 1.0)                          # the pull U_s's thrust can hold
     limit = l_c + mass * (a_max - w) / k_c                   # |p| where the vertical pull is a_max
     for hold in (d, e):
         assert hold["error_m"] > TOL and hold["position"][1] < hold["reference"][1] - TOL

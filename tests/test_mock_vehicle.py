@@ -349,34 +349,35 @@ def test_offboard_needs_a_setpoint_stream_and_arming_needs_prearm(fly):
 def test_lockstep_climb_hover_roll_and_disarm_in_air(fly):
     vehicle, client = fly(lockstep=True)
     arm_in_offboard(client)
-    z = client.step(0.5).z
+    h = vehicle.config.hover_throttle                # the default mock's (0.52)
+    z = client.step(h).z
     assert z == 0.0                                  # hover throttle on the ground: it rests
     for _ in range(30):                              # 1 s at 1.1 m g
-        m = client.step(0.55)
+        m = client.step(1.1 * h)
     assert m.z < -0.4 and m.vz < -0.9                # climbing (z is down)
     for _ in range(30):                              # 1 s at 0.9 m g: stops
-        m = client.step(0.45)
+        m = client.step(0.9 * h)
     z0 = m.z
     assert abs(m.vz) < 1e-3 and -z0 > 0.9
     for _ in range(30):                              # hover throttle holds the altitude
-        m = client.step(0.5)
+        m = client.step(h)
     assert abs(m.z - z0) < 1e-3 and abs(m.vz) < 1e-3
     assert client.command(CMD_ARM, 0).result == TEMP_REJECTED              # in the air
     assert vehicle.snapshot()["armed"]
     roll = 0.1
     for _ in range(30):                              # positive roll -> +y (NED east)
-        m = client.step(0.5 / math.cos(roll), roll)
+        m = client.step(h / math.cos(roll), roll)
     assert m.vy > 0.2 and m.y > 0.05 and abs(m.x) < 1e-6
-    client.setpoint(0.5 / math.cos(roll), roll)
+    client.setpoint(h / math.cos(roll), roll)
     att = client.wait("ATTITUDE")
     assert att.roll > 0.05
     ack = client.command(CMD_ARM, 0, FORCE_DISARM_MAGIC)
     assert ack.result == ACCEPTED and not vehicle.snapshot()["armed"]
     for _ in range(9):
-        m = client.step(0.5)                         # disarmed: motors off, it falls
+        m = client.step(h)                           # disarmed: motors off, it falls
     assert m.vz > 2.0
     for _ in range(20):
-        m = client.step(0.5)
+        m = client.step(h)
     assert m.z == 0.0 and m.vz == 0.0 and vehicle.snapshot()["contact"]
 
 
@@ -431,9 +432,10 @@ def test_offboard_loss_holds_then_lands_and_disarms(tmp_path):
         client.mav.command_long_send(1, 1, CMD_ARM, 0, 1, 0, 0, 0, 0, 0, 0)
         handle()
         assert [m.result for m in seen if m.get_type() == "COMMAND_ACK"] == [ACCEPTED] * 2
-        stream(0.55, 30)
-        stream(0.45, 30)
-        stream(0.5, 10)
+        h = cfg.hover_throttle
+        stream(1.1 * h, 30)
+        stream(0.9 * h, 30)
+        stream(h, 10)
         snap = vehicle.snapshot()
         assert snap["mode"] == "OFFBOARD" and snap["armed"] and snap["p"][2] < -0.9
         t_loss = snap["last_setpoint"]
