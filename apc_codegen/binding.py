@@ -51,7 +51,7 @@ def write_trajectory(path: str | Path, z0, xs, rs) -> Path:
 def _info_struct(real, nx: int, nu: int, nd: int, ny: int):
     class QpInfo(ctypes.Structure):
         _fields_ = [("solved", ctypes.c_int), ("status", ctypes.c_int),
-                    ("iterations", ctypes.c_int)]
+                    ("iterations", ctypes.c_int), ("polished", ctypes.c_int)]
 
     class Info(ctypes.Structure):
         _fields_ = [("p_d", QpInfo), ("p_r", QpInfo), ("p_n", QpInfo),
@@ -119,7 +119,8 @@ class GeneratedController:
         out = {"rc": rc, "fallback": bool(info.fallback), "fallback_count": info.fallback_count}
         for qp in ("p_d", "p_r", "p_n"):
             q = getattr(info, qp)
-            out[qp] = {"solved": bool(q.solved), "status": q.status, "iterations": q.iterations}
+            out[qp] = {"solved": bool(q.solved), "status": q.status, "iterations": q.iterations,
+                       "polished": bool(q.polished)}
         for key in ("t_observer_us", "t_reference_us", "t_controller_us", "t_step_us"):
             out[key] = getattr(info, key)
         for key in ("d_hat", "d_f", "r_f", "x_bar0", "u_bar0", "x_s", "u_s"):

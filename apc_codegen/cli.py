@@ -113,7 +113,7 @@ def cmd_codegen(args) -> int:
         raise CertificationError(f"design {art.name!r} does not certify; no code is generated "
                                  "for it (run `apc design` for the failing condition)")
     out = Path(args.out or Path("generated") / art.name)
-    files = generate(art, out, float_type="float" if args.float else None)
+    files = generate(art, out, float_type="float" if args.float else None, backend=args.backend)
     print(f"apc codegen {art.name}: {len(files)} files in {out} (hash {art.hash[:12]})")
     if not args.no_build:
         lib = build(out)
@@ -165,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("design", help="design file (TOML) or design artifact (design.json / folder)")
     c.add_argument("--out", help="output folder (default generated/<design>)")
     c.add_argument("--float", action="store_true", help="single precision (default double)")
+    c.add_argument("--backend", choices=("osqp", "daqp"), default=None,
+                   help="QP solver of the C code (default: the design's [codegen] backend)")
     c.add_argument("--no-build", action="store_true", help="emit only, do not run make")
     c.add_argument("--force", action="store_true", help="emit code for an uncertified design")
     c.set_defaults(func=cmd_codegen)

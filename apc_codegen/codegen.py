@@ -31,32 +31,33 @@ from .errors import DesignFileError
 
 __all__ = ["CodegenOptions", "TEMPLATES", "generate", "template_dir"]
 
-#: Every file rendered from a template: (template, output); ``{backend}`` is the solver's.
-TEMPLATES = (
-    ("apc_controller.h.j2", "apc_controller.h"),
-    ("apc_controller.c.j2", "apc_controller.c"),
-    ("apc_backend.h.j2", "apc_backend.h"),
-    ("backend_{backend}.c.j2", "apc_backend.c"),
-    ("apc_data.h.j2", "apc_data.h"),
-    ("bench_main.c.j2", "bench_main.c"),
-    ("Makefile.j2", "Makefile"),
-    ("README.md.j2", "README.md"),
-)
 BACKENDS = ("osqp", "daqp")
+#: Every file rendered from a template: (template, output, the backends that use it);
+#: ``{backend}`` is the solver's.
+TEMPLATES = (
+    ("apc_controller.h.j2", "apc_controller.h", BACKENDS),
+    ("apc_controller.c.j2", "apc_controller.c", BACKENDS),
+    ("apc_backend.h.j2", "apc_backend.h", BACKENDS),
+    ("backend_{backend}.c.j2", "apc_backend.c", BACKENDS),
+    ("apc_polish.h.j2", "apc_polish.h", ("osqp",)),
+    ("apc_polish.c.j2", "apc_polish.c", ("osqp",)),
+    ("apc_data.h.j2", "apc_data.h", BACKENDS),
+    ("bench_main.c.j2", "bench_main.c", BACKENDS),
+    ("Makefile.j2", "Makefile", BACKENDS),
+    ("README.md.j2", "README.md", BACKENDS),
+)
 #: DAQP's C sources come from its source distribution on PyPI (never committed here).
 DAQP_VERSION = "0.11.0"
 
 #: The QPs of Algorithm 1 with their C prefixes.
 PREFIXES = (("p_d", "pd"), ("p_r", "pr"), ("p_n", "pn"))
 
-#: OSQP settings baked into each generated workspace (embedded mode fixes rho). The static
-#: QPs are tiny projections, solved tightly; P_N's tolerance pairs with the back-off.
-#: eps 1e-5 rather than qp.EMBEDDED_OSQP_SETTINGS' accurate 1e-8: in the generated C the
-#: latter left 47 % of the drone's steps at the iteration cap (1e-5: ~4 %); either way the
-#: drone's default backend is DAQP, and u is checked against the certified rows.
-OSQP_SETTINGS = {**Q.EMBEDDED_OSQP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
-OSQP_SETTINGS_FLOAT = OSQP_SETTINGS
-STATIC_QP_SETTINGS = {**OSQP_SETTINGS, "eps_abs": 1e-8, "eps_rel": 1e-8, "rho": 1.0}
+#: OSQP settings baked into each generated workspace (embedded mode 2). P_N's pair with the
+#: back-off and the polishing (see qp.EMBEDDED_OSQP_SETTINGS); the static QPs are tiny
+#: projections, solved tightly with a fixed rho.
+OSQP_SETTINGS = Q.EMBEDDED_OSQP_SETTINGS
+STATIC_QP_SETTINGS = {**OSQP_SETTINGS, "eps_abs": 1e-8, "eps_rel": 1e-8, "rho": 1.0,
+                      "adaptive_rho": 0}
 #: Single precision cannot resolve 1e-8: the static QPs then stop at 1e-5.
 STATIC_QP_SETTINGS_FLOAT = {**STATIC_QP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
 
@@ -71,8 +72,10 @@ class CodegenOptions:
     float_type: str = "double"
     #: Rows of P_N are backed off by this much (in the units of each set's row), so an
     #: approximate solution still satisfies the certified constraints; every solution is
-    #: then checked against the certified rows in C before it is used. Default: 1e-4 for
-    #: OSQP (above its primal tolerance), 1e-8 for DAQP (run with primal_tol 1e-9).
+    #: then checked against the certified rows in C before it is used. Default: 6e-5 for
+    #: OSQP (its primal residual at termination is at most eps_abs + eps_rel |z|_inf, about
+    #: 1e-5 (1 + 5) on these designs; 1e-4 took 70 % off the width of D_s's thin rows and
+    #: made ADMM slower), 1e-8 for DAQP (run with primal_tol 1e-9).
     backoff: float | None = None
     #: Largest violation of a certified row that the check in C accepts (rounding): 1e-9 in
     #: double, 1e-6 in single precision (where the back-off defaults to 1e-4 for both).
@@ -88,7 +91,8 @@ class CodegenOptions:
         opts = cls(**table)
         single = opts.float_type == "float"
         if opts.backoff is None:
-            opts = replace(opts, backoff=1e-4 if single or opts.backend == "osqp" else 1e-8)
+            opts = replace(opts, backoff=1e-4 if single else 6e-5 if opts.backend == "osqp"
+                           else 1e-8)
         if opts.accept_tol is None:
             opts = replace(opts, accept_tol=1e-6 if single else 1e-9)
         if opts.backend not in BACKENDS:
@@ -120,7 +124,7 @@ def generate(art: Artifact, out_dir: str | Path, **override) -> list[Path]:
     for stale in out.glob("p?_workspace.[ch]"):
         stale.unlink()
     if opts.backend == "osqp":
-        written = emit_osqp(qps, out, opts, art.hash)
+        written = emit_osqp(art, qps, out, opts)
     else:
         written = emit_daqp(out)
     context = template_context(art, qps, opts)
@@ -135,34 +139,36 @@ def build_qps(art: Artifact, opts: CodegenOptions) -> dict:
             "p_n": Q.backed_off(Q.p_n(art), opts.backoff)}
 
 
-def emit_osqp(qps: dict, out: Path, opts: CodegenOptions, design_hash: str) -> list[Path]:
+def emit_osqp(art: Artifact, qps: dict, out: Path, opts: CodegenOptions) -> list[Path]:
     """OSQP's codegen for each QP; its library sources are kept once, in ``osqp/``."""
     written: list[Path] = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, prefix in PREFIXES:
             qp = qps[name]
-            q, l, u = qp.vectors(np.zeros(qp.n_theta))
+            # The setup fixes OSQP's scaling, its cost scaling from q included.
+            q, l, u = qp.vectors(Q.typical_theta(art, qp))
             solver = osqp.OSQP()
             single = opts.float_type == "float"
             if name == "p_n":
-                settings = OSQP_SETTINGS_FLOAT if single else OSQP_SETTINGS
+                settings = OSQP_SETTINGS
             else:
                 settings = STATIC_QP_SETTINGS_FLOAT if single else STATIC_QP_SETTINGS
             solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u, **settings)
             folder = Path(tmp) / prefix
-            solver.codegen(str(folder), parameters="vectors", prefix=f"{prefix}_",
+            # Embedded mode 2 ("matrices") is the one in which OSQP can adapt rho.
+            solver.codegen(str(folder), parameters="matrices", prefix=f"{prefix}_",
                            use_float=opts.float_type == "float", force_rewrite=True,
                            compile=False, include_codegen_src=True)
             for ext in ("c", "h"):
                 src = folder / f"{prefix}_workspace.{ext}"
-                written.append(_copy_stripped(src, out / src.name, design_hash))
+                written.append(_copy_stripped(src, out / src.name, art.hash))
         first = Path(tmp) / PREFIXES[0][1]
         lib = out / "osqp"
         for sub in ("src", "inc"):
             for src in sorted((first / sub).rglob("*.[ch]")):
-                written.append(_copy_stripped(src, lib / src.relative_to(first), design_hash))
+                written.append(_copy_stripped(src, lib / src.relative_to(first), art.hash))
         written.append(_copy_stripped(first / "osqp_configure.h", lib / "osqp_configure.h",
-                                      design_hash))
+                                      art.hash))
     return written
 
 
@@ -226,10 +232,21 @@ def _csr(G: np.ndarray) -> dict:
             "x": _c_array(M.data), "nnz": max(1, int(M.nnz))}
 
 
+def _cholesky(H: np.ndarray, name: str) -> np.ndarray:
+    """L with H = L Lᵀ (the polishing's factor; every QP of a design is strictly convex)."""
+    try:
+        return np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        raise DesignFileError(f"{name}: the cost matrix is not positive definite; check the "
+                              "weights Q, R, P_y, P_d of the design file") from None
+
+
 def _qp_context(qp: Q.ParametricQP, prefix: str) -> dict:
     """Sizes, affine maps and (for DAQP) dense matrices of one QP, as C initialisers."""
+    H = qp.P.toarray()
     return {"prefix": prefix, "PREFIX": prefix.upper(), "n": qp.n_var, "m": qp.n_con,
-            "nt": qp.n_theta, "H": _c_array(qp.P.toarray()), "A": _c_array(qp.A.toarray()),
+            "nt": qp.n_theta, "H": _c_array(H), "H_chol": _c_array(_cholesky(H, qp.name)),
+            "A": _c_array(qp.A.toarray()),
             **{k: _c_array(getattr(qp, k)) for k in ("q0", "l0", "u0")},
             **{k: _csr(getattr(qp, k)) for k in ("Gq", "Gl", "Gu")}}
 
@@ -266,7 +283,9 @@ def render_templates(context: dict, out: Path) -> list[Path]:
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True, keep_trailing_newline=True)
     written = []
-    for template, output in TEMPLATES:
+    for template, output, backends in TEMPLATES:
+        if context["backend"] not in backends:
+            continue
         template = template.format(backend=context["backend"])
         path = out / output
         path.write_text(env.get_template(template).render(template=template, **context))

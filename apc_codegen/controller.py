@@ -56,12 +56,13 @@ class OsqpSolver:
                         int(res.info.iter), float(res.info.run_time))
 
 
-def solve_with_qpsolvers(qp: Q.ParametricQP, theta: np.ndarray, solver: str = "daqp"):
-    """Solve the same QP with another solver through qpsolvers."""
+def solve_with_qpsolvers(qp: Q.ParametricQP, theta: np.ndarray, solver: str = "daqp",
+                         **settings):
+    """Solve the same QP with another solver through qpsolvers (``settings`` are its own)."""
     q, l, u = qp.vectors(theta)
     lower = l > -Q.INF / 2
     G = sp.vstack([qp.A, -qp.A[lower]], format="csc")
-    return qpsolvers.solve_qp(qp.P, q, G=G, h=np.r_[u, -l[lower]], solver=solver)
+    return qpsolvers.solve_qp(qp.P, q, G=G, h=np.r_[u, -l[lower]], solver=solver, **settings)
 
 
 def _observer_step(art: Artifact, z: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:

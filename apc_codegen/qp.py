@@ -23,30 +23,31 @@ import scipy.sparse as sp
 
 from .design import Artifact
 from .errors import DesignFileError
-from .polytope import Polytope
+from .polytope import LP_TOL, Polytope, lp_max
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "backed_off",
            "backoff_vector", "steady_map",
-           "conventional_mpc", "INF", "EMBEDDED_OSQP_SETTINGS"]
+           "conventional_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF", "EMBEDDED_OSQP_SETTINGS"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
 INF = 1e30
 
-#: OSQP settings for P_N in embedded mode (osqp codegen, parameters="vectors"): rho fixed,
-#: no polishing, warm start from the previous iterate. The tolerance is set by the accuracy
-#: of u: the drone's Hessian has a soft direction (x̄(0)_v and x_s_v moving together, Pd t_s²
-#: ≈ 1.1 against 2.2e3) that u = K(x - x̄(0)) + ū(0) feels through K_v, so eps_rel = 1e-5
-#: leaves |u - u*| up to 1e-2; eps_rel = 1e-8 keeps it below 1e-4 (double precision only).
-#: Known limit: on the drone the steps right after a large reference jump still reach
-#: max_iter. The optimum there is a vertex whose active rows (two adjacent tube facets, Ū at
-#: i = 0..2, one Θ row, two D_s rows) are nearly dependent in the P⁻¹ metric:
-#: A_act P⁻¹ A_actᵀ has a condition number of 2e7, or 5e4 after the best diagonal scaling.
-#: No fixed per-row rho (= row scaling) or rho/sigma/alpha setting fixes that. The facets
-#: of the feasible set are unique, and ADMM does not change under a change of variables.
-#: For the drone, use the DAQP backend.
+#: OSQP settings for P_N in the generated C (osqp codegen, embedded mode 2, no polishing in
+#: OSQP itself, warm start from the previous iterate). Adaptive rho runs on a fixed iteration
+#: interval (mode 2 refactors the KKT matrix in place; there is no timer to derive it from).
+#: Why: on the drone, the steps right after a large reference jump end at a vertex whose
+#: active rows (two adjacent tube facets, Ū at i = 0..2, one Θ row, two D_s rows) are nearly
+#: dependent in the P⁻¹ metric: A_act P⁻¹ A_actᵀ has a condition number of 2e7 (5e4 after the
+#: best diagonal scaling) and multipliers from 1e2 to 3e4. With a fixed rho, 2 % of the
+#: drone-random steps reached max_iter; with this interval (and the cost scaling set up at
+#: :func:`typical_theta`) none did, but a few steps in 10⁴ still need 2000-4000 iterations:
+#: max_iter is set by the 33 ms budget instead (10⁴ iterations of the drone's P_N take about
+#: 12 ms in C here). eps 1e-5 leaves |u - u*| up to 1e-2 along the Hessian's soft direction
+#: (x̄(0)_v and x_s_v together); the C backend therefore polishes every solved QP on the
+#: active set OSQP found and keeps the exact solution when it verifies (~98 % of the steps).
 EMBEDDED_OSQP_SETTINGS = dict(
-    rho=0.1, sigma=1e-6, alpha=1.6, adaptive_rho=False, polishing=False, scaling=10,
-    eps_abs=1e-6, eps_rel=1e-8, max_iter=4000,
+    rho=0.1, sigma=1e-6, alpha=1.6, adaptive_rho=1, adaptive_rho_interval=50,
+    polishing=False, scaling=10, eps_abs=1e-5, eps_rel=1e-5, max_iter=10000,
     check_termination=10, warm_starting=True, verbose=False)
 
 
@@ -275,9 +276,57 @@ def p_n(art: Artifact) -> ParametricQP:
 
     Rows: (14a) tube, (14c) X̄ and Ū for i = 0..N-1, (14d) col(x̄(N), x_s, u_s) ∈ Θ,
     (14f) D_s (X_s and U_s are rows of Θ already); (14b) and (14e) are eliminated (see the
-    module docstring).
+    module docstring). Rows that the other rows imply for every θ are dropped
+    (:func:`unimplied_rows`): the feasible set is the same, the QP half the size.
     """
-    return _tube_mpc(art, estimate_in_model=False)
+    qp = _tube_mpc(art, estimate_in_model=False)
+    if art.hash not in _KEPT_ROWS:
+        _KEPT_ROWS[art.hash] = unimplied_rows(qp)
+    return select_rows(qp, _KEPT_ROWS[art.hash])
+
+
+#: P_N's rows kept by :func:`unimplied_rows`, per design hash (the LPs take about 1 s).
+_KEPT_ROWS: dict[str, np.ndarray] = {}
+
+
+def unimplied_rows(qp: ParametricQP) -> np.ndarray:
+    """Indices of the rows of ``qp`` that its other θ-independent rows do not imply.
+
+    A row is dropped when HiGHS finds ``max a·z <= u`` (and ``min a·z >= l``) over the rows
+    still kept, to :data:`~apc_codegen.polytope.LP_TOL`; rows are tested in order, each
+    against the ones kept so far, so a set of duplicates keeps exactly one. θ-dependent rows
+    (the tube) are always kept and take no part in the test, so what is dropped is implied
+    whatever θ is. On the drone that is 73 of P_N's 144 rows: Θ's rows on x̄(N) that Ū and
+    X̄ already bound, and D_s rows Θ covers.
+    """
+    A = qp.A.toarray()
+    fixed = ~(np.any(qp.Gl != 0, axis=1) | np.any(qp.Gu != 0, axis=1))
+    keep = np.ones(qp.n_con, bool)
+
+    def implied(i: int) -> bool:
+        rows = keep & fixed
+        rows[i] = False
+        hi, lo = rows & (qp.u0 < INF / 2), rows & (qp.l0 > -INF / 2)
+        G, h = np.vstack([A[hi], -A[lo]]), np.r_[qp.u0[hi], -qp.l0[lo]]
+        return all(bound_inf or lp_max(side * A[i], G, h)[0] <= side * bound + LP_TOL
+                   for side, bound, bound_inf in ((1, qp.u0[i], qp.u0[i] >= INF / 2),
+                                                   (-1, qp.l0[i], qp.l0[i] <= -INF / 2)))
+
+    for i in np.flatnonzero(fixed):
+        keep[i] = not implied(i)
+    return np.flatnonzero(keep)
+
+
+def select_rows(qp: ParametricQP, idx: np.ndarray) -> ParametricQP:
+    """``qp`` with the rows ``idx`` only (in order; each row block stays contiguous)."""
+    A = qp.A.toarray()
+    row_parts = {}
+    for label, part in qp.row_parts.items():
+        inside = np.flatnonzero((idx >= part.start) & (idx < part.stop))
+        row_parts[label] = slice(int(inside[0]), int(inside[-1]) + 1) if inside.size \
+            else slice(0, 0)
+    return replace(qp, A=sp.csc_matrix(A[idx]), l0=qp.l0[idx], u0=qp.u0[idx], Gl=qp.Gl[idx],
+                   Gu=qp.Gu[idx], row_parts=row_parts)
 
 
 def conventional_mpc(art: Artifact) -> ParametricQP:
@@ -310,6 +359,28 @@ def shift(qp: ParametricQP, z: np.ndarray, K_bar: np.ndarray,
     out[qp.z_parts["u"]] = np.vstack([pr["u"][1:], u_term]).reshape(-1)
     out[qp.z_parts["x0"]] = pr["x"][1]
     return out
+
+
+def typical_theta(art: Artifact, qp: ParametricQP) -> np.ndarray:
+    """A parameter of typical size: a quarter of each component's half-range.
+
+    OSQP scales the cost by ``1/max(mean column norm of P, |q|_inf)`` at setup, and embedded
+    code keeps that scaling, so the setup must see a q of the size the solves will see (with
+    q = 0 the drone's P_N reached max_iter five times as often). Ranges: x ∈ X, d ∈ D_s and
+    a reference in C·X (the output box of X).
+    """
+    def half_range(P: Polytope) -> np.ndarray:
+        E = np.eye(P.dim)
+        return 0.5 * (P.support(E) + P.support(-E))
+
+    X, D_s = art.X, art.sets["D_s"]
+    out_box = np.abs(art.C) @ half_range(X)
+    ranges = {"x": half_range(X), "d_hat": half_range(D_s), "d_f": half_range(D_s),
+              "r": out_box, "r_f": out_box}
+    theta = np.zeros(qp.n_theta)
+    for name, part in qp.theta_parts.items():
+        theta[part] = 0.25 * ranges[name]
+    return theta
 
 
 def backoff_vector(qp: ParametricQP, delta: float) -> np.ndarray:

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apc_codegen import qp as Q
 from apc_codegen.binding import GeneratedController, build, write_trajectory
 from apc_codegen.codegen import TEMPLATES, CodegenOptions, generate
-from apc_codegen.controller import ApcController
+from apc_codegen.controller import ApcController, solve_with_qpsolvers
 from apc_codegen.sim import scenario, simulate
 
 GUARD = Path(__file__).parent / "c" / "alloc_guard.c"
@@ -38,7 +39,7 @@ def generated(arts, tmp_path_factory):
 
 def test_every_template_is_rendered_with_a_do_not_edit_line(generated, arts):
     folder, art = generated("paper_example", "osqp"), arts["paper_example"]
-    for _, output in TEMPLATES:
+    for _, output, _ in TEMPLATES:
         head = (folder / output).read_text().splitlines()[0]
         assert "Do not edit: generated from templates/" in head, output
         assert art.hash[:16] in head
@@ -129,9 +130,9 @@ def run_both(art, folder, sc, backend):
     return rows
 
 
-# OSQP stops at eps 1e-5; on P_N that moves u by up to a few 1e-4 from the optimum of the
-# same backed-off QP (and d̂ integrates the difference). DAQP is exact to its tolerances.
-TOL = {"osqp": 1e-3, "daqp": 1e-5}
+# DAQP is exact to its tolerances; OSQP's polished solutions are too (every step of fig7 is
+# polished), and the static QPs stop at eps 1e-8.
+TOL = {"osqp": 1e-5, "daqp": 1e-5}
 
 
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])
@@ -158,6 +159,40 @@ def test_drone_daqp_equals_python_with_no_unsolved_step(generated, arts):
     assert all(r[2]["p_n"]["solved"] for r in rows)
     worst = max(float(np.max(np.abs(u_c - u_py))) for u_c, u_py, *_ in rows)
     assert worst <= 1e-3, worst
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend):
+    """The C controller flies drone-random (2400 steps); at every step its input equals the
+    exact solution (DAQP from Python, primal_tol 1e-11) of the same backed-off P_N at the C controller's own
+    θ = (x, d_f⁰, r_f⁰). OSQP: every P_N solved, and on the steps it polished (the exact
+    solution on OSQP's active set, verified) exact too; on the rest eps 1e-5 of ADMM moves u
+    along the Hessian's soft direction, within the certified rows the C code checks."""
+    art = arts["drone"]
+    sc = scenario("drone-random", art)
+    qp = Q.backed_off(Q.p_n(art), CodegenOptions.from_artifact(art, backend=backend).backoff)
+    c = GeneratedController(generated("drone", backend), sc.z0)
+    x = sc.x0.astype(float).copy()
+    errors, polished, unsolved, fallbacks = [], [], 0, 0
+    for k in range(sc.steps):
+        u, info = c.step(x, sc.r[k])
+        unsolved += not info["p_n"]["solved"]
+        fallbacks += info["fallback"]
+        theta = np.r_[x, info["d_f"], info["r_f"]]
+        exact = Q.decode(qp, solve_with_qpsolvers(qp, theta, "daqp", primal_tol=1e-11))
+        u_exact = art.K @ (x - exact["x"][0]) + exact["u"][0]
+        errors.append(float(np.max(np.abs(u - u_exact))))
+        polished.append(info["p_n"]["polished"])
+        x = art.A @ x + art.B @ u + art.Bd @ sc.d[k]
+    c.close()
+    errors, polished = np.array(errors), np.array(polished)
+    assert sc.steps >= 2000 and unsolved == 0 and fallbacks == 0
+    if backend == "daqp":
+        assert errors.max() <= 1e-6, errors.max()
+    else:
+        assert polished.mean() >= 0.95, polished.mean()
+        assert errors[polished].max() <= 1e-6, errors[polished].max()
+        assert errors.max() <= 5e-2, errors.max()
 
 
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])

@@ -94,3 +94,26 @@ def test_shifted_candidate_is_feasible(qps, art):
         x_next = art.A @ theta[:2] + art.B @ u + art.Bd @ d
         # d_f, r_f may move arbitrarily: they enter the cost only (Remark 14).
         assert qp.violation(z_next, np.r_[x_next, [-0.4, 0.8], [-1.0, 1.0]]) <= 1e-7
+
+
+def test_dropped_rows_of_the_drone_p_n_are_implied(drone_design):
+    """P_N keeps the rows no other θ-independent rows imply: 71 of 144 on the drone. Random
+    points of the reduced feasible set (vertices found by DAQP for random costs) satisfy
+    every dropped row, and the reduced and the full QP have the same solutions."""
+    art = drone_design.artifact()
+    full, reduced = Q._tube_mpc(art, estimate_in_model=False), Q.p_n(art)
+    assert (full.n_con, reduced.n_con) == (144, 71)
+    assert reduced.row_parts["tube"] == full.row_parts["tube"]      # θ-dependent: all kept
+    rng = np.random.default_rng(3)
+    hover = np.zeros(full.n_theta)
+    for _ in range(30):
+        theta = hover + np.r_[rng.uniform(-0.3, 0.3, art.n), np.zeros(art.nd + art.p)]
+        q = rng.normal(size=full.n_var) * 1e3        # a vertex far out in a random direction
+        lin = Q.ParametricQP("lin", 1e-6 * sp.eye(full.n_var, format="csc"), reduced.A,
+                             q, np.zeros((full.n_var, full.n_theta)), reduced.l0, reduced.Gl,
+                             reduced.u0, reduced.Gu)
+        z = solve_with_qpsolvers(lin, theta, "daqp")
+        assert full.violation(z, theta) <= 1e-7
+        z_full = solve_with_qpsolvers(full, theta, "daqp")
+        z_red = solve_with_qpsolvers(reduced, theta, "daqp")
+        np.testing.assert_allclose(z_red, z_full, atol=1e-7)
