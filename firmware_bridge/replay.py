@@ -1,9 +1,12 @@
-"""Replay a MAVLink log: the controller open loop over the recorded vehicle state.
+"""Replay a flight log: the controller open loop over the recorded vehicle state.
 
 ``apc replay build/flight.tlog --design generated/drone --json``
+``apc replay log_12_2026-12-14.ulg --design generated/drone --reference 0 1.6``
 
-1. The tlog is read with pymavlink (``mavutil.mavlink_connection``), keeping the autopilot's
-   LOCAL_POSITION_NED and ATTITUDE and the bridge's SET_ATTITUDE_TARGET in file order.
+1. A tlog is read with pymavlink (``mavutil.mavlink_connection``), keeping the autopilot's
+   LOCAL_POSITION_NED and ATTITUDE and the bridge's SET_ATTITUDE_TARGET in file order. A PX4
+   ULog (``.ulg``, what a real vehicle's SD card holds) is read with pyulog: the topics
+   ``vehicle_local_position`` and ``vehicle_attitude`` give the same state.
 2. Open loop: the state is resampled to the design's rate (30 Hz) by linear interpolation on
    the vehicle's ``time_boot_ms`` and the controller is stepped on every sample inside X (it is
    reset at the first one; the ground is outside X); the per-module times and fallbacks are
@@ -26,6 +29,8 @@ from types import SimpleNamespace
 
 import numpy as np
 from pymavlink import mavutil
+from pyulog import ULog
+from pyulog.exceptions import ULogException
 
 from .controllers import CONTROLLER_KINDS, MODULES, make_controller
 from .guidance import ThrustCurve
@@ -33,7 +38,7 @@ from .physics import euler_from_quaternion
 from .records import companion_paths, load_steps
 from .state import StateConfig, StateMap
 
-__all__ = ["Flight", "read_tlog", "open_loop", "regression", "replay", "add_parsers",
+__all__ = ["Flight", "read_tlog", "read_ulog", "read_log", "open_loop", "regression", "replay", "add_parsers",
            "cmd_replay", "main", "TOLERANCE"]
 
 #: Largest difference of a recomputed setpoint from the recorded one (float32 on the wire).
@@ -80,6 +85,58 @@ def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
     finally:
         conn.close()
     return flight
+
+
+#: PX4 topics a ULog replay needs, and the fields read from each.
+ULOG_TOPICS = {"vehicle_local_position": ("x", "y", "z", "vx", "vy", "vz"),
+               "vehicle_attitude": ("q[0]", "q[1]", "q[2]", "q[3]")}
+
+
+def read_ulog(path: str | Path) -> Flight:
+    """Read a PX4 ULog with pyulog: ``vehicle_local_position`` and ``vehicle_attitude``.
+
+    The samples become message-like records (``time_boot_ms`` from PX4's microsecond
+    timestamps, NED position and velocity; roll, pitch, yaw from the quaternion), so the
+    open loop treats them like a tlog's. A ULog has no bridge setpoints to compare with.
+
+    Raises
+    ------
+    ValueError
+        If the log lacks one of :data:`ULOG_TOPICS` or one of its fields.
+    """
+    try:
+        log = ULog(str(path), message_name_filter_list=list(ULOG_TOPICS))
+    except ULogException as exc:
+        raise ValueError(f"{path}: not a readable ULog ({exc})") from None
+    data = {}
+    for topic, fields in ULOG_TOPICS.items():
+        try:
+            d = log.get_dataset(topic).data
+        except (KeyError, IndexError, ValueError):
+            raise ValueError(f"{path}: the ULog has no {topic} topic (logged topics: "
+                             f"{sorted({x.name for x in log.data_list})})") from None
+        missing = [f for f in ("timestamp", *fields) if f not in d]
+        if missing:
+            raise ValueError(f"{path}: {topic} lacks the fields {missing}")
+        data[topic] = d
+    pos, att = data["vehicle_local_position"], data["vehicle_attitude"]
+    flight = Flight(counts={topic: int(len(d["timestamp"])) for topic, d in data.items()})
+    flight.positions = [SimpleNamespace(time_boot_ms=int(t // 1000), **{k: float(pos[k][i])
+                                        for k in ULOG_TOPICS["vehicle_local_position"]})
+                        for i, t in enumerate(pos["timestamp"])]
+    quats = np.column_stack([att[f] for f in ULOG_TOPICS["vehicle_attitude"]])
+    flight.attitudes = [SimpleNamespace(time_boot_ms=int(t // 1000),
+                                        **dict(zip(("roll", "pitch", "yaw"),
+                                                   euler_from_quaternion(q))))
+                        for t, q in zip(att["timestamp"], quats)]
+    return flight
+
+
+def read_log(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
+    """A tlog (pymavlink) or, by its ``.ulg`` suffix, a PX4 ULog (pyulog)."""
+    if Path(path).suffix.lower() == ".ulg":
+        return read_ulog(path)
+    return read_tlog(path, autopilot, bridge)
 
 
 def _resample(flight: Flight, ts: float) -> tuple[np.ndarray, list, list]:
@@ -129,11 +186,16 @@ def _reference_fn(steps, reference: np.ndarray):
     return r_at
 
 
-def open_loop(flight: Flight, controller, state_map: StateMap, reference_fn) -> dict:
-    """Run ``controller`` over the resampled state from the first sample inside X."""
+def open_loop(flight: Flight, controller, state_map: StateMap, reference_fn,
+              keep_inputs: bool = False) -> dict:
+    """Run ``controller`` over the resampled state from the first sample inside X.
+
+    With ``keep_inputs`` the report also holds every computed input (``"u"``, one row per
+    step), e.g. to compare two logs of the same flight.
+    """
     art = controller.art
     grid, pos, att = _resample(flight, art.ts)
-    times, fallbacks, unsolved, started = [], 0, 0, False
+    times, inputs, fallbacks, unsolved, started = [], [], 0, 0, False
     for t, p, a in zip(grid, pos, att):
         st = state_map.build(p, a)
         if not np.all(art.X.A @ st.x <= art.X.b):
@@ -143,13 +205,17 @@ def open_loop(flight: Flight, controller, state_map: StateMap, reference_fn) -> 
             started = True
         step = controller.step(st.x, reference_fn(t))
         times.append(step.modules_us)
+        inputs.append(np.array(step.u, float))
         fallbacks += step.fallback
         unsolved += step.no_solution
-    return {"samples": int(grid.size), "steps": len(times),
-            "outside_x": int(grid.size) - len(times),
-            "fallback_steps": int(fallbacks), "no_solution_steps": int(unsolved),
-            "modules_us": _module_stats(times),
-            "duration_s": float(grid[-1] - grid[0]) if grid.size else 0.0}
+    report = {"samples": int(grid.size), "steps": len(times),
+              "outside_x": int(grid.size) - len(times),
+              "fallback_steps": int(fallbacks), "no_solution_steps": int(unsolved),
+              "modules_us": _module_stats(times),
+              "duration_s": float(grid[-1] - grid[0]) if grid.size else 0.0}
+    if keep_inputs:
+        report["u"] = np.array(inputs).reshape(-1, art.m)
+    return report
 
 
 def _setpoint_values(msg) -> tuple[float, float]:
@@ -197,7 +263,7 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     Parameters
     ----------
     log : path
-        The tlog.
+        The tlog, or a PX4 ULog (``.ulg``).
     design : path
         Generated controller folder (the one the flight used, for the regression).
     controller : str, optional
@@ -216,7 +282,7 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     steps = load_steps(steps_path) if steps_path.exists() else None
     cfg = steps[2]["config"] if steps else {}
     kind = controller or cfg.get("controller", "c")
-    flight = read_tlog(log, autopilot, (cfg.get("system_id", 255), cfg.get("component_id", 191)))
+    flight = read_log(log, autopilot, (cfg.get("system_id", 255), cfg.get("component_id", 191)))
     ctrl = make_controller(kind, design)
     vehicle = ctrl.art.extra.get("vehicle", {})
     hover, g = float(vehicle.get("hover_altitude", 0.0)), float(vehicle.get("g", 9.8))
@@ -224,7 +290,7 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
                                         cfg.get("accel_filter_s", 0.3)))
     ref = np.array([0.0, 0.0]) if reference is None else \
         np.array([reference[0], -(reference[1] - hover)])
-    report = {"tlog": str(log), "controller": kind, "design": ctrl.art.name,
+    report = {"log": str(log), "controller": kind, "design": ctrl.art.name,
               "messages": flight.counts,
               "open_loop": open_loop(flight, ctrl, smap(), _reference_fn(steps, ref))}
     report["regression"] = None
@@ -244,7 +310,7 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
 
 def add_parsers(subparsers) -> argparse.ArgumentParser:
     """Add the ``replay`` subcommand to an ``argparse`` subparsers object."""
-    p = subparsers.add_parser("replay", help="run the controller open loop over a tlog",
+    p = subparsers.add_parser("replay", help="run the controller open loop over a tlog or ULog",
                               description=__doc__.splitlines()[0])
     _add_arguments(p)
     p.set_defaults(func=cmd_replay)
@@ -252,7 +318,8 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", help="a tlog (the bridge's --log, or any MAVLink telemetry log)")
+    p.add_argument("log", help="a tlog (the bridge's --log, or any MAVLink telemetry log) or a "
+                               "PX4 ULog (.ulg)")
     p.add_argument("--design", default="generated/drone", help="generated controller folder")
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
                    help="default: the one the log was flown with (else c)")
@@ -268,8 +335,12 @@ def cmd_replay(args) -> int:
     if not Path(args.log).is_file():
         print(f"apc replay: error: no such log {args.log}", file=sys.stderr)
         return 2
-    report = replay(args.log, args.design, args.controller, args.reference,
-                    (args.target_system, args.target_component))
+    try:
+        report = replay(args.log, args.design, args.controller, args.reference,
+                        (args.target_system, args.target_component))
+    except ValueError as exc:
+        print(f"apc replay: error: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(report, indent=1))
     else:

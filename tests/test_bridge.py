@@ -32,12 +32,17 @@ from firmware_bridge import bridge as bridge_cli
 from firmware_bridge import mock_vehicle as mock_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
+from firmware_bridge.controllers import make_controller
 from firmware_bridge.demo import run_demo
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
 from firmware_bridge.missions import BUILTIN_MISSIONS, MissionError, load_mission
 from firmware_bridge.mock_vehicle import MockConfig, MockVehicle, parse_signing_key
-from firmware_bridge.replay import replay
+from firmware_bridge.physics import quaternion_from_euler
+from firmware_bridge.replay import open_loop, read_tlog, read_ulog, replay
+from firmware_bridge.state import StateConfig, StateMap
+
+from .ulog_writer import write_ulog
 
 LOOPBACK = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -246,6 +251,43 @@ def test_replay_reproduces_the_recorded_setpoints(middle, generated):
     ol = report["open_loop"]
     assert ol["steps"] > 1000 and ol["no_solution_steps"] == 0
     assert ol["modules_us"]["step"]["p50"] > 0
+
+
+def test_a_ulog_of_the_flight_replays_like_its_tlog(middle, generated, tmp_path):
+    """The same flight as a PX4 ULog (vehicle_local_position, vehicle_attitude at their
+    recorded times, as PX4 logs them) gives the same open-loop inputs as the tlog."""
+    flight = read_tlog(middle.log)
+    pos_fields = [("uint64_t", "timestamp")] + [("float", k) for k in
+                                                ("x", "y", "z", "vx", "vy", "vz")]
+    pos_rows = [(m.time_boot_ms * 1000, m.x, m.y, m.z, m.vx, m.vy, m.vz)
+                for m in flight.positions]
+    att_rows = [(m.time_boot_ms * 1000, *quaternion_from_euler(m.roll, m.pitch, m.yaw))
+                for m in flight.attitudes]
+    ulg = write_ulog(tmp_path / "flight.ulg", {
+        "vehicle_local_position": (pos_fields, pos_rows),
+        "vehicle_attitude": ([("uint64_t", "timestamp"), ("float[4]", "q")], att_rows)})
+    from_ulog = read_ulog(ulg)
+    assert from_ulog.counts == {"vehicle_local_position": len(pos_rows),
+                                "vehicle_attitude": len(att_rows)}
+    reference = np.array([-1.0, 0.4])        # (p_y, -(altitude - hover)): hold A
+
+    def inputs(f):
+        ctrl = make_controller("c", generated)
+        vehicle = ctrl.art.extra["vehicle"]
+        smap = StateMap(StateConfig(vehicle["hover_altitude"], vehicle["g"]))
+        try:
+            return open_loop(f, ctrl, smap, lambda t: reference, keep_inputs=True)
+        finally:
+            ctrl.close()
+
+    a, b = inputs(flight), inputs(from_ulog)
+    assert a["steps"] > 1000 and a["steps"] == b["steps"]
+    np.testing.assert_allclose(b["u"], a["u"], atol=1e-5)
+    report = replay(ulg, generated, reference=(-1.0, 2.0))
+    assert report["regression"] is None and report["open_loop"]["steps"] == a["steps"]
+    (tmp_path / "bad.ulg").write_bytes(b"not a log")
+    with pytest.raises(ValueError, match="not a readable ULog"):
+        read_ulog(tmp_path / "bad.ulg")
 
 
 def test_cli_glue_parses_the_issue_commands(middle, generated, capsys):
