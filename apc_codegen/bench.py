@@ -28,7 +28,8 @@ from .controller import OsqpSolver
 from .design import artifact_from_dict
 from .sim import random_scenario
 
-__all__ = ["record_trajectory", "run_harness", "module_stats", "peers", "bench", "machine"]
+__all__ = ["record_trajectory", "run_harness", "module_stats", "peers", "daqp_ratio", "bench",
+           "machine"]
 
 MODULES = {"observer": "t_observer_us", "reference": "t_reference_us",
            "controller": "t_controller_us", "step": "t_step_us"}
@@ -186,6 +187,23 @@ def peers(qps: dict, thetas: dict, step_p50_us: float) -> list[dict]:
     return rows
 
 
+def daqp_ratio(folder: Path, traj_file: Path, qps: dict, thetas: dict, rounds: int = 3) -> dict:
+    """Our step p50 over DAQP's own solve time (p50 of the sum over the three QPs per step).
+
+    The two are timed in alternation, ``rounds`` times, and the median ratio is reported:
+    this machine's speed drifts by up to 1.7x within a minute, so one ratio of two timings
+    taken a minute apart would measure the drift.
+    """
+    ratios = []
+    for _ in range(rounds):
+        step = module_stats(run_harness(folder, traj_file, repeats=2))["step"]["p50_us"]
+        internal = np.zeros(len(thetas["p_n"]))
+        for name, qp in qps.items():
+            internal += [_solve_daqp(qp, theta)[1] for theta in thetas[name]]
+        ratios.append(step / (float(np.median(internal)) * 1e6))
+    return {"rounds": ratios, "median": float(np.median(ratios))}
+
+
 def machine() -> dict:
     """Where the figures were measured."""
     model = ""
@@ -221,6 +239,7 @@ def bench(folder: str | Path, steps: int = 10000, with_peers: bool = False,
     if with_peers:
         qps = {"p_d": Q.p_d(art), "p_r": Q.p_r(art), "p_n": Q.p_n(art)}
         result["peers"] = peers(qps, _thetas(traj), modules["step"]["p50_us"])
+        result["step_over_daqp"] = daqp_ratio(folder, traj_file, qps, _thetas(traj))
     from .bench_plots import write_histograms
     result["figures"] = [str(p) for p in write_histograms(rows, result, out)]
     (out / "bench.json").write_text(json.dumps(result, indent=1) + "\n")

@@ -34,5 +34,7 @@ def test_bench_reports_every_module_and_every_installed_peer(folder, tmp_path):
         assert row["failures"] == 0 and row["objective_gap"] < 1e-6, row
     daqp = next(r for r in result["peers"] if r["solver"] == "daqp")
     assert daqp["internal_p50_us"] > 0 and np.isfinite(daqp["ratio_to_step"])
+    ratio = result["step_over_daqp"]
+    assert len(ratio["rounds"]) == 3 and ratio["median"] == np.median(ratio["rounds"]) > 0
     assert (tmp_path / "histogram.png").stat().st_size > 10000
     assert (tmp_path / "bench.json").exists()
