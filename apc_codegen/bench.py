@@ -75,11 +75,14 @@ def module_stats(rows: list[dict]) -> dict:
         last = [r for r in rows if r["repeat"] == reps[-1]]
         if module in ITERS:
             it = [r[ITERS[module]] for r in last]
-            st = "st_" + ITERS[module][3:]
-            stats.update(iters_p50=_pct(it, 50), iters_max=float(max(it)),
-                         unsolved=int(sum(r[st] != 1 for r in last)))
+            solved = "ok_" + ITERS[module][3:]
+            stats.update(iters_p50=_pct(it, 50), iters_p99=_pct(it, 99),
+                         iters_max=float(max(it)),
+                         unsolved=int(sum(r[solved] != 1 for r in last)))
+            if module == "controller":
+                stats["polished"] = int(sum(r["pol_pn"] for r in last))
         else:
-            stats.update(iters_p50=None, iters_max=None,
+            stats.update(iters_p50=None, iters_p99=None, iters_max=None,
                          unsolved=int(sum(r["fallback"] for r in last)))
         out[module] = stats
     return out

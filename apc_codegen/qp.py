@@ -43,8 +43,9 @@ INF = 1e30
 #: :func:`typical_theta`) none did, but a few steps in 10⁴ still need 2000-4000 iterations:
 #: max_iter is set by the 33 ms budget instead (10⁴ iterations of the drone's P_N take about
 #: 12 ms in C here). eps 1e-5 leaves |u - u*| up to 1e-2 along the Hessian's soft direction
-#: (x̄(0)_v and x_s_v together); the C backend therefore polishes every solved QP on the
-#: active set OSQP found and keeps the exact solution when it verifies (~98 % of the steps).
+#: (x̄(0)_v and x_s_v together). The C backend therefore runs OSQP in chunks of the adaptive-
+#: rho interval and polishes after each one: the exact solution on the active set OSQP points
+#: to is kept as soon as it verifies (~98 % of the drone's steps; p99 350 iterations, not 660).
 EMBEDDED_OSQP_SETTINGS = dict(
     rho=0.1, sigma=1e-6, alpha=1.6, adaptive_rho=1, adaptive_rho_interval=50,
     polishing=False, scaling=10, eps_abs=1e-5, eps_rel=1e-5, max_iter=10000,
