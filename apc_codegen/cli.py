@@ -132,10 +132,17 @@ def cmd_bench(args) -> int:
         for module, st in result["modules"].items():
             print(f"  {module:<11} p50 {st['p50_us']:8.2f} µs  p99 {st['p99_us']:8.2f} µs  "
                   f"max {st['max_us']:9.2f} µs  unsolved {st['unsolved']}")
+        if result["backend"] == "osqp":
+            print(f"  P_N polished on {result['modules']['controller']['polished']} of "
+                  f"{result['steps']} steps")
         for row in result["peers"]:
             t = row["internal_p50_us"]
             print(f"  {row['solver']:<12} internal p50 {'—' if t is None else f'{t:9.2f} µs'}"
                   f"  wall p50 {row['wall_p50_us']:9.2f} µs  failures {row['failures']}")
+        if "step_over_daqp" in result:
+            ratio = result["step_over_daqp"]
+            print(f"  step / DAQP's own solve time: {ratio['median']:.2f}x (median of "
+                  + ", ".join(f"{r:.2f}" for r in ratio["rounds"]) + ")")
         print(f"  figures: {', '.join(result['figures'])}")
     return 0
 

@@ -27,7 +27,8 @@ from .polytope import LP_TOL, Polytope, lp_max
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "backed_off",
            "backoff_vector", "steady_map",
-           "conventional_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF", "EMBEDDED_OSQP_SETTINGS"]
+           "conventional_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF",
+           "EMBEDDED_OSQP_SETTINGS"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
 INF = 1e30
@@ -37,15 +38,16 @@ INF = 1e30
 #: interval (mode 2 refactors the KKT matrix in place; there is no timer to derive it from).
 #: Why: on the drone, the steps right after a large reference jump end at a vertex whose
 #: active rows (two adjacent tube facets, Ū at i = 0..2, one Θ row, two D_s rows) are nearly
-#: dependent in the P⁻¹ metric: A_act P⁻¹ A_actᵀ has a condition number of 2e7 (5e4 after the
-#: best diagonal scaling) and multipliers from 1e2 to 3e4. With a fixed rho, 2 % of the
+#: dependent in the P⁻¹ metric: A_act P⁻¹ A_actᵀ has a condition number of 2e7 (5e4 after
+#: the best diagonal scaling) and multipliers from 1e2 to 3e4. With a fixed rho, 2 % of the
 #: drone-random steps reached max_iter; with this interval (and the cost scaling set up at
 #: :func:`typical_theta`) none did, but a few steps in 10⁴ still need 2000-4000 iterations:
 #: max_iter is set by the 33 ms budget instead (10⁴ iterations of the drone's P_N take about
 #: 12 ms in C here). eps 1e-5 leaves |u - u*| up to 1e-2 along the Hessian's soft direction
 #: (x̄(0)_v and x_s_v together). The C backend therefore runs OSQP in chunks of the adaptive-
 #: rho interval and polishes after each one: the exact solution on the active set OSQP points
-#: to is kept as soon as it verifies (~98 % of the drone's steps; p99 350 iterations, not 660).
+#: to is kept as soon as it verifies (92-98 % of the drone's steps; p99 300 iterations, not
+#: 660).
 EMBEDDED_OSQP_SETTINGS = dict(
     rho=0.1, sigma=1e-6, alpha=1.6, adaptive_rho=1, adaptive_rho_interval=50,
     polishing=False, scaling=10, eps_abs=1e-5, eps_rel=1e-5, max_iter=10000,
@@ -297,8 +299,9 @@ def unimplied_rows(qp: ParametricQP) -> np.ndarray:
     still kept, to :data:`~apc_codegen.polytope.LP_TOL`; rows are tested in order, each
     against the ones kept so far, so a set of duplicates keeps exactly one. θ-dependent rows
     (the tube) are always kept and take no part in the test, so what is dropped is implied
-    whatever θ is. On the drone that is 73 of P_N's 144 rows: Θ's rows on x̄(N) that Ū and
-    X̄ already bound, and D_s rows Θ covers.
+    whatever θ is. On the drone that is 73 of P_N's 144 rows, all of them Θ's (103 -> 30):
+    Θ is irredundant in its own space, but through the condensed dynamics most of its rows are
+    implied by X̄ and Ū on the predicted states and inputs and by D_s.
     """
     A = qp.A.toarray()
     fixed = ~(np.any(qp.Gl != 0, axis=1) | np.any(qp.Gu != 0, axis=1))

@@ -237,7 +237,8 @@ class Bridge:
         self.g = float(vehicle.get("g", 9.8))
         self.period = float(self.art.ts)
         self.tlog = TlogWriter(config.log) if config.log else None
-        self.port = UdpPort(Endpoint.parse(config.connect, config.allow_remote), config.system_id, config.component_id,
+        self.port = UdpPort(Endpoint.parse(config.connect, config.allow_remote),
+                            config.system_id, config.component_id,
                             config.autopilot, config.signing_key, tap=self.tlog)
         self.telemetry = Telemetry(config.system_id)
         self.clock = LockstepClock(self.period) if config.lockstep else RealTimeClock(self.period)
@@ -824,7 +825,8 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
 
 
 def _config(args) -> BridgeConfig:
-    return BridgeConfig(connect=args.connect, allow_remote=args.allow_remote, design=args.design, mission=args.mission,
+    return BridgeConfig(connect=args.connect, allow_remote=args.allow_remote,
+                        design=args.design, mission=args.mission,
                         duration_scale=args.duration_scale, controller=args.controller,
                         log=args.log, hover_thrust=args.hover_thrust,
                         thrust_model_factor=args.thrust_model_factor,

@@ -38,7 +38,8 @@ from .physics import euler_from_quaternion
 from .records import companion_paths, load_steps
 from .state import StateConfig, StateMap
 
-__all__ = ["Flight", "read_tlog", "read_ulog", "read_log", "open_loop", "regression", "replay", "add_parsers",
+__all__ = ["Flight", "read_tlog", "read_ulog", "read_log", "open_loop", "regression", "replay",
+           "add_parsers",
            "cmd_replay", "main", "TOLERANCE"]
 
 #: Largest difference of a recomputed setpoint from the recorded one (float32 on the wire).

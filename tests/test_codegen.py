@@ -164,10 +164,11 @@ def test_drone_daqp_equals_python_with_no_unsolved_step(generated, arts):
 @pytest.mark.parametrize("backend", ["daqp", "osqp"])
 def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend):
     """The C controller flies drone-random (2400 steps); at every step its input equals the
-    exact solution (DAQP from Python, primal_tol 1e-11) of the same backed-off P_N at the C controller's own
-    θ = (x, d_f⁰, r_f⁰). OSQP: every P_N solved, and on the steps it polished (the exact
-    solution on OSQP's active set, verified) exact too; on the rest eps 1e-5 of ADMM moves u
-    along the Hessian's soft direction, within the certified rows the C code checks."""
+    exact solution (DAQP from Python, primal_tol 1e-11) of the same backed-off P_N at the C
+    controller's own θ = (x, d_f⁰, r_f⁰). OSQP: every P_N solved, and on the steps it
+    polished (the exact solution on OSQP's active set, verified) exact too; on the rest eps
+    1e-5 of ADMM moves u along the Hessian's soft direction, within the certified rows the C
+    code checks."""
     art = arts["drone"]
     sc = scenario("drone-random", art)
     qp = Q.backed_off(Q.p_n(art), CodegenOptions.from_artifact(art, backend=backend).backoff)
