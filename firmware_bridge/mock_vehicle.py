@@ -908,9 +908,9 @@ class MockVehicle:
                    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
                    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
                    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-                   | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-                   | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
-        health = sensors if self.ready else sensors & ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
+                   | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+        # Like PX4 (SYS_STATUS.hpp): the pre-arm bit lives in the health field only.
+        health = sensors | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if self.ready else 0)
         self.mav.sys_status_send(sensors, sensors, health, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
 
     def _send_extended_sys_state(self) -> None:

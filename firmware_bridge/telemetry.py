@@ -93,14 +93,14 @@ class Telemetry:
 
     @property
     def prearm_ok(self) -> bool:
-        """The pre-arm check bit of the newest SYS_STATUS is present, enabled and healthy."""
+        """The pre-arm check bit of the newest SYS_STATUS is healthy.
+
+        PX4 reports MAV_SYS_STATUS_PREARM_CHECK in ``onboard_control_sensors_health`` only,
+        never in present or enabled (its ``SYS_STATUS.hpp``), so only the health field counts.
+        """
         st = self.sys_status
-        bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        if st is None or not st.msg.onboard_control_sensors_present & bit:
-            return False
-        m = st.msg
-        return bool(m.onboard_control_sensors_enabled & bit
-                    and m.onboard_control_sensors_health & bit)
+        return bool(st is not None
+                    and st.msg.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
     @property
     def on_ground(self) -> bool:

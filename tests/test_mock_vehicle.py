@@ -291,7 +291,9 @@ def test_prearm_bit_becomes_healthy(fly):
     vehicle, client = fly(speed_factor=4.0)
     bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
     first = client.wait("SYS_STATUS")
-    assert first.onboard_control_sensors_present & bit and first.onboard_control_sensors_enabled & bit
+    # Like PX4: the bit is never present or enabled, only healthy once the checks pass.
+    assert not first.onboard_control_sensors_present & bit
+    assert not first.onboard_control_sensors_enabled & bit
     assert not first.onboard_control_sensors_health & bit              # t = 0: not ready yet
     healthy = client.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health & bit)
     assert healthy is not None
