@@ -56,11 +56,12 @@ def _info_struct(real, nx: int, nu: int, nd: int, ny: int):
     class Info(ctypes.Structure):
         _fields_ = [("p_d", QpInfo), ("p_r", QpInfo), ("p_n", QpInfo),
                     ("fallback", ctypes.c_int), ("fallback_count", ctypes.c_int),
+                    ("saturated", ctypes.c_int),
                     ("t_observer_us", ctypes.c_double), ("t_reference_us", ctypes.c_double),
                     ("t_controller_us", ctypes.c_double), ("t_step_us", ctypes.c_double),
                     ("d_hat", real * nd), ("d_f", real * nd), ("r_f", real * ny),
                     ("x_bar0", real * nx), ("u_bar0", real * nu), ("x_s", real * nx),
-                    ("u_s", real * nu)]
+                    ("u_s", real * nu), ("u_unsat", real * nu), ("input_excess", real)]
     return Info
 
 
@@ -111,19 +112,25 @@ class GeneratedController:
             raise ValueError(f"bad max_iter {max_iter}")
 
     def step(self, x, r):
-        """One control step: returns ``(u, info)`` with info a dict of arrays and numbers."""
+        """One control step: returns ``(u, info)`` with info a dict of arrays and numbers.
+
+        ``u`` lies in U (saturated in C); ``info["u_unsat"]`` is the control law (12) before
+        the saturation, ``info["saturated"]`` and ``info["input_excess"]`` how far it was
+        outside U (see :mod:`apc_codegen.saturation`).
+        """
         u = (self.real * self.nu)()
         info = self.Info()
         rc = self.lib.apc_step(self.state, self._vec(x, self.nx), self._vec(r, self.ny), u,
                                ctypes.byref(info))
-        out = {"rc": rc, "fallback": bool(info.fallback), "fallback_count": info.fallback_count}
+        out = {"rc": rc, "fallback": bool(info.fallback), "fallback_count": info.fallback_count,
+               "saturated": bool(info.saturated), "input_excess": float(info.input_excess)}
         for qp in ("p_d", "p_r", "p_n"):
             q = getattr(info, qp)
             out[qp] = {"solved": bool(q.solved), "status": q.status, "iterations": q.iterations,
                        "polished": bool(q.polished)}
         for key in ("t_observer_us", "t_reference_us", "t_controller_us", "t_step_us"):
             out[key] = getattr(info, key)
-        for key in ("d_hat", "d_f", "r_f", "x_bar0", "u_bar0", "x_s", "u_s"):
+        for key in ("d_hat", "d_f", "r_f", "x_bar0", "u_bar0", "x_s", "u_s", "u_unsat"):
             out[key] = np.array(getattr(info, key)[:], float)
         return np.array(u[:], float), out
 

@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from . import qp as Q
 from .design import Artifact
 from .errors import DesignFileError
+from .saturation import InputSaturation
 
 __all__ = ["CodegenOptions", "TEMPLATES", "generate", "template_dir"]
 
@@ -257,6 +258,7 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
     L, A, B, Bd = art.L, art.A, art.B, art.Bd
     A_csc = pn.A.tocsc()
     maps = {k: _c_array(pn.maps[k][0]) for k in ("x[1]", f"x[{art.N}]", "x_s", "u_s")}
+    sat = InputSaturation(art.U)
     return {
         "name": art.name, "hash": art.hash, "osqp_version": osqp.__version__,
         "daqp_version": DAQP_VERSION, "backend": opts.backend,
@@ -275,7 +277,16 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
         "pn_Ai": "{" + ", ".join(map(str, A_csc.indices)) + "}",
         "pn_Ax": _c_array(A_csc.data), "pn_nnz": int(A_csc.nnz),
         "pn_backoff": _c_array(Q.backoff_vector(Q.p_n(art), opts.backoff)),
+        **_input_set_context(sat),
     }
+
+
+def _input_set_context(sat: InputSaturation) -> dict:
+    """U for the saturation of the applied input: its box, or its rows (a general polytope)."""
+    if sat.is_box:
+        return {"u_box": True, "u_lo": _c_array(sat.box[0]), "u_hi": _c_array(sat.box[1])}
+    return {"u_box": False, "u_rows": int(sat.A.shape[0]), "u_A": _c_array(sat.A),
+            "u_b": _c_array(sat.b)}
 
 
 def render_templates(context: dict, out: Path) -> list[Path]:

@@ -16,6 +16,7 @@ import scipy.sparse as sp
 
 from . import qp as Q
 from .design import Artifact
+from .saturation import InputSaturation
 
 __all__ = ["QpResult", "OsqpSolver", "solve_with_qpsolvers", "ApcController",
            "ConventionalController", "CONTROLLERS", "make_controller"]
@@ -84,10 +85,19 @@ class StepInfo:
     fallback: bool = False
     infeasible: bool = False
     nominal: dict = field(default_factory=dict)
+    #: ``u`` is the applied input, always in U; ``u_unsat`` the control law before the
+    #: saturation to U, ``input_excess`` how far it lay outside U (0 inside; see
+    #: :mod:`apc_codegen.saturation`), ``saturated`` whether it did.
+    u_unsat: np.ndarray | None = None
+    saturated: bool = False
+    input_excess: float = 0.0
 
 
 class ApcController:
-    """Algorithm 1: DOB (4), P_d (7), P_r (10), P_N (14), control law (12).
+    """Algorithm 1: DOB (4), P_d (7), P_r (10), P_N (14), control law (12) saturated to U.
+
+    The input is saturated to U on every step, the fallback (A.1) included, and the DOB is
+    updated with the saturated input (the one applied), as the generated C does.
 
     Parameters
     ----------
@@ -112,6 +122,7 @@ class ApcController:
                     "p_n": Q.backed_off(self.certified, backoff)}
         self.solvers = {k: OsqpSolver(v, **(settings if k == "p_n" else {}))
                         for k, v in self.qps.items()}
+        self.saturation = InputSaturation(art.U)
         self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
         self.z_prev: np.ndarray | None = None
         self.last = {k: None for k in self.qps}
@@ -144,26 +155,30 @@ class ApcController:
         if fallback:
             self.last["p_n"] = zn          # warm-start the next solve from (A.1), as the C does
         pr = Q.decode(self.qps["p_n"], zn)
-        u = art.K @ (x - pr["x"][0]) + pr["u"][0]        # (12)
+        u_unsat = art.K @ (x - pr["x"][0]) + pr["u"][0]  # (12)
+        u, saturated, excess = self.saturation.apply(u_unsat)
         self.z = _observer_step(art, self.z, x, u)       # (4a)
         self.z_prev = zn
         return StepInfo(u=u, d_hat=d_hat, d_f=d_f, r_f=r_f,
                         status={"p_d": rd.status, "p_r": rr.status, "p_n": rn.status},
                         iters={"p_d": rd.iters, "p_r": rr.iters, "p_n": rn.iters},
-                        fallback=fallback, nominal=pr)
+                        fallback=fallback, nominal=pr, u_unsat=u_unsat, saturated=saturated,
+                        input_excess=excess)
 
 
 class ConventionalController:
     """Conventional offset-free tube MPC (Fig. 2b): d̂ in the model and the steady equality.
 
     It shares P_N's tube, sets and control law (12); see :func:`apc_codegen.qp.conventional_mpc`.
-    An infeasible step applies the shifted previous solution (or u = 0 before any solution).
+    An infeasible step applies the shifted previous solution (or u = 0 before any solution);
+    the input is saturated to U like APC's (a real actuator's input cannot leave U either).
     """
 
     def __init__(self, art: Artifact, z0=None, **settings):
         self.art = art
         self.qps = {"mpc": Q.conventional_mpc(art)}
         self.solver = OsqpSolver(self.qps["mpc"], **settings)
+        self.saturation = InputSaturation(art.U)
         self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
         self.prev: tuple | None = None
 
@@ -184,11 +199,14 @@ class ConventionalController:
         else:
             nominal = Q.decode(self.qps["mpc"], *self.prev)
             u = art.K @ (x - nominal["x"][0]) + nominal["u"][0]
+        u_unsat = u
+        u, saturated, excess = self.saturation.apply(u_unsat)
         self.z = _observer_step(art, self.z, x, u)
         y_s = nominal.get("y_s", r)
         return StepInfo(u=u, d_hat=d_hat, d_f=d_hat, r_f=y_s, status={"mpc": res.status},
                         iters={"mpc": res.iters}, fallback=not res.solved,
-                        infeasible=not res.solved, nominal=nominal)
+                        infeasible=not res.solved, nominal=nominal, u_unsat=u_unsat,
+                        saturated=saturated, input_excess=excess)
 
 
 CONTROLLERS = ("apc", "conventional", "zero-estimate")

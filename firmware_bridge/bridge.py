@@ -33,7 +33,10 @@ Phases (a small explicit state machine)::
     FAILED      the sequence could not be completed before take-off (nothing is armed)
 
 The controller's fallback (P_N unsolved or not certified: the shifted solution of A.1) is
-flown; after ``max_fallback_steps`` consecutive fallbacks the next one starts LANDING.
+flown; after ``max_fallback_steps`` consecutive fallbacks the next one starts LANDING. Every
+input flown lies in U: the controllers saturate it, and the bridge checks it against U again
+before it becomes a setpoint (roll clipped directly, the thrust input 1 - T/(m g) before it is
+converted to a throttle).
 Ctrl-C / SIGTERM (or :meth:`Bridge.request_stop`) land first; a second request ends the loop
 at once.
 
@@ -60,6 +63,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.errors import ApcError
+from apc_codegen.saturation import InputSaturation
 
 from .clock import LockstepClock, RealTimeClock
 from .commands import Commander, Status
@@ -261,6 +265,7 @@ class Bridge:
         self.steady_roll, self._engaged, self._resume_d, self._disengaged_t0 = 0.0, False, None, 0.0
         self._reengage_at, self.row = None, {}
         self._u_s_box = _box(self.art.sets["U_s"], self.art.m)
+        self._u_saturation, self._clip_warned = InputSaturation(self.art.U), False
         self._wall0 = time.monotonic()
 
     # -- public -------------------------------------------------------------------------------
@@ -550,17 +555,36 @@ class Bridge:
                         self.curve.throttle_of_input(step.u[1]))
 
     def _step_controller(self, st: VehicleState, r: np.ndarray) -> ControlStep:
-        step = self.controller.step(st.x, r)
+        step, clipped = self._clip_to_u(self.controller.step(st.x, r))
         t = step.modules_us
         self.row.update(r=r, stepped=1, ok=int(step.ok), fallback=int(step.fallback),
                         fallback_count=step.fallback_count, iterations=step.iterations,
-                        u=step.u, d_hat=step.d_hat, d_f=step.d_f, r_f=step.r_f, x_s=step.x_s,
+                        u=step.u, u_cmd=step.u_unsat, saturated=int(step.saturated),
+                        input_excess=step.input_excess, clipped=int(clipped),
+                        d_hat=step.d_hat, d_f=step.d_f, r_f=step.r_f, x_s=step.x_s,
                         u_s=step.u_s, t_observer_us=t["observer"],
                         t_reference_us=t["reference"], t_controller_us=t["controller"],
                         t_step_us=t["step"])
         if not step.no_solution:
             self._note_steady(step.u_s[0], 1.0 - step.u_s[1], step.d_f)
         return step
+
+    def _clip_to_u(self, step: ControlStep) -> tuple[ControlStep, bool]:
+        """The controller's input checked against U once more, and clipped into it (U's box
+        for the drone: the roll and the thrust input 1 - T/(m g), before the throttle). A clip
+        here means the controller returned an input outside U; the step then counts as
+        saturated with the larger of the two excesses."""
+        u, clipped, excess = self._u_saturation.apply(step.u)
+        u_cmd = np.asarray(step.u if step.u_unsat is None else step.u_unsat, float)
+        if not clipped:
+            return (step if step.u_unsat is not None
+                    else dataclasses.replace(step, u_unsat=u_cmd)), False
+        if not self._clip_warned:
+            log.warning("the %s controller returned u = %s outside U (by %.3g): clipped",
+                        self.controller.kind, np.array2string(np.asarray(step.u)), excess)
+            self._clip_warned = True
+        return dataclasses.replace(step, u=u, u_unsat=u_cmd, saturated=True,
+                                   input_excess=max(float(step.input_excess), excess)), True
 
     def _guide_estimate(self) -> np.ndarray:
         """d̂(0) for a hand-over from the position hold's integrators (accelerations)."""
@@ -841,7 +865,8 @@ def _print_summary(s: dict, out=sys.stdout) -> None:
     out.write(f"apc bridge {s['mission']}: {s['result']}, {s['steps']} steps "
               f"({s['controller_steps']} APC), period p50 {p['p50']:.2f} / p99 {p['p99']:.2f} / "
               f"max {p['max']:.2f} ms, {s['overruns']} overruns, "
-              f"{s['fallback_steps']} fallback steps\n" if p["p50"] is not None else
+              f"{s['fallback_steps']} fallback steps, {s['saturated_steps']} saturated "
+              f"(max excess {s['max_input_excess']:.3g})\n" if p["p50"] is not None else
               f"apc bridge {s['mission']}: {s['result']}\n")
     for h in s["tracking_error_end_of_each_hold"]:
         if h.get("reached"):

@@ -38,7 +38,7 @@ class ControlStep:
     Attributes
     ----------
     u : numpy.ndarray
-        (φ_c [rad], 1 - T/(m g)).
+        (φ_c [rad], 1 - T/(m g)), saturated to U by the controller.
     ok : bool
         P_N was solved and its solution met the certified rows (no fallback).
     fallback : bool
@@ -53,6 +53,13 @@ class ControlStep:
         Iterations of P_N.
     modules_us : dict
         Time of each module of :data:`MODULES` [µs] (NaN where the controller cannot tell).
+    saturated : bool
+        The control law (12) left U and ``u`` is its saturation to U.
+    input_excess : float
+        How far the unsaturated input lay outside U (0 inside; see
+        :mod:`apc_codegen.saturation`).
+    u_unsat : numpy.ndarray, optional
+        The control law (12) before the saturation.
     """
 
     u: np.ndarray
@@ -67,6 +74,9 @@ class ControlStep:
     u_s: np.ndarray
     iterations: int
     modules_us: dict = field(default_factory=dict)
+    saturated: bool = False
+    input_excess: float = 0.0
+    u_unsat: np.ndarray | None = None
 
 
 class CController:
@@ -99,7 +109,8 @@ class CController:
              "controller": info["t_controller_us"], "step": info["t_step_us"]}
         return ControlStep(u, info["rc"] == 0, info["fallback"], info["fallback_count"],
                            info["rc"] < 0, info["d_hat"], info["d_f"], info["r_f"],
-                           info["x_s"], info["u_s"], info["p_n"]["iterations"], t)
+                           info["x_s"], info["u_s"], info["p_n"]["iterations"], t,
+                           info["saturated"], info["input_excess"], info["u_unsat"])
 
     def close(self) -> None:
         """Release the private copy of the library."""
@@ -151,12 +162,13 @@ class PythonController:
             self._fallbacks += 1
             return ControlStep(np.zeros(art.m), False, True, self._fallbacks, True, zeros,
                                zeros, np.asarray(r, float), np.zeros(art.n), np.zeros(art.m),
-                               0, _python_times(t0))
+                               0, _python_times(t0), False, 0.0, np.zeros(art.m))
         self._fallbacks = self._fallbacks + 1 if info.fallback else 0
         nominal = info.nominal
         return ControlStep(info.u, not info.fallback, info.fallback, self._fallbacks, False,
                            info.d_hat, info.d_f, info.r_f, np.asarray(nominal["x_s"]),
-                           np.asarray(nominal["u_s"]), int(info.iters["p_n"]), _python_times(t0))
+                           np.asarray(nominal["u_s"]), int(info.iters["p_n"]), _python_times(t0),
+                           bool(info.saturated), float(info.input_excess), info.u_unsat)
 
     def close(self) -> None:
         """Nothing to release."""

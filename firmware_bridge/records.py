@@ -23,13 +23,17 @@ from .controllers import MODULES
 
 __all__ = ["TlogWriter", "StepLog", "COLUMNS", "summarize", "companion_paths", "load_steps"]
 
-#: Per-step columns and their widths.
+#: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
+#: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
+#: 0 inside; see :mod:`apc_codegen.saturation`) and ``clipped`` (the bridge's own check of U
+#: had to clip what the controller returned) on every controller step.
 COLUMNS = {
     "k": 1, "t": 1, "wall": 1, "phase": 1, "hold": 1, "stamp_ms": 1, "state_age": 1,
     "p_ned": 3, "v_ned": 3, "att": 3, "x_raw": 4, "x": 4, "a_y": 1, "r": 2,
     "sent": 1, "reset": 1, "d_hat0": 4, "stepped": 1, "apc": 1, "ok": 1, "fallback": 1,
     "fallback_count": 1, "iterations": 1,
-    "u": 2, "d_hat": 4, "d_f": 4, "r_f": 2, "x_s": 4, "u_s": 2,
+    "u": 2, "u_cmd": 2, "saturated": 1, "input_excess": 1, "clipped": 1,
+    "d_hat": 4, "d_f": 4, "r_f": 2, "x_s": 4, "u_s": 2,
     "t_observer_us": 1, "t_reference_us": 1, "t_controller_us": 1, "t_step_us": 1,
     "sp_roll": 1, "sp_pitch": 1, "sp_yaw": 1, "sp_throttle": 1, "sp_time_boot_ms": 1,
 }
@@ -163,6 +167,12 @@ def _violation(a: dict, art) -> float:
     return float(max(0.0, np.nanmax(vx), np.nanmax(vu)))
 
 
+def _max_excess(values) -> float:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(max(0.0, v.max())) if v.size else 0.0
+
+
 def summarize(a: dict, art, mission, curve, run: dict) -> dict:
     """The summary JSON of a flight.
 
@@ -183,7 +193,12 @@ def summarize(a: dict, art, mission, curve, run: dict) -> dict:
     -------
     dict
         ``mission, steps, period_ms, overruns, modules_us, fallback_steps, failsafes,
-        tracking_error_end_of_each_hold, max_constraint_violation`` and the run facts.
+        tracking_error_end_of_each_hold, max_constraint_violation, saturated_steps,
+        max_input_excess`` and the run facts. ``saturated_steps`` counts the controller
+        steps whose input was saturated to U, ``max_input_excess`` is the largest distance
+        by which an unsaturated input lay outside U (0 when it never left U); the inputs
+        flown are the saturated ones, so ``max_constraint_violation`` is about X alone
+        unless an input left U after all.
     """
     hover = art.extra.get("vehicle", {}).get("hover_altitude", 0.0)
     stepped = a["stepped"] == 1
@@ -197,4 +212,6 @@ def summarize(a: dict, art, mission, curve, run: dict) -> dict:
             "failsafes": run.get("failsafes", []),
             "tracking_error_end_of_each_hold": _holds(a, mission, hover, curve),
             "max_constraint_violation": _violation(a, art),
+            "saturated_steps": int(np.nansum(a["saturated"][stepped])),
+            "max_input_excess": _max_excess(a["input_excess"][stepped]),
             **{k: v for k, v in run.items() if k not in ("overruns", "failsafes")}}

@@ -32,6 +32,8 @@ from pymavlink import mavutil
 from pyulog import ULog
 from pyulog.exceptions import ULogException
 
+from apc_codegen.saturation import InputSaturation
+
 from .controllers import CONTROLLER_KINDS, MODULES, make_controller
 from .guidance import ThrustCurve
 from .physics import euler_from_quaternion
@@ -230,6 +232,7 @@ def regression(flight: Flight, steps, controller, state_map: StateMap, curve) ->
     n = min(len(rows), len(flight.setpoints))
     worst = {"roll": 0.0, "throttle": 0.0, "state": 0.0}
     compared = misaligned = 0
+    saturation = InputSaturation(controller.art.U)        # the bridge's own check of U
     for j, i in zip(range(n), rows):
         msg, pos, att = flight.setpoints[j]
         misaligned += int(msg.time_boot_ms) != int(a["sp_time_boot_ms"][i])
@@ -245,9 +248,10 @@ def regression(flight: Flight, steps, controller, state_map: StateMap, curve) ->
         if a["apc"][i] != 1:
             continue
         roll, thr = _setpoint_values(msg)
-        worst["roll"] = max(worst["roll"], abs(float(step.u[0]) - roll))
+        u = saturation.apply(step.u)[0]
+        worst["roll"] = max(worst["roll"], abs(float(u[0]) - roll))
         worst["throttle"] = max(worst["throttle"],
-                                abs(float(np.float32(curve.throttle_of_input(step.u[1]))) - thr))
+                                abs(float(np.float32(curve.throttle_of_input(u[1]))) - thr))
         compared += 1
     ok = (compared > 0 and misaligned == 0 and len(rows) == len(flight.setpoints)
           and max(worst["roll"], worst["throttle"]) <= TOLERANCE)

@@ -9,6 +9,7 @@ or a patched sender of the mock (non-finite state).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -220,10 +221,12 @@ def test_full_sequence_arms_enters_offboard_flies_and_lands(middle):
     assert landed_and_disarmed(f)
     s = f.summary
     for key in ("mission", "steps", "period_ms", "overruns", "modules_us", "fallback_steps",
-                "failsafes", "tracking_error_end_of_each_hold", "max_constraint_violation"):
+                "failsafes", "tracking_error_end_of_each_hold", "max_constraint_violation",
+                "saturated_steps", "max_input_excess"):
         assert key in s
     assert set(s["modules_us"]) == {"observer", "reference", "controller", "step"}
     assert s["max_constraint_violation"] == 0.0
+    assert s["saturated_steps"] == 0 and s["max_input_excess"] == 0.0   # never left U
 
 
 def test_one_setpoint_per_step_with_body_rates_ignored(middle):
@@ -405,6 +408,78 @@ def test_controller_fallback_is_flown_then_lands(generated, tmp_path):
     u = f.steps["u"][fb]
     assert np.all(u @ art.U.A.T <= art.U.b + 1e-9)
     assert f.phases()[-2:] == ["LANDING", "DISARMING"]
+    assert landed_and_disarmed(f)
+
+
+def _far_from_the_model(c: Ctx, steps: int = 4) -> None:
+    """The controller sees the vehicle 3 m off to the side for ``steps`` steps (outside X: P_N
+    is infeasible and the fallback's K (x - x̄0) asks for a roll of about -1.8 rad)."""
+    ctrl, left = c.bridge.controller, {"n": steps}
+    inner = ctrl.step
+
+    def step(x, r):
+        if left["n"] > 0:
+            left["n"] -= 1
+            x = np.asarray(x, float) + np.array([3.0, 0.0, 0.0, 0.0])
+        return inner(x, r)
+    ctrl.step = step
+
+
+def _unsaturated_controller(c: Ctx, steps: int = 3) -> None:
+    """For ``steps`` steps the controller returns an input outside U as if it did not saturate
+    (roll 0.9 rad, thrust input 1 below the controller's): the bridge's own check must clip."""
+    ctrl, left = c.bridge.controller, {"n": steps}
+    inner = ctrl.step
+
+    def step(x, r):
+        s = inner(x, r)
+        if left["n"] <= 0:
+            return s
+        left["n"] -= 1
+        u = np.array([0.9, s.u[1] - 1.0])
+        return dataclasses.replace(s, u=u, saturated=False, input_excess=0.0, u_unsat=None)
+    ctrl.step = step
+
+
+def test_inputs_flown_stay_in_u_when_the_controller_asks_for_more(generated, tmp_path):
+    """A state far from the model (the C controller saturates its fallback) and a controller
+    that returns an input outside U (the bridge clips, roll directly and 1 - T/(m g) before the
+    throttle): every input flown lies in U and the summary counts and sizes the saturation."""
+    f = fly(generated, tmp_path, actions={30: _far_from_the_model,
+                                          120: _unsaturated_controller})
+    s, a, art = f.summary, f.steps, f.bridge.art
+    lo, hi = np.array([-0.35, -0.4]), np.array([0.35, 0.7])          # designs/drone.toml's U
+    stepped = a["stepped"] == 1
+    u = a["u"][stepped]
+    assert np.all(u >= lo) and np.all(u <= hi)
+    flown = (a["apc"] == 1) & (a["sent"] == 1)
+    assert np.all(np.abs(a["sp_roll"][flown]) <= 0.35)
+    sat = stepped & (a["saturated"] == 1)
+    clipped = stepped & (a["clipped"] == 1)
+    assert clipped.sum() == 3 and (sat & ~clipped).sum() >= 1
+    # The controller's own saturation: the fallback asked for far more roll than U allows.
+    own = np.flatnonzero(sat & ~clipped)
+    assert np.all(a["fallback"][own] == 1)
+    assert np.all(np.abs(a["u_cmd"][own, 0]) > 0.35) and np.all(np.abs(a["u"][own, 0]) == 0.35)
+    assert np.nanmax(a["input_excess"][own]) > 1.0
+    # The bridge's clip: the roll at U's bound, the thrust input clipped before the throttle.
+    rows = np.flatnonzero(clipped)
+    assert np.all(a["u"][rows, 0] == 0.35) and np.all(a["sp_roll"][rows] == 0.35)
+    cmd = a["u_cmd"][rows]
+    assert np.all(cmd[:, 0] == 0.9)
+    np.testing.assert_allclose(a["input_excess"][rows],
+                               np.max(np.c_[cmd - hi, lo - cmd, np.zeros(3)], axis=1))
+    thrust = np.clip(a["u_cmd"][rows, 1], lo[1], hi[1])
+    np.testing.assert_array_equal(a["u"][rows, 1], thrust)
+    curve = f.bridge.curve
+    np.testing.assert_allclose(a["sp_throttle"][rows],
+                               [curve.throttle_of_input(v) for v in thrust])
+    assert np.all(a["input_excess"][stepped & ~sat] == 0.0)
+    assert s["saturated_steps"] == int(sat.sum())
+    assert s["max_input_excess"] == pytest.approx(float(np.nanmax(a["input_excess"][stepped])))
+    assert s["max_input_excess"] > 1.0
+    assert s["max_constraint_violation"] == 0.0               # the inputs flown are in U
+    assert s["result"] in ("completed", "landed-after-failsafe")
     assert landed_and_disarmed(f)
 
 

@@ -1,5 +1,6 @@
 """Generated C: files, reproducibility, warning-free build, no heap, and equality with Python."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -12,6 +13,9 @@ from apc_codegen import qp as Q
 from apc_codegen.binding import GeneratedController, build, write_trajectory
 from apc_codegen.codegen import TEMPLATES, CodegenOptions, generate
 from apc_codegen.controller import ApcController, solve_with_qpsolvers
+from apc_codegen.design import build_design
+from apc_codegen.polytope import Polytope
+from apc_codegen.saturation import InputSaturation
 from apc_codegen.sim import scenario, simulate
 
 GUARD = Path(__file__).parent / "c" / "alloc_guard.c"
@@ -213,3 +217,117 @@ def test_forced_qp_failure_in_c_falls_back_safely(generated, arts, backend):
         x = art.A @ x + art.B @ u + art.Bd @ sc.d[k]
         assert np.all(art.X.A @ x <= art.X.b + 1e-9)
     c.close()
+
+
+# -- saturation of the applied input to U -------------------------------------------------------
+
+#: A state far from the model: the drone 3 m off to the side (outside X, so P_N is infeasible
+#: and the shifted solution (A.1) is flown), the paper example 15 off in both states.
+JUMPS = {"drone": ("drone-steps", np.array([3.0, 0.0, 0.0, 0.0]), 40),
+         "paper_example": ("paper-fig7", np.array([15.0, 15.0]), 20)}
+JUMP_AT = 10
+
+
+def _box_distance(u, lo, hi) -> float:
+    return float(max(0.0, np.max(u - hi), np.max(lo - u)))
+
+
+def run_jump(art, folder, backend, cap=False, python=True):
+    """C (and the Python reference on the same x) through a jump of the state at JUMP_AT."""
+    name, jump, steps = JUMPS[art.name]
+    sc = scenario(name, art)
+    c = GeneratedController(folder, sc.z0)
+    backoff = CodegenOptions.from_artifact(art, backend=backend).backoff
+    py = ApcController(art, sc.z0, backoff=backoff) if python else None
+    x = sc.x0.astype(float).copy()
+    rows = []
+    for k in range(steps):
+        if k == JUMP_AT:
+            x = x + jump
+        u, info = c.step(x, sc.r[k])
+        ref = py.step(x, sc.r[k]) if python else None
+        if k == 0 and cap:
+            c.set_max_iter("p_n", 1)
+        rows.append((k, u, info, ref))
+        x = art.A @ x + art.B @ u + art.Bd @ sc.d[min(k, sc.steps - 1)]
+    c.close()
+    return rows
+
+
+@pytest.mark.parametrize("design, backend, cap", [("drone", "daqp", False),
+                                                  ("drone", "osqp", True),
+                                                  ("paper_example", "osqp", True),
+                                                  ("paper_example", "daqp", False)])
+def test_every_input_from_c_lies_in_u_far_from_the_model(generated, arts, design, backend,
+                                                         cap):
+    """The fallback far from the model: u = ū0 + K(x - x̄0) leaves U (the drone's roll by more
+    than 1.5 rad, as flown before the saturation); every u returned is clamped into U's box,
+    exactly, and info reports the saturation and the excess of the unsaturated input."""
+    art = arts[design]
+    lo, hi = InputSaturation(art.U).box
+    np.testing.assert_allclose(lo, -art.U.support(-np.eye(art.m)), atol=1e-12)
+    np.testing.assert_allclose(hi, art.U.support(np.eye(art.m)), atol=1e-12)
+    rows = run_jump(art, generated(design, backend), backend, cap=cap, python=False)
+    saturated = []
+    for k, u, info, _ in rows:
+        assert np.all(u >= lo) and np.all(u <= hi), (k, u)
+        excess = _box_distance(info["u_unsat"], lo, hi)
+        assert info["input_excess"] == pytest.approx(excess, rel=1e-12, abs=1e-15), k
+        assert info["saturated"] == (excess > 0), k
+        np.testing.assert_array_equal(u, np.clip(info["u_unsat"], lo, hi))
+        if cap and k > 1:
+            assert info["fallback"]
+        saturated.append(info["saturated"])
+    assert not any(saturated[:JUMP_AT])
+    k, u, info, _ = rows[JUMP_AT]
+    assert info["fallback"] and info["rc"] == 1           # P_N infeasible: the shifted solution
+    assert info["saturated"] and info["input_excess"] > 0.5
+    assert np.any(np.abs(info["u_unsat"] - u) > 0.5)
+
+
+@pytest.mark.parametrize("design, backend", [("drone", "daqp"), ("drone", "osqp"),
+                                             ("paper_example", "osqp")])
+def test_c_equals_python_through_saturated_fallbacks(generated, arts, design, backend):
+    art = arts[design]
+    rows = run_jump(art, generated(design, backend), backend)
+    assert sum(info["saturated"] for _, _, info, _ in rows) >= 3
+    for k, u_c, info, ref in rows:
+        assert info["fallback"] == ref.fallback, k
+        assert info["saturated"] == ref.saturated, k
+        assert np.all(art.U.A @ ref.u <= art.U.b), k
+        np.testing.assert_allclose(u_c, ref.u, atol=1e-5, err_msg=str(k))
+        np.testing.assert_allclose(info["u_unsat"], ref.u_unsat, rtol=1e-6, atol=1e-5)
+        assert info["input_excess"] == pytest.approx(ref.input_excess, rel=1e-6, abs=1e-5)
+        np.testing.assert_allclose(info["d_hat"], ref.d_hat, rtol=1e-6, atol=1e-5)
+
+
+def test_a_general_polytope_u_scales_the_input_into_u(paper_spec, tmp_path):
+    """U not a box (the paper's box with the corner u1 + u2 < -10 cut off): u is scaled towards
+    the origin into U, in C as in Python, the cut row included."""
+    U = Polytope.from_halfspaces([[1, 0], [0, 1], [-1, 0], [0, -1], [-1, -1]],
+                                 [8, 8, 6, 6, 10])
+    art = build_design(dataclasses.replace(paper_spec, U=U)).artifact()
+    assert art.verified and not InputSaturation(art.U).is_box
+    out = tmp_path / "polytope"
+    generate(art, out, backend="osqp")
+    build(out)
+    assert "APC_U_ROWS 5" in (out / "apc_data.h").read_text()
+    rows = run_jump(art, out, "osqp")
+    cut = art.U.A[-1]
+    assert np.allclose(cut, -np.ones(2) / np.sqrt(2))
+    for k, u_c, info, ref in rows:
+        assert np.all(art.U.A @ u_c <= art.U.b + 1e-12), k
+        assert info["saturated"] == ref.saturated, k
+        np.testing.assert_allclose(u_c, ref.u, atol=1e-5)
+        unsat = info["u_unsat"]
+        excess = max(0.0, float(np.max(art.U.A @ unsat - art.U.b)))
+        assert info["input_excess"] == pytest.approx(excess, rel=1e-12, abs=1e-15)
+        if info["saturated"]:
+            # The same direction, on the boundary of U.
+            t = u_c / unsat
+            assert np.allclose(t, t[0]) and 0 < t[0] < 1
+            assert np.max(art.U.A @ u_c - art.U.b) == pytest.approx(0.0, abs=1e-12)
+        else:
+            np.testing.assert_array_equal(u_c, unsat)
+    k, u, info, _ = rows[JUMP_AT]
+    assert info["saturated"] and cut @ u == pytest.approx(art.U.b[-1], abs=1e-12)

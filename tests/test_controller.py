@@ -7,7 +7,9 @@ import pytest
 
 from apc_codegen import qp as Q
 from apc_codegen.cli import main
-from apc_codegen.controller import ApcController, solve_with_qpsolvers
+from apc_codegen.controller import ApcController, _observer_step, solve_with_qpsolvers
+from apc_codegen.polytope import Polytope
+from apc_codegen.saturation import InputSaturation
 from apc_codegen.sim import scenario, simulate
 
 from .conftest import DESIGNS
@@ -143,3 +145,52 @@ def test_cli_sim_refuses_an_uncertified_design_unless_forced(tmp_path, capsys):
     assert main(["sim", str(path), "--scenario", "paper-fig7", "--force", "--json"]) == 0
     cap = capsys.readouterr()
     assert "UNCERTIFIED" in cap.err and json.loads(cap.out)["certified"] is False
+
+
+def test_input_saturation_of_a_box_and_of_a_polytope():
+    box = InputSaturation(Polytope.box([-0.35, -0.4], [0.35, 0.7]))
+    assert box.is_box
+    np.testing.assert_array_equal(box.box[0], [-0.35, -0.4])
+    u, sat, excess = box.apply([0.1, -0.2])
+    assert not sat and excess == 0.0 and np.array_equal(u, [0.1, -0.2])
+    u, sat, excess = box.apply([2.9, -0.2])                 # the roll of the bad flight
+    assert sat and excess == pytest.approx(2.55) and np.array_equal(u, [0.35, -0.2])
+    u, sat, excess = box.apply([-1.8, 1.0])
+    assert sat and excess == pytest.approx(1.45) and np.array_equal(u, [-0.35, 0.7])
+    u, sat, excess = box.apply([np.nan, 0.2])
+    assert sat and excess >= 1e30 and np.array_equal(u, [0.0, 0.2])
+    # A polytope (the corner u1 + u2 > 1 cut off): u scaled towards the origin into U.
+    poly = InputSaturation(Polytope.from_halfspaces(
+        [[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1]], [1, 1, 1, 1, 1]))
+    assert not poly.is_box
+    u, sat, excess = poly.apply([2.0, 2.0])
+    np.testing.assert_allclose(u, [0.5, 0.5])
+    assert sat and excess == pytest.approx(3 / np.sqrt(2))   # distance to u1 + u2 <= 1
+    u, sat, excess = poly.apply([0.2, 0.3])
+    assert not sat and excess == 0.0 and np.array_equal(u, [0.2, 0.3])
+
+
+def test_reference_saturates_the_fallback_far_from_the_model(art):
+    """Iteration cap 1 and a state 15 off the model: the fallback's control law leaves U, the
+    input applied is saturated into U, and the DOB is updated with that applied input."""
+    ctrl = ApcController(art, z0=[5.0, -5.0])
+    sc = scenario("paper-fig7", art)
+    x = sc.x0.copy()
+    saturated = []
+    for k in range(20):
+        if k == 10:
+            x = x + np.array([15.0, 15.0])
+        z = ctrl.z.copy()
+        info = ctrl.step(x, sc.r[k])
+        if k == 0:
+            ctrl.solvers["p_n"].solver.update_settings(max_iter=1)
+        else:
+            assert info.fallback
+        assert np.all(art.U.A @ info.u <= art.U.b)
+        assert info.input_excess == pytest.approx(
+            max(0.0, float(np.max(art.U.A @ info.u_unsat - art.U.b))), abs=1e-12)
+        assert info.saturated == (info.input_excess > 0)
+        np.testing.assert_allclose(ctrl.z, _observer_step(art, z, x, info.u), atol=1e-12)
+        saturated.append(info.saturated)
+        x = art.A @ x + art.B @ info.u + art.Bd @ sc.d[k]
+    assert not any(saturated[:10]) and all(saturated[10:])
