@@ -40,8 +40,9 @@ bench: codegen
 	$(BIN)/apc bench generated/drone --steps 10000 --peers --out build/bench
 
 # pytest exits 5 when it collected nothing; that must fail, and it does (non-zero).
+# In a loopback-only network namespace where the machine allows it (tests/isolated.sh).
 test: setup
-	$(BIN)/python -m pytest -q
+	sh tests/isolated.sh $(BIN)/python -m pytest -q
 
 clean:
 	rm -rf build $(VENV)
