@@ -190,9 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
     from . import campaign, sweep
     campaign.add_parsers(sub)
     sweep.add_parsers(sub)
-    from firmware_bridge import bridge, mock_vehicle, replay
+    from firmware_bridge import bridge, identify, mock_vehicle, replay
     bridge.add_parsers(sub)
     replay.add_parsers(sub)
+    identify.add_parsers(sub)
     mock_vehicle.add_parsers(sub)
     return p
 

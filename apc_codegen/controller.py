@@ -37,7 +37,14 @@ class QpResult:
 
 
 class OsqpSolver:
-    """One OSQP workspace for a :class:`~apc_codegen.qp.ParametricQP`."""
+    """One OSQP workspace for a :class:`~apc_codegen.qp.ParametricQP`.
+
+    When OSQP runs into its full iteration budget (the reference's 10⁵, not a cap a test set
+    to force a failure), the same QP is solved again by DAQP (active set, exact to 1e-11)
+    through qpsolvers. Some vertices of the drone's P_N have nearly dependent active rows
+    on which ADMM stalls at 1e-10 while the active-set solution exists; a reference that fell
+    back there would differ from an exact C backend for reasons of its own.
+    """
 
     def __init__(self, qp: Q.ParametricQP, **settings):
         self.qp = qp
@@ -53,6 +60,12 @@ class OsqpSolver:
             self.solver.warm_start(x=warm)
         res = self.solver.solve(raise_error=False)
         solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+        budget = self.solver.settings.max_iter
+        if not solved and res.info.iter >= budget >= REFERENCE_SETTINGS["max_iter"]:
+            z = solve_with_qpsolvers(self.qp, theta, "daqp", primal_tol=1e-11)
+            if z is not None:
+                return QpResult(np.asarray(z, float), "solved (DAQP)", True,
+                                int(res.info.iter), float(res.info.run_time))
         return QpResult(res.x.copy() if solved else None, res.info.status, bool(solved),
                         int(res.info.iter), float(res.info.run_time))
 

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from .errors import CertificationError, NumericalError
 from .polytope import LP_TOL, Polytope, lp_max
 
-__all__ = ["template_directions", "rakovic_support", "rpi_set", "RpiResult",
+__all__ = ["template_directions", "modal_directions", "rakovic_support", "rpi_set", "RpiResult",
            "maximal_admissible_set", "spectral_radius"]
 
 
@@ -30,12 +30,14 @@ def spectral_radius(M: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(np.atleast_2d(M)))))
 
 
-def template_directions(n: int, count: int, scale: np.ndarray) -> np.ndarray:
+def template_directions(n: int, count: int, scale: np.ndarray,
+                        A: np.ndarray | None = None) -> np.ndarray:
     """Unit facet normals of a template polytope in ``R^n``.
 
     In 2-D: ``count`` normals equally spaced in angle in the frame scaled by ``scale`` (the
     half-widths of the set to be wrapped), so the facets follow an elongated set; in higher
-    dimensions: ``±e_i`` and ``±e_i ± e_j`` in that frame. The axis normals are always present.
+    dimensions: ``±e_i`` and ``±e_i ± e_j`` in that frame and, when the dynamics ``A`` are
+    given, its modal directions (:func:`modal_directions`). The axis normals are always present.
     """
     if n == 1:
         dirs = np.array([[1.0], [-1.0]])
@@ -52,13 +54,31 @@ def template_directions(n: int, count: int, scale: np.ndarray) -> np.ndarray:
                         rows.append((si * eye[i] + sj * eye[j])[None, :])
         dirs = np.vstack(rows)
     dirs = dirs / np.asarray(scale, float)[None, :]
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    # Unique rows, in a fixed order, so the same design gives the same set.
-    out: list[np.ndarray] = []
-    for d in dirs:
-        if not any(np.max(np.abs(d - o)) < 1e-12 for o in out):
-            out.append(d)
-    return np.array(out)
+    if A is not None and n > 2:
+        dirs = np.vstack([dirs, modal_directions(A, count)])
+    return _unique_rows(_unit_rows(dirs))
+
+
+def modal_directions(A: np.ndarray, count: int) -> np.ndarray:
+    """Normals that ``x+ = A x`` maps onto themselves: ``±w`` for each real left eigenvector
+    ``w`` (``w A = λ w``), and ``count`` normals equally spaced in angle in the plane of each
+    complex pair (``A`` turns that plane by the pair's angle and shrinks it by its modulus).
+
+    A template without them is not contractive in more than two dimensions when ``A`` has a
+    slow mode (the drone's lateral channel with its attitude loop: |λ| = 0.99 beside a
+    rotating pair), because the support along ``c A`` then exceeds the support along ``c``.
+    """
+    lam, W = np.linalg.eig(A.T)            # columns: left eigenvectors of A
+    rows = []
+    for k in np.argsort(-np.abs(lam), kind="stable"):
+        w = W[:, k]
+        if abs(lam[k].imag) < 1e-12:
+            v = np.real(w) / np.linalg.norm(np.real(w))
+            rows += [v, -v]
+        elif lam[k].imag > 0:
+            t = 2 * np.pi * np.arange(count) / count
+            rows += list(np.outer(np.cos(t), np.real(w)) + np.outer(np.sin(t), np.imag(w)))
+    return np.array(rows) if rows else np.zeros((0, A.shape[0]))
 
 
 def _rakovic_horizon(A: np.ndarray, W: Polytope, alpha: float, max_terms: int) -> int:
@@ -104,7 +124,8 @@ class RpiResult:
 
 
 def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
-            alpha: float = 1e-3) -> RpiResult:
+            alpha: float = 1e-3, directions: np.ndarray | None = None,
+            descent_steps: int = 40) -> RpiResult:
     """A robust positively invariant polytope ``A S ⊕ W ⊆ S`` with a template of facets.
 
     For a shape ``S(b) = {x | C x <= b}`` the invariance condition reads, row by row,
@@ -112,15 +133,59 @@ def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
     is ``γ* = max_j h_W(c_j) / (b_j - a_j)`` when every ``a_j < b_j``. Starting from the
     template hull of Raković's approximation, the shape is refined by ``b <- a + h_W(C)`` and the
     smallest resulting ``γ* S(b)`` is kept.
+
+    In more than two dimensions that start may not be contractive (a slow mode beside a
+    rotating pair). Then the modal rows alone (:func:`modal_directions`), which are, give an
+    RPI seed; every template row is put at the seed's support and the one-step map
+    ``b <- h_{A S(b)}(C) + h_W(C)`` is iterated ``descent_steps`` times. From an RPI set that
+    map only shrinks the set and keeps it RPI, so every iterate is a valid tube.
+
+    ``directions`` are extra facet normals to include (the rows of K, so that the input
+    tube K S_K is tight).
     """
     n = A.shape[0]
     box_dirs = np.vstack([np.eye(n), -np.eye(n)])
     h_box, s = rakovic_support(A, W, box_dirs, alpha)
     scale = np.maximum(0.5 * (h_box[:n] + h_box[n:]), 1e-12)
-    C = template_directions(n, facets, scale)
+    C = template_directions(n, facets, scale, A)
+    if directions is not None and len(directions):
+        C = _unique_rows(np.vstack([C, _unit_rows(np.vstack([directions, -directions]))]))
     h_ref, _ = rakovic_support(A, W, C, alpha)
-    hW = W.support(C)
+    best, best_excess = _scaled_shape(A, W, C, h_ref, refinements)
+    if best is None and n > 2:
+        M = _unit_rows(modal_directions(A, facets))
+        seed, _ = _scaled_shape(A, W, M, rakovic_support(A, W, M, alpha)[0], refinements)
+        if seed is not None:
+            hW, b = W.support(C), seed.support(C)
+            for _ in range(descent_steps):
+                b = Polytope(C, b).support(C @ A) + hW
+            best, best_excess = Polytope(C, b), float(np.max(b / h_ref))
+    if best is None:
+        raise NumericalError("the template RPI computation found no contractive shape; "
+                             "increase [sets] template_facets")
+    best = best.minimal()
+    return RpiResult(best, s, best_excess, invariance_margin(A, best, W))
 
+
+def _unit_rows(M: np.ndarray) -> np.ndarray:
+    M = np.atleast_2d(np.asarray(M, float))
+    return M / np.linalg.norm(M, axis=1, keepdims=True)
+
+
+def _unique_rows(M: np.ndarray) -> np.ndarray:
+    """The rows of ``M`` without near-duplicates, in their first order (reproducible sets)."""
+    out: list[np.ndarray] = []
+    for d in M:
+        if not any(np.max(np.abs(d - o)) < 1e-12 for o in out):
+            out.append(d)
+    return np.array(out)
+
+
+def _scaled_shape(A: np.ndarray, W: Polytope, C: np.ndarray, h_ref: np.ndarray,
+                  refinements: int) -> tuple[Polytope | None, float]:
+    """The smallest ``γ* S(b)`` over the refinements of ``b = h_ref`` (see :func:`rpi_set`),
+    with its largest ratio to ``h_ref``; ``(None, inf)`` if no shape was contractive."""
+    hW = W.support(C)
     best, best_excess = None, np.inf
     b = h_ref.copy()
     for _ in range(refinements + 1):
@@ -133,11 +198,7 @@ def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
             if excess < best_excess:
                 best, best_excess = Polytope(C, gamma * b), excess
         b = a + hW
-    if best is None:
-        raise NumericalError("the template RPI computation found no contractive shape; "
-                             "increase [sets] template_facets")
-    best = best.minimal()
-    return RpiResult(best, s, best_excess, invariance_margin(A, best, W))
+    return best, best_excess
 
 
 def invariance_margin(A: np.ndarray, S: Polytope, W: Polytope | None = None) -> float:

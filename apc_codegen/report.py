@@ -26,7 +26,7 @@ __all__ = ["write_report"]
 DPI = 110
 #: Names of the drone's states and inputs (design files with a ``[vehicle]`` table).
 VEHICLE_STATES = ("p_y", "p_z", "v_v", "v_w")
-VEHICLE_INPUTS = ("φ", "1-T/mg")
+VEHICLE_INPUTS = ("φ_c", "1-T/mg")
 #: Legend label, colour and edge line style of each drawn set.
 STYLE = {
     "X": (r"$\mathbb{X}$", "0.45", "-"),
@@ -79,9 +79,14 @@ def write_report(design: Design, out_dir: str | Path) -> Path:
 
 # ---------------------------------------------------------------------- names and geometry
 def _names(design: Design) -> tuple[list[str], list[str]]:
-    """State and input names: the drone's for a vehicle design, else ``x1, ...``, ``u1, ...``."""
+    """State and input names: ``[vehicle] states`` or the drone's for a vehicle design, else
+    ``x1, ...``, ``u1, ...``."""
     s = design.spec
-    if s.extra.get("vehicle") and (s.n, s.m) == (len(VEHICLE_STATES), len(VEHICLE_INPUTS)):
+    vehicle = s.extra.get("vehicle") or {}
+    names = vehicle.get("states")
+    if names and len(names) == s.n and s.m == len(VEHICLE_INPUTS):
+        return [str(v) for v in names], list(VEHICLE_INPUTS)
+    if vehicle and (s.n, s.m) == (len(VEHICLE_STATES), len(VEHICLE_INPUTS)):
         return list(VEHICLE_STATES), list(VEHICLE_INPUTS)
     return [f"x{i + 1}" for i in range(s.n)], [f"u{i + 1}" for i in range(s.m)]
 
@@ -102,14 +107,17 @@ def _factor(design: Design, name: str, index: tuple) -> Polytope:
 
 
 def _assumption7_sets(design: Design, ch: Channel) -> tuple[Polytope, Polytope]:
-    """``(A - I) X_s ⊕ B U_s`` and ``-B_d D_s`` of one channel, in its state coordinates."""
+    """``(A - I) X_s ⊕ B U_s`` and ``-B_d D_s`` of one channel, in its state coordinates
+    (projected onto its first two states when it has more)."""
     s = design.spec
     x, u, w = list(ch.states), list(ch.inputs), list(ch.dists)
     A_I = s.A[np.ix_(x, x)] - np.eye(len(x))
-    reach = _factor(design, "X_s", ch.states).linear_map(A_I).minkowski_sum(
-        _factor(design, "U_s", ch.inputs).linear_map(s.B[np.ix_(x, u)]))
-    dist = _factor(design, "D_s", ch.dists).linear_map(-s.Bd[np.ix_(x, w)])
-    return reach, dist
+    keep = slice(0, min(len(x), 2))
+    image = lambda name, index, M: Polytope.from_vertices(  # noqa: E731
+        (_factor(design, name, index).vertices @ M.T)[:, keep])
+    reach = image("X_s", ch.states, A_I).minkowski_sum(
+        image("U_s", ch.inputs, s.B[np.ix_(x, u)]))
+    return reach, image("D_s", ch.dists, -s.Bd[np.ix_(x, w)])
 
 
 # ---------------------------------------------------------------------- drawing

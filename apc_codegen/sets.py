@@ -39,8 +39,12 @@ def tube_disturbance_set(Bd: np.ndarray, D1: Polytope, D_L: Polytope) -> Polytop
 
 
 def tube_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, W_L: Polytope, facets: int) -> RpiResult:
-    """``S_K``: RPI set of ``e+ = A_K e + w``, ``w ∈ W_L`` (eq. 15), ``A_K = A + B K``."""
-    return rpi_set(A + B @ K, W_L, facets=facets)
+    """``S_K``: RPI set of ``e+ = A_K e + w``, ``w ∈ W_L`` (eq. 15), ``A_K = A + B K``.
+
+    The rows of K are facet normals of the template, so that ``K S_K``, which tightens U into
+    Ū, is as small as the template allows.
+    """
+    return rpi_set(A + B @ K, W_L, facets=facets, directions=K)
 
 
 def tightened_sets(X: Polytope, U: Polytope, S_K: Polytope, K: np.ndarray):

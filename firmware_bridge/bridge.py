@@ -139,8 +139,6 @@ class BridgeConfig:
         tlog path; the step log, summary and figures go next to it.
     hover_thrust, thrust_model_factor : float
         Thrust curve (:class:`.guidance.ThrustCurve`).
-    attitude_tau, accel_filter_s : float
-        Attitude-lag compensation of the state (:mod:`.state`); 0 disables it.
     lockstep : bool
         Follow the vehicle's simulated time instead of the wall clock.
     autopilot : tuple of int
@@ -175,10 +173,8 @@ class BridgeConfig:
     duration_scale: float = 1.0
     controller: str = "c"
     log: str | None = None
-    hover_thrust: float = 0.5
+    hover_thrust: float = 0.49
     thrust_model_factor: float = 0.0
-    attitude_tau: float = 0.27
-    accel_filter_s: float = 0.3
     lockstep: bool = False
     autopilot: tuple[int, int] = (1, 1)
     system_id: int = 255
@@ -248,10 +244,9 @@ class Bridge:
         self.clock = LockstepClock(self.period) if config.lockstep else RealTimeClock(self.period)
         self.commander = Commander(self.port, self.telemetry, config.autopilot)
         self.curve = ThrustCurve(config.hover_thrust, config.thrust_model_factor)
-        self.state_map = StateMap(StateConfig(self.hover_altitude, self.g, config.attitude_tau,
-                                              config.accel_filter_s))
+        self.state_map = StateMap(StateConfig.from_artifact(self.art))
         self.guide = PositionHold(self.curve, self.g)
-        self.steps = StepLog()
+        self.steps = StepLog(self.art.n, self.art.nd)
         self.failsafes: list[dict] = []
         self.phase, self.phase_t0, self.k = Phase.CONNECTING, 0.0, 0
         self.result: str | None = None
@@ -349,7 +344,7 @@ class Bridge:
             return None
         st = self.state_map.build(tel.position.msg, tel.attitude.msg)
         self.row.update(stamp_ms=st.stamp_ms, p_ned=st.p_ned, v_ned=st.v_ned, att=st.att,
-                        x_raw=st.x_raw, x=st.x, a_y=st.a_y)
+                        x_raw=st.x_raw, x=st.x, model_gap=st.model_gap)
         limit = self.config.stale_periods * self.period + 1e-6
         if now - tel.position.t > limit or now - tel.attitude.t > limit:
             self.state_problem = "stale-state"
@@ -364,6 +359,7 @@ class Bridge:
         stamp = st.stamp_ms if st is not None else int(round(now * 1000.0))
         self.port.send(attitude_setpoint(self.port.mav, self.config.autopilot, sp, stamp))
         self.clock.sent_setpoint()
+        self.state_map.advance((sp.roll, 1.0 - self.curve.ratio(sp.throttle)))
         self.row.update(sent=1, sp_roll=sp.roll, sp_pitch=sp.pitch, sp_yaw=sp.yaw,
                         sp_throttle=sp.throttle, sp_time_boot_ms=stamp)
 
@@ -511,6 +507,8 @@ class Bridge:
         res = self._confirm(now, _CMD_ARM, (1.0,), lambda: self.telemetry.armed)
         if res == "confirmed":
             self._mode_mark = self.telemetry.heartbeat.n
+            if self.telemetry.position is not None:        # still on the ground: altitude 0
+                self.state_map.set_ground(self.telemetry.position.msg.z)
             self._enter(Phase.TAKEOFF, now)
         elif res == "refused" or now - self.phase_t0 > 10.0:
             self._fail(now, f"not armed: {self.commander.last_error or 'timeout'}")
@@ -587,10 +585,13 @@ class Bridge:
                                    input_excess=max(float(step.input_excess), excess)), True
 
     def _guide_estimate(self) -> np.ndarray:
-        """d̂(0) for a hand-over from the position hold's integrators (accelerations)."""
+        """d̂(0) for a hand-over from the position hold's integrators (accelerations), which
+        enter the design's disturbance (B_d = I) as (t_s²/2 a, t_s a) on (p, v)."""
         a_y, a_down = -self.guide.y.integral, -self.guide.z.integral
         ts = self.period
-        return np.array([ts * ts / 2 * a_y, ts * ts / 2 * a_down, ts * a_y, ts * a_down])
+        pull = {"p_y": ts * ts / 2 * a_y, "p_z": ts * ts / 2 * a_down, "v_y": ts * a_y,
+                "v_z": ts * a_down, "v_v": ts * a_y, "v_w": ts * a_down}
+        return np.array([pull.get(s, 0.0) for s in self.state_map.config.names])
 
     def _inside_x(self, st: VehicleState) -> bool:
         X = self.art.X
@@ -784,7 +785,8 @@ class Bridge:
         return {"config": self.config.describe(), "design_hash": self.art.hash,
                 "mission": {"name": self.mission.name,
                             "holds": [dataclasses.asdict(h) for h in self.mission.holds]},
-                "period": self.period, "hover_altitude": self.hover_altitude, "g": self.g}
+                "period": self.period, "hover_altitude": self.hover_altitude, "g": self.g,
+                "ground_z": self.state_map.ground_z}
 
 
 def _box(P, dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -824,8 +826,6 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="throttle that holds the vehicle (thrust curve)")
     p.add_argument("--thrust-model-factor", type=float, default=d.thrust_model_factor,
                    help="PX4 THR_MDL_FAC of the thrust curve (0 = linear)")
-    p.add_argument("--attitude-tau", type=float, default=d.attitude_tau,
-                   help="roll response time constant [s] for the lag compensation (0 = off)")
     p.add_argument("--lockstep", action="store_true",
                    help="follow the vehicle's simulated time (the mock's --lockstep)")
     p.add_argument("--target-system", type=int, default=1, help="autopilot system id")
@@ -854,7 +854,7 @@ def _config(args) -> BridgeConfig:
                         duration_scale=args.duration_scale, controller=args.controller,
                         log=args.log, hover_thrust=args.hover_thrust,
                         thrust_model_factor=args.thrust_model_factor,
-                        attitude_tau=args.attitude_tau, lockstep=args.lockstep,
+                        lockstep=args.lockstep,
                         autopilot=(args.target_system, args.target_component),
                         signing_key=args.signing_key,
                         max_fallback_steps=args.max_fallback_steps)

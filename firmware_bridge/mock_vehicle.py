@@ -50,8 +50,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from .mavlink_io import parse_datagram
-from .physics import Bungee, Disturbance, Quadrotor, Sensor, VehicleParams, Wind, WIND_LEVELS
-from .physics import euler_from_quaternion
+from .physics import (ATTITUDE_DELAY, ATTITUDE_OMEGA_N, ATTITUDE_ZETA, WIND_LEVELS, Bungee,
+                      Disturbance, Quadrotor, Sensor, VehicleParams, Wind, euler_from_quaternion)
 
 __all__ = [
     "Mode",
@@ -201,11 +201,12 @@ class MockConfig:
         Attach the resistance band of the bungee test (anchor at the origin).
     bungee_k, bungee_l, bungee_weight_accel : float
         Band stiffness k_c [N/m], nominal length l_c [m], weight as an acceleration [m/s^2].
-    mass, g, hover_throttle, thrust_model_factor, attitude_tau, drag : float
+    mass, g, hover_throttle, thrust_model_factor : float
         Vehicle parameters, see :class:`firmware_bridge.physics.VehicleParams`. The default
-        hover throttle is 0.52, not the bridge's assumed 0.5: like a real airframe, the mock
-        is 4 % weaker than the controller's thrust model (0.38 m/s² of unmodelled downward
-        pull, inside D_1), so a flight shows what the disturbance estimate is for.
+        hover throttle is PX4 SIH's measured 0.49 (``apc identify``), which is also the
+        bridge's default thrust model.
+    attitude_omega_n, attitude_zeta, attitude_delay, drag : float
+        The attitude loop (default: PX4 SIH's, identified) and the linear drag.
     listen, target : tuple of (str, int)
         Address the mock binds (port 0 picks a free port) and the address it sends to.
     reply_to_sender : bool
@@ -246,9 +247,11 @@ class MockConfig:
     bungee_weight_accel: float = 0.1
     mass: float = 1.87
     g: float = 9.8
-    hover_throttle: float = 0.52
+    hover_throttle: float = 0.49
     thrust_model_factor: float = 0.0
-    attitude_tau: float = 0.27
+    attitude_omega_n: float = ATTITUDE_OMEGA_N
+    attitude_zeta: float = ATTITUDE_ZETA
+    attitude_delay: float = ATTITUDE_DELAY
     drag: float = 0.0
     listen: tuple[str, int] = ("127.0.0.1", 14580)
     target: tuple[str, int] = ("127.0.0.1", 14540)
@@ -303,7 +306,8 @@ class MockConfig:
     def vehicle_params(self) -> VehicleParams:
         """The physical parameters as :class:`~firmware_bridge.physics.VehicleParams`."""
         return VehicleParams(self.mass, self.g, self.hover_throttle, self.thrust_model_factor,
-                             self.attitude_tau, self.drag)
+                             self.attitude_omega_n, self.attitude_zeta, self.attitude_delay,
+                             drag=self.drag)
 
     def disturbance(self) -> Disturbance:
         """The configured wind and bungee as :class:`~firmware_bridge.physics.Disturbance`."""

@@ -4,9 +4,12 @@ State (all in the world NED frame: x north, y east, z *down*; the ground is z = 
 altitude is ``-p[2]``):
 
 - position ``p`` [m] and velocity ``v`` [m/s];
-- attitude ``att = (roll, pitch, yaw)`` [rad], ZYX Euler angles. The inner attitude loop is
-  modelled as a first-order lag towards the commanded attitude, ``att' = (att_c - att) / tau``
-  with ``tau = 0.27 s`` (PX4's SIH quad reaches 63 % of a roll step in about 0.27 s).
+- attitude ``att = (roll, pitch, yaw)`` [rad], ZYX Euler angles, and the roll and pitch rates.
+  The inner attitude loop is PX4's as identified on its SIH quadrotor
+  (``designs/px4_sih.identified.toml``): roll and pitch follow
+  ``φ'' = ω_n² (φ_c(t - τ) - φ) - 2 ζ ω_n φ'`` with ω_n = 8.667 rad/s, ζ = 0.882 and a dead time
+  τ = 1/30 s (10/50/90 % of a step at 94/215/417 ms; PX4 SIH: 100/222/418 ms); yaw follows a
+  first-order lag of 0.27 s.
 
 Translational dynamics, eq. (25) written in the world frame (``R`` rotates body to world)::
 
@@ -24,8 +27,9 @@ Disturbances (accelerations, m/s^2) are the paper's two tests:
 
 - :class:`Wind` -- a desk fan at (p_y, altitude) = (2.5 m, 1 m) blowing towards -y, whose push
   decays with the distance to the fan, with a small downward component and a slow
-  deterministic gust. Sized so that the paper's wind-test references get at most 0.6 m/s^2
-  laterally (large wind) and the field stays inside the controller's certified envelope.
+  deterministic gust. Sized so that the paper's wind-test references get at most 0.3 m/s^2
+  laterally (large wind) and the field stays inside the controller's certified envelope
+  (|a_y| <= 0.5 m/s^2, with 0.1 m/s^2 left for what the identified attitude loop misses).
 - :class:`Bungee` -- a resistance band from the anchor at the origin: ``k_c (|p| - l_c)``
   towards the anchor when taut, nothing when slack, plus the band's weight.
 
@@ -37,6 +41,7 @@ from a seeded generator and never touches the ground truth.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,7 +49,10 @@ import numpy as np
 __all__ = [
     "G",
     "MASS",
-    "ATTITUDE_TAU",
+    "ATTITUDE_OMEGA_N",
+    "ATTITUDE_ZETA",
+    "ATTITUDE_DELAY",
+    "YAW_TAU",
     "WIND_LEVELS",
     "WIND_TEST_REFERENCES",
     "BUNGEE_TEST_REFERENCES",
@@ -65,8 +73,14 @@ G = 9.8
 """Gravitational acceleration of the paper [m/s^2]."""
 MASS = 1.87
 """The paper's drone mass [kg]."""
-ATTITUDE_TAU = 0.27
-"""Time constant of the attitude inner loop [s]."""
+ATTITUDE_OMEGA_N = 8.666838267327233
+"""Natural frequency [rad/s] of PX4 SIH's roll and pitch loop (``apc identify``)."""
+ATTITUDE_ZETA = 0.8819828180518227
+"""Damping ratio of that loop."""
+ATTITUDE_DELAY = 1.0 / 30.0
+"""Its dead time [s]."""
+YAW_TAU = 0.27
+"""Time constant of the first-order yaw response [s]."""
 
 WIND_LEVELS = {"none": 0.0, "small": 1.0 / 3.0, "middle": 2.0 / 3.0, "large": 1.0}
 """Fan settings as a fraction of the large wind."""
@@ -169,22 +183,30 @@ class VehicleParams:
         Normalised throttle in (0, 1) that gives ``T = m g``.
     thrust_model_factor : float
         PX4's ``THR_MDL_FAC`` in [0, 1]: 0 is a linear thrust curve, 1 a quadratic one.
-    attitude_tau : float
-        Time constant of the first-order attitude response [s].
+    attitude_omega_n, attitude_zeta, attitude_delay : float
+        Natural frequency [rad/s], damping ratio and dead time [s] of the second-order roll
+        and pitch response.
+    yaw_tau : float
+        Time constant of the first-order yaw response [s].
     drag : float
         Linear drag coefficient [1/s] (acceleration ``-drag * v``); 0 disables drag.
     """
 
     mass: float = MASS
     g: float = G
-    hover_throttle: float = 0.5
+    hover_throttle: float = 0.49
     thrust_model_factor: float = 0.0
-    attitude_tau: float = ATTITUDE_TAU
+    attitude_omega_n: float = ATTITUDE_OMEGA_N
+    attitude_zeta: float = ATTITUDE_ZETA
+    attitude_delay: float = ATTITUDE_DELAY
+    yaw_tau: float = YAW_TAU
     drag: float = 0.0
 
     def __post_init__(self):
-        if not (self.mass > 0 and self.g > 0 and self.attitude_tau > 0 and self.drag >= 0):
-            raise ValueError("mass, g and attitude_tau must be positive and drag non-negative")
+        positive = (self.mass, self.g, self.attitude_omega_n, self.attitude_zeta, self.yaw_tau)
+        if not (all(v > 0 for v in positive) and self.attitude_delay >= 0 and self.drag >= 0):
+            raise ValueError("mass, g, the attitude loop's ω_n, ζ and yaw_tau must be positive, "
+                             "its dead time and the drag non-negative")
         if not 0.0 < self.hover_throttle < 1.0:
             raise ValueError(f"hover_throttle must lie in (0, 1), got {self.hover_throttle}")
         if not 0.0 <= self.thrust_model_factor <= 1.0:
@@ -216,14 +238,14 @@ class Wind:
     (along -y), with a downward part ``down_ratio`` times as large, both scaled by a slow gust
     ``1 + gust_fraction * sin(2 pi t / gust_period)``.
 
-    With the defaults (large wind: peak 0.76 m/s^2 at the fan, decay length 2.6 m) the wind
-    at the paper's references (p_y, altitude) = (1, 1), (-1, 1), (-1, 2) is 0.57, 0.27, 0.26
-    m/s^2 laterally (0.60 at the gust peak at the closest one), middle and small wind are 2/3
-    and 1/3 of that. Anywhere in space the large wind stays below 0.80 m/s^2 laterally and
-    0.20 m/s^2 downwards, and it changes by at most about 0.001 m/s^2 per 1/30 s from the gust
-    and 0.0063 m/s^2 per 1/30 s per (m/s) of flight speed from its spatial gradient -- inside
-    the certified envelope |a_y| <= 0.8, a_down in [-0.3, 1.5], 0.015 per step, for flight
-    speeds below about 2 m/s. Behind the fan (p_y > 2.5 m, outside the flight volume
+    With the defaults (large wind: peak 0.38 m/s^2 at the fan, decay length 2.6 m) the wind
+    at the paper's references (p_y, altitude) = (1, 1), (-1, 1), (-1, 2) is 0.285, 0.135, 0.13
+    m/s^2 laterally (0.30 at the gust peak at the closest one), middle and small wind are 2/3
+    and 1/3 of that. Anywhere in space the large wind stays below 0.40 m/s^2 laterally and
+    0.10 m/s^2 downwards, and it changes by at most about 0.0005 m/s^2 per 1/30 s from the
+    gust and 0.0032 m/s^2 per 1/30 s per (m/s) of flight speed from its spatial gradient --
+    inside the certified envelope |a_y| <= 0.5, a_down in [-0.3, 1.5], 0.015 per step, with
+    0.1 m/s^2 of the lateral bound left for what the attitude model misses. Behind the fan (p_y > 2.5 m, outside the flight volume
     |p_y| <= 2.5 m of the design) the model is not meaningful.
 
     Parameters
@@ -236,7 +258,7 @@ class Wind:
     fan_x: float = 0.0
     fan_y: float = 2.5
     fan_altitude: float = 1.0
-    peak_accel: float = 0.76
+    peak_accel: float = 0.38
     decay: float = 2.6
     down_ratio: float = 0.25
     gust_fraction: float = 0.05
@@ -374,7 +396,8 @@ class Sensor:
 
 
 class Quadrotor:
-    """The quadrotor of eq. (25) with a first-order attitude loop and ground contact.
+    """The quadrotor of eq. (25) with PX4's attitude loop (see the module doc) and ground
+    contact.
 
     Parameters
     ----------
@@ -402,7 +425,9 @@ class Quadrotor:
             raise ValueError("the initial position is below the ground (z > 0 in NED)")
         self.v = np.zeros(3)
         self.att = np.zeros(3)
-        self.att_cmd = np.zeros(3)
+        self.att_rate = np.zeros(2)               # roll and pitch rates
+        self.att_cmd = np.zeros(3)                # the command acting now (after the dead time)
+        self._pending: deque = deque()            # (time it acts, command)
         self.throttle = 0.0
         self.contact = self.p[2] >= 0.0 and self._resting()
 
@@ -412,8 +437,13 @@ class Quadrotor:
         cmd = np.array([roll, pitch, yaw], dtype=float)
         if not (np.all(np.isfinite(cmd)) and math.isfinite(throttle)):
             raise ValueError("attitude and throttle commands must be finite")
-        self.att_cmd = cmd
+        self._pending.append((self.t + self.params.attitude_delay, cmd))
+        self._apply_due_commands()
         self.throttle = min(1.0, max(0.0, float(throttle)))
+
+    def _apply_due_commands(self) -> None:
+        while self._pending and self._pending[0][0] <= self.t + 1e-12:
+            self.att_cmd = self._pending.popleft()[1]
 
     @property
     def thrust(self) -> float:
@@ -430,8 +460,8 @@ class Quadrotor:
         return self.disturbance.acceleration(self.p, self.t, self.params.mass)
 
     def attitude_rates(self) -> np.ndarray:
-        """Euler-angle rates [rad/s] of the first-order attitude response."""
-        return self._att_dot(self.att)
+        """Euler-angle rates [rad/s] of the attitude response."""
+        return self._att_dot(self.att, self.att_rate)[:3]
 
     def measure(self, sensor: Sensor | None = None) -> Measurement:
         """The current state, through ``sensor`` if given (noise-free otherwise)."""
@@ -441,10 +471,13 @@ class Quadrotor:
                            self.attitude_rates())
 
     # -- dynamics --------------------------------------------------------------------------------
-    def _att_dot(self, att: np.ndarray) -> np.ndarray:
-        err = self.att_cmd - att
-        err[2] = wrap_angle(err[2])
-        return err / self.params.attitude_tau
+    def _att_dot(self, att: np.ndarray, rate: np.ndarray) -> np.ndarray:
+        """(roll', pitch', yaw', roll'', pitch'')."""
+        prm = self.params
+        w, z = prm.attitude_omega_n, prm.attitude_zeta
+        acc = w * w * (self.att_cmd[:2] - att[:2]) - 2.0 * z * w * rate
+        yaw_rate = wrap_angle(self.att_cmd[2] - att[2]) / prm.yaw_tau
+        return np.r_[rate, yaw_rate, acc]
 
     def _accel(self, p: np.ndarray, v: np.ndarray, att: np.ndarray, t: float) -> np.ndarray:
         prm = self.params
@@ -460,25 +493,26 @@ class Quadrotor:
 
     def _deriv(self, t: float, x: np.ndarray, frozen: bool) -> np.ndarray:
         p, v, att = x[0:3], x[3:6], x[6:9]
-        dx = np.empty(9)
+        dx = np.empty(11)
         if frozen:
             dx[0:6] = 0.0
         else:
             dx[0:3] = v
             dx[3:6] = self._accel(p, v, att, t)
-        dx[6:9] = self._att_dot(att)
+        dx[6:11] = self._att_dot(att, x[9:11])
         return dx
 
     def _substep(self, h: float) -> None:
+        self._apply_due_commands()
         frozen = self.contact and self._resting()
-        x = np.concatenate([self.p, self.v, self.att])
+        x = np.concatenate([self.p, self.v, self.att, self.att_rate])
         t = self.t
         k1 = self._deriv(t, x, frozen)
         k2 = self._deriv(t + h / 2, x + h / 2 * k1, frozen)
         k3 = self._deriv(t + h / 2, x + h / 2 * k2, frozen)
         k4 = self._deriv(t + h, x + h * k3, frozen)
         x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        self.p, self.v, self.att = x[0:3], x[3:6], x[6:9]
+        self.p, self.v, self.att, self.att_rate = x[0:3], x[3:6], x[6:9], x[9:11]
         self.att[2] = wrap_angle(self.att[2])
         self.t = t + h
         self._ground_contact()

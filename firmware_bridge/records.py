@@ -5,7 +5,7 @@ Next to ``--log build/flight.tlog`` the bridge writes
 - ``flight.tlog``: every valid MAVLink packet received and every packet sent, each preceded by
   its wall-clock time in µs as a big-endian uint64 (the format QGroundControl, MAVProxy and
   ``pymavlink.mavutil.mavlink_connection`` read);
-- ``flight.steps.npz``: one row per bridge step (:data:`COLUMNS`), the phase names and the
+- ``flight.steps.npz``: one row per bridge step (:func:`columns`), the phase names and the
   run's configuration;
 - ``flight.summary.json``: :func:`summarize`.
 """
@@ -21,19 +21,26 @@ import numpy as np
 
 from .controllers import MODULES
 
-__all__ = ["TlogWriter", "StepLog", "COLUMNS", "summarize", "companion_paths", "load_steps"]
+__all__ = ["TlogWriter", "StepLog", "columns", "summarize", "companion_paths", "load_steps"]
 
 #: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
 #: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
 #: 0 inside; see :mod:`apc_codegen.saturation`) and ``clipped`` (the bridge's own check of U
 #: had to clip what the controller returned) on every controller step.
-COLUMNS = {
+def columns(n: int, nd: int) -> dict[str, int]:
+    """The per-step columns and their widths for a design with n states and n_d disturbances.
+    ``x`` is the state the controller saw, ``x_raw`` the same measured (they differ in the
+    predicted states, see :mod:`.state`), ``model_gap`` the measured minus predicted roll."""
+    return {**_COLUMNS, "x_raw": n, "x": n, "x_s": n, "d_hat0": nd, "d_hat": nd, "d_f": nd}
+
+
+_COLUMNS = {
     "k": 1, "t": 1, "wall": 1, "phase": 1, "hold": 1, "stamp_ms": 1, "state_age": 1,
-    "p_ned": 3, "v_ned": 3, "att": 3, "x_raw": 4, "x": 4, "a_y": 1, "r": 2,
-    "sent": 1, "reset": 1, "d_hat0": 4, "stepped": 1, "apc": 1, "ok": 1, "fallback": 1,
+    "p_ned": 3, "v_ned": 3, "att": 3, "model_gap": 1, "r": 2,
+    "sent": 1, "reset": 1, "stepped": 1, "apc": 1, "ok": 1, "fallback": 1,
     "fallback_count": 1, "iterations": 1,
     "u": 2, "u_cmd": 2, "saturated": 1, "input_excess": 1, "clipped": 1,
-    "d_hat": 4, "d_f": 4, "r_f": 2, "x_s": 4, "u_s": 2,
+    "r_f": 2, "u_s": 2,
     "t_observer_us": 1, "t_reference_us": 1, "t_controller_us": 1, "t_step_us": 1,
     "sp_roll": 1, "sp_pitch": 1, "sp_yaw": 1, "sp_throttle": 1, "sp_time_boot_ms": 1,
 }
@@ -77,9 +84,16 @@ class TlogWriter:
 
 
 class StepLog:
-    """Rows of :data:`COLUMNS`; a missing value is NaN."""
+    """Rows of :func:`columns`; a missing value is NaN.
 
-    def __init__(self):
+    Parameters
+    ----------
+    n, nd : int
+        The design's numbers of states and disturbances.
+    """
+
+    def __init__(self, n: int, nd: int):
+        self.columns = columns(n, nd)
         self._rows: list[dict] = []
 
     def __len__(self) -> int:
@@ -87,7 +101,7 @@ class StepLog:
 
     def append(self, **values) -> None:
         """Add one step; unknown keys are an error."""
-        unknown = set(values) - set(COLUMNS)
+        unknown = set(values) - set(self.columns)
         if unknown:
             raise KeyError(f"unknown step-log columns {sorted(unknown)}")
         self._rows.append(values)
@@ -95,7 +109,7 @@ class StepLog:
     def arrays(self) -> dict[str, np.ndarray]:
         """Every column as an array of shape (steps,) or (steps, width)."""
         out = {}
-        for name, width in COLUMNS.items():
+        for name, width in self.columns.items():
             col = np.full((len(self._rows), width), np.nan)
             for i, row in enumerate(self._rows):
                 if name in row and row[name] is not None:
@@ -146,7 +160,7 @@ def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
                     "throttle": float(a["sp_throttle"][j]),
                     "thrust_ratio": float(curve.ratio(a["sp_throttle"][j])),
                     "u": a["u"][j].tolist(), "r_f": a["r_f"][j].tolist(),
-                    "d_hat_accel": (a["d_hat"][j, 2:] / _period(a)).tolist()})
+                    "d_hat_accel": (a["d_hat"][j, 2:4] / _period(a)).tolist()})
     return out
 
 
@@ -161,7 +175,7 @@ def _violation(a: dict, art) -> float:
     m = a["stepped"] == 1
     if not m.any():
         return 0.0
-    x, u = a["x_raw"][m], a["u"][m]
+    x, u = a["x"][m], a["u"][m]
     vx = x @ art.X.A.T - art.X.b
     vu = u @ art.U.A.T - art.U.b
     return float(max(0.0, np.nanmax(vx), np.nanmax(vu)))

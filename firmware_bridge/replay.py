@@ -128,11 +128,23 @@ def read_ulog(path: str | Path) -> Flight:
                                         for k in ULOG_TOPICS["vehicle_local_position"]})
                         for i, t in enumerate(pos["timestamp"])]
     quats = np.column_stack([att[f] for f in ULOG_TOPICS["vehicle_attitude"]])
-    flight.attitudes = [SimpleNamespace(time_boot_ms=int(t // 1000),
-                                        **dict(zip(("roll", "pitch", "yaw"),
-                                                   euler_from_quaternion(q))))
-                        for t, q in zip(att["timestamp"], quats)]
+    euler = np.array([euler_from_quaternion(q) for q in quats]).reshape(-1, 3)
+    # vehicle_attitude has no rates: the Euler angles' time derivative stands in for them.
+    t_att = att["timestamp"] * 1e-6
+    rates = np.column_stack([_derivative(np.unwrap(euler[:, j]), t_att) for j in range(3)])
+    flight.attitudes = [SimpleNamespace(time_boot_ms=int(t // 1000), roll=e[0], pitch=e[1],
+                                        yaw=e[2], rollspeed=w[0], pitchspeed=w[1],
+                                        yawspeed=w[2])
+                        for t, e, w in zip(att["timestamp"], euler, rates)]
     return flight
+
+
+def _derivative(y: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """dy/dt at every sample; samples that repeat a timestamp share its value."""
+    keep = np.r_[True, np.diff(t) > 0] if len(t) else np.zeros(0, bool)
+    if keep.sum() < 2:
+        return np.zeros_like(y)
+    return np.interp(t, t[keep], np.gradient(y[keep], t[keep]))
 
 
 def read_log(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
@@ -153,14 +165,14 @@ def _resample(flight: Flight, ts: float) -> tuple[np.ndarray, list, list]:
     grid = np.arange(max(tp[0], ta[0]), min(tp[-1], ta[-1]), ts)
     P = np.array([[getattr(flight.positions[i], k) for k in ("x", "y", "z", "vx", "vy", "vz")]
                   for i in ip])
-    A = np.array([[flight.attitudes[i].roll, flight.attitudes[i].pitch, flight.attitudes[i].yaw]
-                  for i in ia])
+    fields = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+    A = np.array([[getattr(flight.attitudes[i], k) for k in fields] for i in ia])
     A[:, 2] = np.unwrap(A[:, 2])
     Pg = np.column_stack([np.interp(grid, tp, P[:, j]) for j in range(6)])
-    Ag = np.column_stack([np.interp(grid, ta, A[:, j]) for j in range(3)])
+    Ag = np.column_stack([np.interp(grid, ta, A[:, j]) for j in range(6)])
     pos = [SimpleNamespace(time_boot_ms=int(round(t * 1e3)), x=p[0], y=p[1], z=p[2], vx=p[3],
                            vy=p[4], vz=p[5]) for t, p in zip(grid, Pg)]
-    att = [SimpleNamespace(roll=a[0], pitch=a[1], yaw=a[2]) for a in Ag]
+    att = [SimpleNamespace(**dict(zip(fields, a))) for a in Ag]
     return grid, pos, att
 
 
@@ -207,6 +219,7 @@ def open_loop(flight: Flight, controller, state_map: StateMap, reference_fn,
             controller.reset(st.x)
             started = True
         step = controller.step(st.x, reference_fn(t))
+        state_map.advance(step.u)          # the predicted states follow this controller's input
         times.append(step.modules_us)
         inputs.append(np.array(step.u, float))
         fallbacks += step.fallback
@@ -225,6 +238,12 @@ def _setpoint_values(msg) -> tuple[float, float]:
     return float(euler_from_quaternion(msg.q)[0]), float(msg.thrust)
 
 
+def _sent_input(msg, curve) -> tuple[float, float]:
+    """The design input (φ_c, 1 - T/(m g)) of a recorded setpoint."""
+    roll, thr = _setpoint_values(msg)
+    return roll, 1.0 - curve.ratio(thr)
+
+
 def regression(flight: Flight, steps, controller, state_map: StateMap, curve) -> dict:
     """Re-run every recorded bridge step and compare the setpoints (see the module doc)."""
     a, _, _ = steps
@@ -237,8 +256,10 @@ def regression(flight: Flight, steps, controller, state_map: StateMap, curve) ->
         msg, pos, att = flight.setpoints[j]
         misaligned += int(msg.time_boot_ms) != int(a["sp_time_boot_ms"][i])
         if not np.isfinite(a["stamp_ms"][i]) or pos is None or att is None:
+            state_map.advance(_sent_input(msg, curve))
             continue
         st = state_map.build(pos, att)
+        state_map.advance(_sent_input(msg, curve))   # as the bridge did after sending
         worst["state"] = max(worst["state"], float(np.nanmax(np.abs(st.x - a["x"][i]))))
         if a["reset"][i] == 1:
             controller.reset(st.x, a["d_hat0"][i])
@@ -291,8 +312,12 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     ctrl = make_controller(kind, design)
     vehicle = ctrl.art.extra.get("vehicle", {})
     hover, g = float(vehicle.get("hover_altitude", 0.0)), float(vehicle.get("g", 9.8))
-    smap = lambda: StateMap(StateConfig(hover, g, cfg.get("attitude_tau", 0.27),  # noqa: E731
-                                        cfg.get("accel_filter_s", 0.3)))
+    ground = float(steps[2].get("ground_z", 0.0)) if steps else 0.0
+
+    def smap() -> StateMap:
+        state_map = StateMap(StateConfig.from_artifact(ctrl.art))
+        state_map.set_ground(ground)
+        return state_map
     ref = np.array([0.0, 0.0]) if reference is None else \
         np.array([reference[0], -(reference[1] - hover)])
     report = {"log": str(log), "controller": kind, "design": ctrl.art.name,

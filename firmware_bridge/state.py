@@ -1,23 +1,25 @@
-"""From LOCAL_POSITION_NED and ATTITUDE to the design's state x = (p_y, p_z, v_v, v_w).
+"""From LOCAL_POSITION_NED, ATTITUDE and the commands sent to the design's state x.
 
-The design (``designs/drone.toml``) uses a NED-like frame (z down) *relative to the hover
-point* (p_y, altitude) = (0, h): ``p_z = p_z_ned + h``. Velocities are rotated into the body
-frame by the yaw of ATTITUDE (``v_v``: body y, ``v_w``: down).
+The design names its states (``[vehicle] states`` of the design file, e.g. ``designs/drone.toml``):
 
-Attitude-lag compensation (a stated deviation of the bridge, ``attitude_tau`` > 0): the model of
-Section 4.1 assumes that the roll command acts at once, while the vehicle's attitude loop lags
-behind it (PX4's SIH, and the mock, reach 63 % of a roll step in about 0.27 s). Against such a
-lag the APC loop of the paper's gains limit-cycles (roll bang-bang at ±0.34 rad in the mock).
-For a first-order lag ``φ' = (φ_c - φ)/τ`` the coordinates
+- ``p_y``, ``p_z``: position in a NED-like frame (z down) *relative to the hover point*
+  (p_y, altitude) = (0, h), the altitude measured from the ground the vehicle stood on when it
+  was armed (PX4's local origin need not be on the ground: SIH's is 0.5 m below it);
+- ``v_y``, ``v_z``: velocity rotated into the body frame by the yaw of ATTITUDE (``v_v`` and
+  ``v_w`` are the older names of the same);
+- ``roll``, ``roll_rate``: ATTITUDE's roll and roll rate;
+- ``roll_cmd_prev``: the roll command sent one step earlier.
 
-    s = p_y + τ v_y,        w = v_y + τ (g φ + a_y)
+States listed in ``[vehicle] predicted`` are not measured but *predicted*: the bridge runs
+their rows of the design model, ``x_p(k+1) = A_pp x_p(k) + B_p u(k)``, on the inputs it sent.
+The drone predicts its attitude loop this way (roll, roll rate, delayed command): then those
+states follow the model exactly, and what the identified loop misses acts where it physically
+does, as a lateral acceleration that D_1 bounds and the disturbance observer estimates, instead
+of as noise on the states (the measured roll rate is ±0.35 rad/s off the model from one step
+to the next on PX4 SIH). The measured values are kept beside them (``x_raw``), and their gap
+(``model_gap``) is watched by the bridge.
 
-obey exactly ``s' = w, w' = g φ_c + a_y`` for a constant external acceleration a_y, i.e. the
-model's double integrator with an instantaneous roll. a_y is estimated from the measurements
-alone (never from the controller's d̂, which would close an algebraic loop of gain L τ / t_s
-> 1): ``a_y ≈ Δv_y/Δt - g (φ_k + φ_{k-1})/2``, low-passed with time constant
-``accel_filter_s``. At rest s = p_y and w = 0, so offset-free tracking of s is offset-free
-tracking of p_y. The vertical channel (thrust acts at once) is not transformed.
+A design without names is the paper's drone: (p_y, p_z, v_y, v_z), nothing predicted.
 """
 
 from __future__ import annotations
@@ -27,33 +29,67 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["StateConfig", "VehicleState", "StateMap"]
+__all__ = ["StateConfig", "VehicleState", "StateMap", "MEASURED", "DEFAULT_STATES"]
+
+#: The quantities the bridge can measure, by state name.
+MEASURED = ("p_y", "p_z", "v_y", "v_z", "v_v", "v_w", "roll", "roll_rate", "roll_cmd_prev")
+#: The states of a vehicle design that does not name them (the paper's drone).
+DEFAULT_STATES = ("p_y", "p_z", "v_y", "v_z")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StateConfig:
-    """How measurements become the design's state.
+    """How measurements and commands become the design's state.
 
     Parameters
     ----------
     hover_altitude : float
-        Altitude [m] of the design's origin.
-    g : float
-        Gravitational acceleration [m/s^2] of the design.
-    attitude_tau : float
-        Time constant [s] of the vehicle's roll response; 0 disables the lag compensation.
-    accel_filter_s : float
-        Time constant [s] of the low-pass on the measured external lateral acceleration.
+        Altitude [m] of the design's origin above the ground.
+    names : tuple of str
+        The design's states, in order (:data:`MEASURED` names).
+    predicted : tuple of str
+        The states run on the model instead of measured.
+    A, B : numpy.ndarray
+        The design model; only the rows of the predicted states are used, and they may
+        depend on predicted states and inputs only.
     """
 
     hover_altitude: float = 1.6
-    g: float = 9.8
-    attitude_tau: float = 0.27
-    accel_filter_s: float = 0.3
+    names: tuple = DEFAULT_STATES
+    predicted: tuple = ()
+    A: np.ndarray | None = None
+    B: np.ndarray | None = None
 
     def __post_init__(self):
-        if not (self.attitude_tau >= 0 and self.accel_filter_s >= 0 and self.g > 0):
-            raise ValueError("attitude_tau and accel_filter_s must be >= 0 and g > 0")
+        unknown = [s for s in self.names if s not in MEASURED]
+        if unknown:
+            raise ValueError(f"state names {unknown} are not among {list(MEASURED)}")
+        if len(set(self.names)) != len(self.names) or not set(self.predicted) <= set(self.names):
+            raise ValueError("state names must be unique and include every predicted state")
+        if self.predicted:
+            if self.A is None or self.B is None or self.A.shape[0] != len(self.names):
+                raise ValueError("predicted states need the design's A and B")
+            p = self.predicted_index
+            others = np.setdiff1d(np.arange(len(self.names)), p)
+            if np.any(np.abs(self.A[np.ix_(p, others)]) > 0):
+                raise ValueError(f"the model rows of the predicted states {list(self.predicted)} "
+                                 "depend on measured states: they cannot be run on commands")
+
+    @property
+    def predicted_index(self) -> list[int]:
+        """Positions of the predicted states in x."""
+        return [self.names.index(s) for s in self.predicted]
+
+    @classmethod
+    def from_artifact(cls, art) -> "StateConfig":
+        """The configuration a design artifact asks for (its ``[vehicle]`` table)."""
+        vehicle = art.extra.get("vehicle", {})
+        names = tuple(vehicle.get("states") or DEFAULT_STATES)
+        if len(names) != art.n:
+            raise ValueError(f"design {art.name!r} has {art.n} states but [vehicle] names "
+                             f"{len(names)}: {list(names)}")
+        return cls(float(vehicle.get("hover_altitude", 0.0)), names,
+                   tuple(vehicle.get("predicted") or ()), art.A, art.B)
 
 
 @dataclass(frozen=True)
@@ -64,78 +100,91 @@ class VehicleState:
     ----------
     stamp_ms : int
         ``time_boot_ms`` of the LOCAL_POSITION_NED it was built from.
-    p_ned, v_ned, att : numpy.ndarray
-        Position, velocity (NED) and (roll, pitch, yaw) as received.
+    p_ned, v_ned, att, rates : numpy.ndarray
+        Position, velocity (NED), (roll, pitch, yaw) and body rates as received.
     v_body : numpy.ndarray
         Velocity rotated by -yaw (x forward, y right, z down).
+    altitude : float
+        Height [m] above the ground the vehicle was armed on.
     x_raw : numpy.ndarray
-        (p_y, p_z, v_v, v_w) relative to the hover point, without lag compensation.
+        Every state as measured (the predicted ones too, where measurable).
     x : numpy.ndarray
-        The state handed to the controller (lag-compensated if configured).
-    a_y : float
-        The low-passed external lateral acceleration estimate [m/s^2].
+        The state handed to the controller: measured, with the predicted states from the model.
+    model_gap : float
+        Measured minus predicted roll [rad] (0 when the roll is not predicted).
     """
 
     stamp_ms: int
     p_ned: np.ndarray
     v_ned: np.ndarray
     att: np.ndarray
+    rates: np.ndarray
     v_body: np.ndarray
+    altitude: float
     x_raw: np.ndarray
     x: np.ndarray
-    a_y: float
+    model_gap: float
 
     @property
     def finite(self) -> bool:
         """All received numbers are finite."""
         return bool(np.all(np.isfinite(self.p_ned)) and np.all(np.isfinite(self.v_ned))
-                    and np.all(np.isfinite(self.att)))
-
-    @property
-    def altitude(self) -> float:
-        """Height [m] above the local origin (``-p_z_ned``)."""
-        return -float(self.p_ned[2])
+                    and np.all(np.isfinite(self.att)) and np.all(np.isfinite(self.rates)))
 
 
 class StateMap:
-    """Builds :class:`VehicleState` from the newest position and attitude messages.
+    """Builds :class:`VehicleState` from the newest messages and runs the predicted states.
 
     Parameters
     ----------
     config : StateConfig
-        Frame and lag-compensation settings.
+        Frame, names and the model of the predicted states.
     """
 
     def __init__(self, config: StateConfig):
         self.config = config
-        self._prev: tuple[int, float, float] | None = None   # (stamp_ms, v_y body, roll)
-        self._a_y = 0.0
+        self.ground_z = 0.0
+        self._p = config.predicted_index
+        self._x_pred: np.ndarray | None = None
+        self._last_u: np.ndarray | None = None
+
+    def set_ground(self, z_ned: float) -> None:
+        """The NED z of the ground (taken while the vehicle stands on it, before take-off)."""
+        if math.isfinite(z_ned):
+            self.ground_z = float(z_ned)
 
     def build(self, position, attitude) -> VehicleState:
         """The state from one LOCAL_POSITION_NED and one ATTITUDE message."""
         p = np.array([position.x, position.y, position.z], float)
         v = np.array([position.vx, position.vy, position.vz], float)
         att = np.array([attitude.roll, attitude.pitch, attitude.yaw], float)
+        rates = np.array([attitude.rollspeed, attitude.pitchspeed, attitude.yawspeed], float)
         cy, sy = math.cos(att[2]), math.sin(att[2])
         vb = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2]])
-        x_raw = np.array([p[1], p[2] + self.config.hover_altitude, vb[1], vb[2]])
-        stamp = int(position.time_boot_ms)
-        a_y = self._accel(stamp, vb[1], att[0]) if np.all(np.isfinite(x_raw)) else self._a_y
+        measured = {"p_y": p[1], "p_z": p[2] - self.ground_z + self.config.hover_altitude,
+                    "v_y": vb[1], "v_z": vb[2], "v_v": vb[1], "v_w": vb[2],
+                    "roll": att[0], "roll_rate": rates[0],
+                    "roll_cmd_prev": 0.0 if self._last_u is None else self._last_u[0]}
+        x_raw = np.array([measured[s] for s in self.config.names])
         x = x_raw.copy()
-        tau, g = self.config.attitude_tau, self.config.g
-        if tau > 0:
-            x[0] += tau * x_raw[2]
-            x[2] += tau * (g * att[0] + a_y)
-        return VehicleState(stamp, p, v, att, vb, x_raw, x, a_y)
+        gap = 0.0
+        if self._p:
+            if self._x_pred is None and np.all(np.isfinite(x_raw[self._p])):
+                self._x_pred = x_raw[self._p].copy()        # start from the measurement
+            if self._x_pred is not None:
+                x[self._p] = self._x_pred
+            if "roll" in self.config.predicted:
+                i = self.config.names.index("roll")
+                gap = float(x_raw[i] - x[i])
+        return VehicleState(int(position.time_boot_ms), p, v, att, rates, vb,
+                            -(p[2] - self.ground_z), x_raw, x, gap)
 
-    def _accel(self, stamp: int, v_y: float, roll: float) -> float:
-        """Update the low-passed external acceleration with a new sample (once per stamp)."""
-        prev = self._prev
-        if prev is not None and stamp > prev[0] and math.isfinite(roll):
-            dt = (stamp - prev[0]) * 1e-3
-            a = (v_y - prev[1]) / dt - self.config.g * 0.5 * (roll + prev[2])
-            k = dt / (self.config.accel_filter_s + dt)
-            self._a_y += k * (a - self._a_y)
-        if prev is None or stamp > prev[0]:
-            self._prev = (stamp, v_y, roll)
-        return self._a_y
+    def advance(self, u) -> None:
+        """The inputs ``u`` (design units) sent this step: run the predicted states one step."""
+        u = np.asarray(u, float)
+        if not np.all(np.isfinite(u)):
+            return
+        self._last_u = u.copy()
+        if self._p and self._x_pred is not None:
+            c = self.config
+            self._x_pred = c.A[np.ix_(self._p, self._p)] @ self._x_pred + c.B[self._p] @ u

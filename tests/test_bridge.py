@@ -51,6 +51,7 @@ CMD_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
 LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 TOL = 0.05                                       # |y - r| at the end of a hold [m]
+WEAK_HOVER = 0.51                                # a mock 4 % weaker than the thrust model
 
 
 @pytest.fixture(scope="module")
@@ -250,7 +251,9 @@ def test_replay_reproduces_the_recorded_setpoints(middle, generated):
     assert reg["reproduced"], reg
     assert reg["compared_steps"] == int(np.nansum(middle.steps["apc"]))
     assert reg["max_throttle_error"] == 0.0 and reg["max_roll_error"] < 1e-6
-    assert reg["max_state_error"] == 0.0
+    # The predicted attitude states are re-run on the setpoints as the tlog holds them
+    # (float32 quaternions), not on the bridge's float64 commands.
+    assert reg["max_state_error"] < 1e-6
     ol = report["open_loop"]
     assert ol["steps"] > 1000 and ol["no_solution_steps"] == 0
     assert ol["modules_us"]["step"]["p50"] > 0
@@ -276,8 +279,7 @@ def test_a_ulog_of_the_flight_replays_like_its_tlog(middle, generated, tmp_path)
 
     def inputs(f):
         ctrl = make_controller("c", generated)
-        vehicle = ctrl.art.extra["vehicle"]
-        smap = StateMap(StateConfig(vehicle["hover_altitude"], vehicle["g"]))
+        smap = StateMap(StateConfig.from_artifact(ctrl.art))
         try:
             return open_loop(f, ctrl, smap, lambda t: reference, keep_inputs=True)
         finally:
@@ -356,7 +358,8 @@ def test_stale_state_levels_then_resumes(generated, tmp_path):
     assert f.events() == ["stale-state", "state-recovered"]
     hold = f.rows(Phase.HOLD)
     assert 1 <= hold.size <= 8
-    assert np.all(f.steps["sp_roll"][hold] == 0.0) and np.all(f.steps["sp_pitch"][hold] == 0.0)
+    level = hold[:-1]                # the last HOLD step saw the state return and resumed
+    assert np.all(f.steps["sp_roll"][level] == 0.0) and np.all(f.steps["sp_pitch"][level] == 0.0)
     detected = hold[0] - 1                                   # the step that switched to HOLD
     assert 3 / 30 < f.steps["state_age"][detected] <= 4.5 / 30   # > 3 periods, at once
     assert f.steps["sp_roll"][detected] == 0.0
@@ -420,7 +423,8 @@ def _far_from_the_model(c: Ctx, steps: int = 4) -> None:
     def step(x, r):
         if left["n"] > 0:
             left["n"] -= 1
-            x = np.asarray(x, float) + np.array([3.0, 0.0, 0.0, 0.0])
+            x = np.asarray(x, float).copy()
+            x[0] += 3.0
         return inner(x, r)
     ctrl.step = step
 
@@ -613,23 +617,24 @@ def test_wind_test_is_offset_free(generated, tmp_path_factory, wind):
 
 
 def test_zero_estimate_keeps_an_offset_under_the_middle_wind(generated, tmp_path_factory):
-    """The default mock is 4 % weaker than the bridge's thrust model (hover throttle 0.52
-    against 0.5), as a real vehicle is never exactly modelled. With d̂ ≡ 0 that and the wind
-    leave an offset of more than 10 cm at every hold; APC (same flight) stays within 5 cm."""
-    zero = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"))
-    apc = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "c"))
+    """A vehicle 4 % weaker than the bridge's thrust model (hover throttle 0.51 against PX4's
+    0.49), as a real vehicle is never exactly modelled. With d̂ ≡ 0 that and the wind leave an
+    offset of more than 10 cm at every hold; APC (same flight) stays within 5 cm."""
+    zero = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"),
+                        WEAK_HOVER)
+    apc = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "c"), WEAK_HOVER)
     e_zero = [h["error_m"] for h in zero.summary["tracking_error_end_of_each_hold"]]
     e_apc = [h["error_m"] for h in apc.summary["tracking_error_end_of_each_hold"]]
     assert min(e_zero) > 0.10 and max(e_apc) <= TOL, (e_zero, e_apc)
 
 
 def test_a_perfect_thrust_model_leaves_only_the_wind_offset(generated, tmp_path_factory):
-    """With the mock's hover throttle equal to the bridge's (0.5) only the fan pushes: the
-    zero-estimate offset is smaller at every hold than on the weaker default vehicle, and at
-    hold C (the closest to the fan) still about |a_y| / (g |K_py|) ≈ 6.5 cm."""
-    exact = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"),
-                         0.5)
-    weak = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"))
+    """With the mock's hover throttle equal to the bridge's (0.49, the default) only the fan
+    pushes: the zero-estimate offset is smaller at every hold than on a 4 % weaker vehicle,
+    and at hold C (the closest to the fan) still more than 3 cm."""
+    exact = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"))
+    weak = paper_flight(generated, tmp_path_factory, ("wind-test", "middle", "zero-estimate"),
+                        WEAK_HOVER)
     e_exact = [h["error_m"] for h in exact.summary["tracking_error_end_of_each_hold"]]
     e_weak = [h["error_m"] for h in weak.summary["tracking_error_end_of_each_hold"]]
     assert e_exact[2] > 0.03, e_exact

@@ -30,16 +30,22 @@ def _paper_drone_B(ts=1 / 30, g=9.8):
     return np.vstack([np.zeros((2, 2)), ts * g * np.eye(2)])
 
 
-def test_drone_K_is_the_paper_dare_gain(drone_spec):
-    # The paper's B (without the ZOH position term) and its Q, R give its printed K ...
-    P, K = dare_gain(drone_spec.A, _paper_drone_B(), drone_spec.Q, drone_spec.R)
+def test_paper_drone_K_is_the_dare_gain_of_its_model(drone_spec):
+    # The paper's model (double integrators, its B without the ZOH position term) and its
+    # Q, R give its printed K ...
+    ts = drone_spec.ts
+    A = np.block([[np.eye(2), ts * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+    Q, R = np.diag([1.0, 1.0, 10.0, 10.0]), np.diag([1.0, 10.0])
+    P, K = dare_gain(A, _paper_drone_B(), Q, R)
     np.testing.assert_allclose(np.round(K, 2), PAPER_DRONE_K)
-    np.testing.assert_allclose(drone_spec.K, PAPER_DRONE_K)
     # ... and its printed P is ten times the DARE solution; both satisfy inequality (23).
     np.testing.assert_allclose(PAPER_DRONE_P, 10 * P, rtol=2e-3, atol=0.05)
     for PP in (P, PAPER_DRONE_P):
-        assert riccati_residual(drone_spec.A, _paper_drone_B(), drone_spec.Q, drone_spec.R,
-                                PP, K) <= 1e-6 * PP.max()
+        assert riccati_residual(A, _paper_drone_B(), Q, R, PP, K) <= 1e-6 * PP.max()
+    # The drone design keeps the paper's vertical gain (its lateral one sees the attitude
+    # loop, tests/test_identify.py).
+    np.testing.assert_allclose(drone_spec.K[1, [1, 3]], PAPER_DRONE_K[1, [1, 3]])
+    assert not np.any(np.delete(drone_spec.K[1], [1, 3]))
 
 
 def test_drone_rho_is_the_papers(drone_design):
@@ -94,10 +100,12 @@ def test_steady_sets_are_lambda_tightened_sets(paper_design):
 
 def test_drone_decouples_into_y_and_z(drone_design):
     chans = [(c.states, c.inputs, c.dists) for c in drone_design.channels]
-    assert chans == [((0, 2), (0,), (0, 2)), ((1, 3), (1,), (1, 3))]
-    # Sizes the MISSION's independent study reports: Θ about 200 rows, S_K small.
-    assert 150 <= drone_design.sets["Theta"].n_facets <= 260
-    assert drone_design.sets["S_K"].n_facets <= 48
+    # y with its attitude loop (p_y, v_y, φ, φ', φ_c(k-1)), and z.
+    assert chans == [((0, 2, 4, 5, 6), (0,), (0, 2, 4, 5, 6)), ((1, 3), (1,), (1, 3))]
+    # The independent study's sizes were for 2-D channels (Θ about 200 rows); the lateral
+    # channel in 5-D gives about twice as many, and a larger S_K.
+    assert 300 <= drone_design.sets["Theta"].n_facets <= 500
+    assert drone_design.sets["S_K"].n_facets <= 160
 
 
 def test_deoa_set_contains_the_steady_outputs(paper_design):

@@ -16,7 +16,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.mock_vehicle import FORCE_DISARM_MAGIC, Mode, MockConfig, MockVehicle
 from firmware_bridge.mock_vehicle import parse_address, parse_signing_key
-from firmware_bridge.physics import (BUNGEE_TEST_REFERENCES, MASS, WIND_TEST_REFERENCES, Bungee,
+from firmware_bridge.physics import (ATTITUDE_DELAY, BUNGEE_TEST_REFERENCES, MASS,
+                                     WIND_TEST_REFERENCES, Bungee,
                                      Disturbance, Quadrotor, VehicleParams, Wind,
                                      euler_from_quaternion, quaternion_from_euler)
 
@@ -36,13 +37,15 @@ def ned(p_y: float, altitude: float) -> np.ndarray:
 
 
 def test_hover_throttle_is_an_equilibrium():
+    h = VehicleParams().hover_throttle
+    assert h == 0.49                                   # PX4 SIH's, measured by apc identify
     quad = Quadrotor(position=(0.0, 0.0, -1.0))
-    quad.set_command(0.0, 0.0, 0.0, 0.5)
+    quad.set_command(0.0, 0.0, 0.0, h)
     quad.step(3.0)
     np.testing.assert_allclose(quad.p, [0.0, 0.0, -1.0], atol=1e-9)
     np.testing.assert_allclose(quad.v, 0.0, atol=1e-9)
-    assert VehicleParams().thrust(0.5) == pytest.approx(MASS * 9.8)
-    assert VehicleParams().thrust(0.55) == pytest.approx(1.1 * MASS * 9.8)
+    assert VehicleParams().thrust(h) == pytest.approx(MASS * 9.8)
+    assert VehicleParams().thrust(1.1 * h) == pytest.approx(1.1 * MASS * 9.8)
 
 
 def test_thrust_curve_inverts():
@@ -52,11 +55,15 @@ def test_thrust_curve_inverts():
             assert prm.throttle_for(prm.thrust(u)) == pytest.approx(u)
 
 
-def test_roll_response_is_first_order_with_tau_0_27():
+def test_roll_command_acts_after_the_dead_time():
+    """The second-order loop's step response is checked against PX4's in test_identify.py;
+    here: nothing moves before the dead time, and the rate is the loop's own state."""
     quad = Quadrotor(position=(0.0, 0.0, -2.0))
-    quad.set_command(0.2, 0.0, 0.0, 0.5)
-    quad.step(0.27)
-    assert quad.att[0] / 0.2 == pytest.approx(1.0 - math.exp(-1.0), abs=2e-3)   # 63 %
+    quad.set_command(0.2, 0.0, 0.0, 0.49)
+    quad.step(ATTITUDE_DELAY - 0.004)
+    assert quad.att[0] == 0.0 and quad.attitude_rates()[0] == 0.0
+    quad.step(0.1)
+    assert 0.0 < quad.att[0] < 0.2 and quad.attitude_rates()[0] > 0.0
 
 
 def test_positive_roll_accelerates_towards_plus_y():
@@ -109,11 +116,11 @@ def test_wind_magnitudes_at_the_wind_test_references():
     for level in ("small", "middle", "large"):
         for y, alt in WIND_TEST_REFERENCES:
             lateral, down = _wind_extremes(level, ned(y, alt))
-            assert lateral <= 0.6 + 1e-9 and 0.0 <= down <= 0.2
+            assert lateral <= 0.3 + 1e-9 and 0.0 <= down <= 0.1
     closest = ned(1.0, 1.0)
-    assert _wind_extremes("large", closest)[0] == pytest.approx(0.6, abs=0.01)
-    assert _wind_extremes("middle", closest)[0] == pytest.approx(0.4, abs=0.01)
-    assert _wind_extremes("small", closest)[0] == pytest.approx(0.2, abs=0.01)
+    assert _wind_extremes("large", closest)[0] == pytest.approx(0.3, abs=0.005)
+    assert _wind_extremes("middle", closest)[0] == pytest.approx(0.2, abs=0.005)
+    assert _wind_extremes("small", closest)[0] == pytest.approx(0.1, abs=0.005)
     assert _wind_extremes("large", ned(-1.0, 1.0))[0] < _wind_extremes("large", closest)[0]
     np.testing.assert_array_equal(Wind("none").acceleration(closest, 1.0), 0.0)
 
@@ -121,7 +128,7 @@ def test_wind_magnitudes_at_the_wind_test_references():
 def test_wind_stays_in_the_envelope_and_changes_slowly():
     wind, ts = Wind("large"), 1.0 / 30.0
     at_fan, _ = _wind_extremes("large", ned(2.5, 1.0))
-    assert at_fan <= 0.8
+    assert at_fan <= 0.4                 # 0.1 m/s² of D_1's 0.5 left for the attitude model
     # hovering anywhere, and flying at 1.5 m/s through the closest reference
     t = np.arange(0.0, 8.0, ts)
     a = np.array([wind.acceleration(ned(1.0, 1.0), tk) for tk in t])
@@ -351,9 +358,9 @@ def test_offboard_needs_a_setpoint_stream_and_arming_needs_prearm(fly):
 def test_lockstep_climb_hover_roll_and_disarm_in_air(fly):
     vehicle, client = fly(lockstep=True)
     arm_in_offboard(client)
-    h = vehicle.config.hover_throttle                # the default mock's (0.52)
+    h = vehicle.config.hover_throttle                # the default mock's (PX4's 0.49)
     z = client.step(h).z
-    assert z == 0.0                                  # hover throttle on the ground: it rests
+    assert z == pytest.approx(0.0, abs=1e-6)         # hover throttle on the ground: it rests
     for _ in range(30):                              # 1 s at 1.1 m g
         m = client.step(1.1 * h)
     assert m.z < -0.4 and m.vz < -0.9                # climbing (z is down)
@@ -393,7 +400,8 @@ def test_type_mask_ignore_bits_keep_the_previous_setpoint(fly):
     client.setpoint(0.0, roll=-0.3, type_mask=ignore_throttle)
     client.step(0.6, roll=0.1)
     traj = vehicle.trajectory()
-    i = np.searchsorted(traj["t"], (client.k - 2) / 30.0 + 0.015)    # inside that step
+    # inside the step after it: a command acts after the dead time (one period)
+    i = np.searchsorted(traj["t"], (client.k - 2) / 30.0 + ATTITUDE_DELAY + 0.015)
     assert traj["throttle"][i] == pytest.approx(0.6)                 # throttle kept
     assert traj["att_cmd"][i][0] == pytest.approx(-0.3)              # attitude applied
     client.setpoint(0.3, roll=0.3, type_mask=ignore_attitude)
@@ -562,4 +570,4 @@ def test_disturbance_is_applied_in_the_mock():
         a = v.snapshot()["a_dist"]
     expect = Disturbance(Wind("large")).acceleration(ned(1.0, 1.0), 0.0, MASS)
     np.testing.assert_allclose(a, expect)
-    assert -a[1] == pytest.approx(0.57, abs=0.005)
+    assert -a[1] == pytest.approx(0.285, abs=0.003)

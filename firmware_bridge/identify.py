@@ -1,0 +1,531 @@
+"""``apc identify``: the vehicle's attitude loop and hover throttle, identified from a flight.
+
+The design's prediction model needs the dynamics from the roll *command* φ_c that the bridge
+sends to the roll φ that the vehicle flies (PX4's attitude and rate loops, its mixer and the
+motors). They are measured, not assumed:
+
+1. **Flight** (``--connect``): the bridge takes off as usual and then flies an
+   :class:`ExcitationController` instead of APC: a gentle PD position hold with roll doublets
+   and thrust steps added to it. Everything is recorded in the bridge's tlog (every setpoint
+   sent and every ATTITUDE received, with their wall-clock times).
+2. **Fit** (``--tlog``, or right after the flight): :func:`fit_attitude` fits a second-order
+   loop with a dead time, ``φ'' = ω_n² (k φ_c(t - τ) - φ) - 2 ζ ω_n φ'``, to the measured roll and
+   roll rate by simulation error (the whole record, driven by the commands as sent), and
+   :func:`fit_hover_throttle` the throttle at which the climb rate does not change.
+3. **Result**: ``identified.toml`` (the parameters, read by :func:`load_identified`),
+   ``identify.json`` (fit quality) and ``identify.png`` (the fit against the data).
+   :func:`attitude_model` turns the parameters into the exact zero-order-hold model of the
+   design's sampling period, which ``designs/drone.toml`` embeds (a test keeps them equal).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.optimize import least_squares
+
+from apc_codegen.errors import ApcError
+
+__all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",
+           "fit_hover_throttle", "attitude_model", "lateral_model", "drone_model",
+           "DRONE_STATES", "load_identified", "add_parsers"]
+
+
+class IdentifyError(ApcError):
+    """A log without the data an identification needs, or a fit that failed."""
+
+    exit_code = 2
+
+
+@dataclass(frozen=True)
+class AttitudeLoop:
+    """The roll loop ``φ'' = ω_n² (φ_c(t - delay) - φ) - 2 ζ ω_n φ'``.
+
+    Its static gain is 1: PX4's attitude loop (a P loop around a rate PID with an integrator)
+    has no steady roll error; a trim offset shows up as a lateral acceleration, which the
+    disturbance observer estimates.
+
+    Attributes
+    ----------
+    omega_n : float
+        Natural frequency [rad/s].
+    zeta : float
+        Damping ratio.
+    delay : float
+        Dead time [s] from sending φ_c to its effect (link, estimator, mixer, motors).
+    """
+
+    omega_n: float
+    zeta: float
+    delay: float
+
+    def step_times(self, fractions=(0.1, 0.5, 0.632, 0.9), dt: float = 1e-4) -> list[float]:
+        """Times [s] at which the unit-step response of φ reaches ``fractions`` of its end."""
+        t = np.arange(0.0, 3.0, dt)
+        phi = _simulate_step(self, t)
+        return [float(np.interp(f, phi, t)) for f in fractions]
+
+
+def _continuous(loop: AttitudeLoop) -> tuple[np.ndarray, np.ndarray]:
+    w, z = loop.omega_n, loop.zeta
+    A = np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]])
+    B = np.array([[0.0], [w * w]])
+    return A, B
+
+
+def _zoh(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation over ``h`` of ``x' = A x + B u`` with u held."""
+    n, m = B.shape
+    M = expm(np.block([[A, B], [np.zeros((m, n + m))]]) * h)
+    return M[:n, :n], M[:n, n:]
+
+
+def _simulate_step(loop: AttitudeLoop, t: np.ndarray) -> np.ndarray:
+    A, B = _continuous(loop)
+    Ad, Bd = _zoh(A, B, float(t[1] - t[0]))
+    x, out = np.zeros(2), np.empty(len(t))
+    for i, ti in enumerate(t):
+        out[i] = x[0]
+        x = Ad @ x + Bd[:, 0] * (1.0 if ti >= loop.delay else 0.0)
+    return out
+
+
+def attitude_model(loop: AttitudeLoop, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """The loop sampled every ``ts`` with the command held: states (φ, φ', φ_c(k-1)).
+
+    For a dead time ``0 <= delay <= ts`` the command of step k acts from ``k ts + delay``, so
+    over one period the previous command acts for ``delay`` and the new one for the rest::
+
+        [φ, φ'](k+1) = Φ [φ, φ'](k) + Γ_1 φ_c(k-1) + Γ_0 φ_c(k),   φ_c(k-1)(k+1) = φ_c(k)
+
+    Returns ``(A, B)`` of that three-state model.
+    """
+    A, B = lateral_model(loop, ts, 0.0)
+    return A[2:, 2:], B[2:]
+
+
+def lateral_model(loop: AttitudeLoop, ts: float, g: float) -> tuple[np.ndarray, np.ndarray]:
+    """The lateral channel ``(p, v, φ, φ', φ_c(k-1))`` sampled every ``ts`` (exact ZOH).
+
+    ``p' = v``, ``v' = g φ`` and the attitude loop of ``loop``, whose command acts after its
+    dead time (see :func:`attitude_model`). Returns ``(A, B)`` (5 x 5, 5 x 1).
+    """
+    if not 0.0 <= loop.delay <= ts:
+        raise IdentifyError(f"the dead time {loop.delay:.4f} s must lie in [0, t_s = {ts:.4f}] s "
+                            "for the one-step input memory of the design model")
+    Ac_att, Bc_att = _continuous(loop)
+    Ac = np.zeros((4, 4))
+    Ac[0, 1], Ac[1, 2] = 1.0, g
+    Ac[2:, 2:] = Ac_att
+    Bc = np.vstack([np.zeros((2, 1)), Bc_att])
+    Phi, _ = _zoh(Ac, Bc, ts)
+    Phi_rest, G_rest = _zoh(Ac, Bc, ts - loop.delay)
+    _, G_delay = _zoh(Ac, Bc, loop.delay)
+    A = np.zeros((5, 5))
+    A[:4, :4] = Phi
+    A[:4, 4] = (Phi_rest @ G_delay)[:, 0]      # previous command, acting during [0, delay)
+    B = np.zeros((5, 1))
+    B[:4, 0] = G_rest[:, 0]                    # new command, acting during [delay, ts)
+    B[4, 0] = 1.0
+    return A, B
+
+
+#: State order of the drone design with its attitude loop (``designs/drone.toml``).
+DRONE_STATES = ("p_y", "p_z", "v_y", "v_z", "roll", "roll_rate", "roll_cmd_prev")
+
+
+def drone_model(loop: AttitudeLoop, ts: float, g: float):
+    """``(A, B, C)`` of the drone design: the lateral channel of :func:`lateral_model` and the
+    vertical double integrator (input ``1 - T/(m g)``, z down), states :data:`DRONE_STATES`."""
+    Ay, By = lateral_model(loop, ts, g)
+    y = [0, 2, 4, 5, 6]
+    z = [1, 3]
+    A, B = np.zeros((7, 7)), np.zeros((7, 2))
+    A[np.ix_(y, y)], B[y, 0] = Ay, By[:, 0]
+    A[np.ix_(z, z)] = [[1.0, ts], [0.0, 1.0]]
+    B[z, 1] = [ts * ts / 2 * g, ts * g]
+    C = np.zeros((2, 7))
+    C[0, 0] = C[1, 1] = 1.0
+    return A, B, C
+
+
+# -- the excitation flight ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Excitation:
+    """Doublets on roll and steps on thrust, each followed by a settling gap.
+
+    Attributes
+    ----------
+    roll : float
+        Doublet amplitude [rad] (+roll, then -roll, each ``pulse`` long).
+    thrust : float
+        Amplitude of the thrust doublets in T/(m g).
+    pulse, gap : float
+        Length [s] of one half of a doublet and of the settling time after it.
+    roll_doublets, thrust_doublets : int
+        How many of each, roll first.
+    lead : float
+        Settling time [s] before the first doublet.
+    """
+
+    roll: float = 0.12
+    thrust: float = 0.08
+    pulse: float = 0.5
+    gap: float = 3.0
+    roll_doublets: int = 6
+    thrust_doublets: int = 4
+    lead: float = 4.0
+
+    @property
+    def duration(self) -> float:
+        """Length [s] of the whole schedule."""
+        return self.lead + (self.roll_doublets + self.thrust_doublets) * (2 * self.pulse + self.gap)
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(roll offset [rad], thrust offset in T/(m g)) at schedule time ``t``."""
+        if t < self.lead:
+            return 0.0, 0.0
+        period = 2 * self.pulse + self.gap
+        i, tau = divmod(t - self.lead, period)
+        sign = 1.0 if tau < self.pulse else -1.0 if tau < 2 * self.pulse else 0.0
+        if i < self.roll_doublets:
+            return sign * self.roll, 0.0
+        if i < self.roll_doublets + self.thrust_doublets:
+            return 0.0, sign * self.thrust
+        return 0.0, 0.0
+
+
+class ExcitationController:
+    """A controller the bridge can fly in place of APC: PD hold plus :class:`Excitation`.
+
+    It speaks the bridge's controller interface (``reset``, ``step``, ``close``) and uses
+    only the position and velocity states of the design (``p_y, p_z, v_y, v_z``).
+
+    Parameters
+    ----------
+    art : Artifact
+        The design (its period, input bounds and state names).
+    excitation : Excitation
+        The schedule, started at the first step.
+    """
+
+    kind = "excitation"
+
+    def __init__(self, art, excitation: Excitation, g: float = 9.8):
+        self.art, self.excitation, self.g = art, excitation, g
+        names = list(art.extra.get("vehicle", {}).get("states") or ["p_y", "p_z", "v_y", "v_z"])
+        self._idx = [names.index(s) for s in ("p_y", "p_z", "v_y", "v_z")]
+        self._k = 0
+
+    def reset(self, x, d_hat0=None) -> None:
+        """Start the schedule again."""
+        self._k = 0
+
+    def step(self, x, r):
+        """(φ_c, 1 - T/(m g)): PD towards ``r`` plus the schedule's offsets."""
+        from .controllers import ControlStep
+        p_y, p_z, v_y, v_z = (float(x[i]) for i in self._idx)
+        t = self._k * float(self.art.ts)
+        self._k += 1
+        d_roll, d_thrust = self.excitation.at(t)
+        roll = np.clip((1.0 * (r[0] - p_y) - 1.6 * v_y) / self.g, -0.15, 0.15) + d_roll
+        down = np.clip((2.0 * (r[1] - p_z) - 2.4 * v_z) / self.g, -0.2, 0.2)
+        u = np.array([roll, down - d_thrust])
+        zeros = np.zeros(self.art.nd)
+        return ControlStep(u, True, False, 0, False, zeros, zeros, np.asarray(r, float),
+                           np.zeros(self.art.n), np.zeros(self.art.m), 0,
+                           dict.fromkeys(("observer", "reference", "controller", "step"), math.nan))
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def fly_excitation(connect: str, design: str, log: str, excitation: Excitation,
+                   hover_thrust: float) -> dict:
+    """Take off, fly the excitation at the design's hover point, land; returns the summary."""
+    from .bridge import Bridge, BridgeConfig
+    from .missions import Hold, Mission
+    config = BridgeConfig(connect=connect, design=design, controller="python", log=log,
+                          hover_thrust=hover_thrust,
+                          max_wall_s=excitation.duration + 120.0)
+    bridge = Bridge(config)
+    bridge.controller = ExcitationController(bridge.art, excitation, bridge.g)
+    bridge.mission = Mission("identify", (Hold(0.0, bridge.hover_altitude, excitation.duration),))
+    return bridge.run()
+
+
+# -- reading and fitting ------------------------------------------------------------------------
+
+@dataclass
+class Flight:
+    """What a fit needs from a tlog, on one wall-clock time axis [s] from its first packet."""
+
+    t_cmd: np.ndarray
+    roll_cmd: np.ndarray
+    throttle: np.ndarray
+    t_att: np.ndarray
+    roll: np.ndarray
+    roll_rate: np.ndarray
+    t_pos: np.ndarray
+    v_down: np.ndarray
+
+
+def read_flight(path: str | Path, autopilot: int = 1) -> Flight:
+    """Setpoints sent and ATTITUDE / LOCAL_POSITION_NED received, from a bridge's tlog."""
+    from pymavlink import mavutil
+    path = Path(path)
+    if not path.is_file():
+        raise IdentifyError(f"tlog {path}: no such file")
+    mlog = mavutil.mavlink_connection(str(path), notimestamps=False)
+    cmd, att, pos = [], [], []
+    while True:
+        try:
+            msg = mlog.recv_match(type=["SET_ATTITUDE_TARGET", "ATTITUDE", "LOCAL_POSITION_NED"])
+        except Exception as exc:                      # a damaged tail ends the log
+            raise IdentifyError(f"tlog {path}: unreadable ({exc})") from None
+        if msg is None:
+            break
+        t = float(msg._timestamp)
+        kind = msg.get_type()
+        if kind == "SET_ATTITUDE_TARGET":
+            w, x, y, z = msg.q
+            cmd.append((t, math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)), msg.thrust))
+        elif msg.get_srcSystem() == autopilot and kind == "ATTITUDE":
+            att.append((t, msg.roll, msg.rollspeed))
+        elif msg.get_srcSystem() == autopilot:
+            pos.append((t, msg.vz))
+    if len(cmd) < 100 or len(att) < 100 or len(pos) < 100:
+        raise IdentifyError(f"tlog {path}: {len(cmd)} setpoints, {len(att)} ATTITUDE and "
+                            f"{len(pos)} LOCAL_POSITION_NED messages; a fit needs 100 of each")
+    c, a, p = np.array(cmd), np.array(att), np.array(pos)
+    t0 = min(c[0, 0], a[0, 0], p[0, 0])
+    return Flight(c[:, 0] - t0, c[:, 1], c[:, 2], a[:, 0] - t0, a[:, 1], a[:, 2],
+                  p[:, 0] - t0, p[:, 1])
+
+
+def _simulate(loop: AttitudeLoop, f: Flight, t_grid: np.ndarray, x0) -> np.ndarray:
+    """Roll and roll rate on ``t_grid`` (1 ms steps), driven by the commands as sent."""
+    A, B = _continuous(loop)
+    dt = float(t_grid[1] - t_grid[0])
+    Ad, Bd = _zoh(A, B, dt)
+    idx = np.searchsorted(f.t_cmd, t_grid - loop.delay, side="right") - 1
+    u = np.where(idx >= 0, f.roll_cmd[np.clip(idx, 0, None)], f.roll_cmd[0])
+    x, out = np.array(x0, float), np.empty((len(t_grid), 2))
+    for i in range(len(t_grid)):
+        out[i] = x
+        x = Ad @ x + Bd[:, 0] * u[i]
+    return out
+
+
+def _first_doublet(f: Flight) -> float:
+    jumps = np.flatnonzero(np.abs(np.diff(f.roll_cmd)) > 0.05)
+    if len(jumps) < 4:
+        raise IdentifyError("the log holds fewer than two roll doublets (steps > 0.05 rad); "
+                            "fly `apc identify --connect ...` to record one")
+    return float(f.t_cmd[jumps[0] + 1])
+
+
+def fit_attitude(f: Flight, excitation: Excitation,
+                 max_delay: float = 0.06) -> tuple[AttitudeLoop, dict]:
+    """Least-squares fit of :class:`AttitudeLoop` to the roll and roll rate of the doublets.
+
+    The window runs from 1 s before the first roll jump of the log to the end of the roll
+    doublets as ``excitation`` schedules them. Returns the loop and the fit facts (RMS errors,
+    window, the step times of the fitted loop). The dead time is searched in
+    ``[0, max_delay]``: a design with a one-step input memory needs it at most one period.
+    """
+    ex = excitation
+    first = _first_doublet(f)
+    t_a, t_b = first - 1.0, first + ex.roll_doublets * (2 * ex.pulse + ex.gap)
+    grid = np.arange(t_a, t_b, 1e-3)
+    sel = (f.t_att >= t_a + 0.01) & (f.t_att < t_b - 0.01)
+    ta, roll, rate = f.t_att[sel], f.roll[sel], f.roll_rate[sel]
+    x0 = (float(np.interp(t_a, f.t_att, f.roll)), float(np.interp(t_a, f.t_att, f.roll_rate)))
+    rate_weight = 0.1            # rate is ~10x larger than the angle in a doublet
+
+    def fit_at(delay: float):
+        def residual(p):
+            sim = _simulate(AttitudeLoop(p[0], p[1], delay), f, grid, x0)
+            return np.r_[np.interp(ta, grid, sim[:, 0]) - roll,
+                         rate_weight * (np.interp(ta, grid, sim[:, 1]) - rate)]
+        return least_squares(residual, [9.0, 0.9], bounds=([1.0, 0.2], [60.0, 3.0]))
+
+    # The dead time moves the input on a 1 ms grid, so it is searched, not differentiated:
+    # 5 ms steps over [0, max_delay], then 1 ms steps around the best.
+    coarse = {d: fit_at(d) for d in np.r_[np.arange(0.0, max_delay, 0.005), max_delay]}
+    d0 = min(coarse, key=lambda d: coarse[d].cost)
+    fine = {d: fit_at(d) for d in np.r_[np.arange(max(0.0, d0 - 0.004), min(d0 + 0.0041,
+                                                                            max_delay), 0.001),
+                                        d0]}
+    delay = min(fine, key=lambda d: fine[d].cost)
+    fit = fine[delay]
+    if not fit.success:
+        raise IdentifyError(f"the attitude fit did not converge: {fit.message}")
+    loop = AttitudeLoop(float(fit.x[0]), float(fit.x[1]), float(delay))
+    sim = _simulate(loop, f, grid, x0)
+    err = np.interp(ta, grid, sim[:, 0]) - roll
+    err_rate = np.interp(ta, grid, sim[:, 1]) - rate
+    facts = {"window_s": [t_a, t_b], "samples": int(sel.sum()),
+             "rms_roll_rad": float(np.sqrt(np.mean(err ** 2))),
+             "max_roll_error_rad": float(np.max(np.abs(err))),
+             "rms_roll_rate_rad_s": float(np.sqrt(np.mean(err_rate ** 2))),
+             "roll_amplitude_rad": float(np.max(np.abs(roll))),
+             "step_times_s": dict(zip(("10%", "50%", "63%", "90%"), loop.step_times()))}
+    return loop, facts
+
+
+def fit_hover_throttle(f: Flight, excitation: Excitation, lag: float = 0.05) -> float:
+    """The throttle at which the vertical acceleration is zero, from the thrust doublets.
+
+    The doublets follow the roll doublets as ``excitation`` schedules them (its first step is
+    the first roll jump of the log). A line ``a_down = c (throttle - hover)`` is fitted to the
+    vertical acceleration (the derivative of the climb rate) against the throttle sent ``lag``
+    earlier.
+    """
+    ex = excitation
+    t_a = _first_doublet(f) + ex.roll_doublets * (2 * ex.pulse + ex.gap)
+    t_b = t_a + ex.thrust_doublets * (2 * ex.pulse + ex.gap)
+    sel = np.flatnonzero((f.t_pos >= t_a) & (f.t_pos <= t_b))
+    if len(sel) < 100:
+        raise IdentifyError("too few samples around the thrust doublets to fit the hover "
+                            "throttle")
+    a_down = np.gradient(f.v_down[sel], f.t_pos[sel])
+    thr = np.interp(f.t_pos[sel] - lag, f.t_cmd, f.throttle)
+    slope, offset = np.polyfit(thr, a_down, 1)
+    if slope >= 0:
+        raise IdentifyError("more throttle did not mean more climb in this log")
+    return float(-offset / slope)
+
+
+# -- files --------------------------------------------------------------------------------------
+
+def write_identified(out: Path, loop: AttitudeLoop, hover: float, facts: dict,
+                     source: str) -> Path:
+    """``identified.toml`` and ``identify.json`` in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"# Identified by `apc identify` from {source}; do not edit by hand.",
+             "[attitude]"]
+    lines += [f"{k} = {v!r}" for k, v in asdict(loop).items()]
+    lines += ["", "[thrust]", f"hover_throttle = {hover!r}", ""]
+    path = out / "identified.toml"
+    path.write_text("\n".join(lines))
+    (out / "identify.json").write_text(json.dumps(
+        {"attitude": asdict(loop), "hover_throttle": hover, "fit": facts, "source": source},
+        indent=1) + "\n")
+    return path
+
+
+def load_identified(path: str | Path) -> tuple[AttitudeLoop, float]:
+    """(attitude loop, hover throttle) from an ``identified.toml``."""
+    try:
+        body = tomllib.loads(Path(path).read_text())
+        return AttitudeLoop(**body["attitude"]), float(body["thrust"]["hover_throttle"])
+    except (OSError, KeyError, TypeError, ValueError, tomllib.TOMLDecodeError) as exc:
+        raise IdentifyError(f"{path}: not an identified model ({exc})") from None
+
+
+def plot_fit(f: Flight, loop: AttitudeLoop, facts: dict, out: Path) -> Path:
+    """The measured roll and roll rate against the fitted loop, whole window and one doublet."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    t_a, t_b = facts["window_s"]
+    grid = np.arange(t_a, t_b, 1e-3)
+    x0 = (float(np.interp(t_a, f.t_att, f.roll)), float(np.interp(t_a, f.t_att, f.roll_rate)))
+    sim = _simulate(loop, f, grid, x0)
+    first = _first_doublet(f)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex="col")
+    for col, (lo, hi) in enumerate(((t_a, t_b), (first - 0.3, first + 2.0))):
+        cm = (f.t_cmd >= lo) & (f.t_cmd <= hi)
+        am = (f.t_att >= lo) & (f.t_att <= hi)
+        gm = (grid >= lo) & (grid <= hi)
+        ax = axes[0, col]
+        ax.step(f.t_cmd[cm], f.roll_cmd[cm], where="post", color="0.6", label="φ_c sent")
+        ax.plot(f.t_att[am], f.roll[am], ".", ms=2, label="φ measured")
+        ax.plot(grid[gm], sim[gm, 0], label="fit")
+        ax.set_ylabel("roll [rad]")
+        ax = axes[1, col]
+        ax.plot(f.t_att[am], f.roll_rate[am], ".", ms=2, label="measured")
+        ax.plot(grid[gm], sim[gm, 1], label="fit")
+        ax.set_ylabel("roll rate [rad/s]")
+        ax.set_xlabel("time [s]")
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"attitude loop: ω_n {loop.omega_n:.2f} rad/s, ζ {loop.zeta:.3f}, "
+                 f"dead time {1e3 * loop.delay:.1f} ms; "
+                 f"RMS {1e3 * facts['rms_roll_rad']:.1f} mrad")
+    fig.tight_layout()
+    path = out / "identify.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# -- command line -------------------------------------------------------------------------------
+
+def add_parsers(subparsers) -> argparse.ArgumentParser:
+    """Add the ``identify`` subcommand."""
+    p = subparsers.add_parser("identify", help="identify the attitude loop (flight or tlog)",
+                              description=__doc__.splitlines()[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--tlog", help="fit a recorded excitation flight (a bridge tlog)")
+    src.add_argument("--connect", help="fly the excitation first (udpin:127.0.0.1:14540)")
+    p.add_argument("--design", default="generated/drone", help="generated controller folder")
+    p.add_argument("--hover-thrust", type=float, default=0.5,
+                   help="throttle assumed during take-off (default %(default)s)")
+    p.add_argument("--max-delay", type=float, default=1.0 / 30.0,
+                   help="largest dead time [s] to fit: the design's period, since its model "
+                        "keeps one past command (default %(default).4f)")
+    p.add_argument("--out", default="build/identify", help="output folder")
+    p.set_defaults(func=cmd_identify)
+    return p
+
+
+def cmd_identify(args) -> int:
+    """Fly (optionally), fit, write ``identified.toml``, the JSON and the figure."""
+    out = Path(args.out)
+    tlog = args.tlog
+    if args.connect:
+        tlog = str(out / "excitation.tlog")
+        summary = fly_excitation(args.connect, args.design, tlog, Excitation(),
+                                 args.hover_thrust)
+        if summary["result"] != "completed":
+            raise IdentifyError(f"the excitation flight ended {summary['result']!r}")
+    flight = read_flight(tlog)
+    loop, facts = fit_attitude(flight, Excitation(), args.max_delay)
+    hover = fit_hover_throttle(flight, Excitation())
+    path = write_identified(out, loop, hover, facts, Path(tlog).name)
+    fig = plot_fit(flight, loop, facts, out)
+    st = facts["step_times_s"]
+    print(f"apc identify: ω_n {loop.omega_n:.3f} rad/s, ζ {loop.zeta:.3f}, dead time "
+          f"{1e3 * loop.delay:.1f} ms; RMS {1e3 * facts['rms_roll_rad']:.2f}"
+          f" mrad over {facts['samples']} samples; hover throttle {hover:.4f}")
+    print("  step response 10/50/63/90 %: " + " / ".join(f"{1e3 * v:.0f}" for v in st.values())
+          + " ms")
+    print(f"  wrote {path}, {out / 'identify.json'} and {fig}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """``python -m firmware_bridge.identify``."""
+    p = argparse.ArgumentParser(prog="python -m firmware_bridge.identify")
+    sub = p.add_subparsers(dest="command", required=True)
+    add_parsers(sub)
+    args = p.parse_args(["identify"] + list(argv if argv is not None else sys.argv[1:]))
+    try:
+        return args.func(args)
+    except ApcError as exc:
+        print(f"apc identify: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
