@@ -1,10 +1,11 @@
 # apc: the two newcomer commands are `make demo` and `make test`.
+#   make help     the targets and the variables of `make sitl`
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test design codegen bench sitl clean
+.PHONY: setup demo test design codegen bench sitl help clean
 
 setup: $(STAMP)
 
@@ -22,9 +23,24 @@ demo: setup
 	$(BIN)/python -m firmware_bridge.demo
 	@echo "design report: build/drone/report.md"
 
-# Against a PX4 SITL the user started (docs/sitl.md): its offboard UDP port 14540.
-sitl: codegen
-	$(BIN)/apc bridge --connect udpin:127.0.0.1:14540 --design generated/drone --mission hover
+# Fly the drone controller against a PX4 SITL that is already running (docs/sitl.md says how to
+# start one; only one PX4 per machine): PX4's offboard link, UDP 14540 on loopback. Writes
+# build/sitl/flight.tlog and beside it flight.steps.npz, flight.summary.json, flight_phase.png
+# and flight_signals.png. The C controller is regenerated only when it is older than the
+# design file, the code generator, its templates or the virtualenv ($(DRONE_LIB)).
+#   make sitl MISSION=hover SCALE=0.5 SITL_ARGS="--controller zero-estimate -v"
+MISSION   ?= wind-test
+SCALE     ?= 1
+SITL_ARGS ?=
+DRONE_LIB := generated/drone/libapc.so
+
+sitl: $(DRONE_LIB)
+	$(BIN)/apc bridge --connect udpin:127.0.0.1:14540 --design generated/drone \
+	    --mission $(MISSION) --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
+
+$(DRONE_LIB): designs/drone.toml $(wildcard apc_codegen/*.py templates/*) $(STAMP)
+	$(BIN)/apc codegen designs/drone.toml --out generated/drone
+	touch $@
 
 design: setup
 	$(BIN)/apc design designs/paper_example.toml --out build/paper_example
@@ -43,6 +59,18 @@ bench: codegen
 # In a loopback-only network namespace where the machine allows it (tests/isolated.sh).
 test: setup
 	sh tests/isolated.sh $(BIN)/python -m pytest -q
+
+help:
+	@echo "make demo      venv, certify the drone design, generate its C, fly the mocked vehicle"
+	@echo "make test      the test suite (in a loopback-only network namespace where possible;"
+	@echo "               the PX4 tests skip without ../shared/px4-sitl or \$$APC_PX4_SITL)"
+	@echo "make design    certify both reference designs into build/"
+	@echo "make codegen   generate and build both controllers into generated/"
+	@echo "make bench     time the drone's generated C against the peer solvers (build/bench)"
+	@echo "make sitl      fly against a running PX4 SITL (docs/sitl.md) into build/sitl/"
+	@echo "               MISSION=$(MISSION) (hover, wind-test, bungee-test or a file)"
+	@echo "               SCALE=$(SCALE) (factor on every hold)  SITL_ARGS= (more apc bridge options)"
+	@echo "make clean     remove build/ and the virtualenv"
 
 clean:
 	rm -rf build $(VENV)
