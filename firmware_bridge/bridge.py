@@ -303,8 +303,12 @@ class Bridge:
     # -- loop ---------------------------------------------------------------------------------
     def _pump(self, timeout: float) -> list:
         msgs = self.port.receive(timeout)
+        tel = self.telemetry
         for msg in msgs:
-            self.telemetry.update(msg, self.clock.stamp(msg))
+            t = self.clock.stamp(msg)
+            tel.update(msg, t)
+            if tel.position is not None and tel.position.msg is msg:   # the autopilot's
+                self.state_map.observe(msg, tel.attitude.msg if tel.attitude else None)
         return msgs
 
     def _guard_wall(self) -> None:
@@ -342,9 +346,11 @@ class Bridge:
         if tel.position is None or tel.attitude is None:
             self.state_problem = "no-state"
             return None
-        st = self.state_map.build(tel.position.msg, tel.attitude.msg)
+        # The filter predicts its newest sample to this step by the time since it arrived
+        # (PX4 SITL's clock runs about 2 % slower than the wall clock: no common time axis).
+        st = self.state_map.build(tel.position.msg, tel.attitude.msg, now - tel.position.t)
         self.row.update(stamp_ms=st.stamp_ms, p_ned=st.p_ned, v_ned=st.v_ned, att=st.att,
-                        x_raw=st.x_raw, x=st.x, model_gap=st.model_gap)
+                        x_raw=st.x_raw, x=st.x, model_gap=st.model_gap, lead_s=st.lead_s)
         limit = self.config.stale_periods * self.period + 1e-6
         if now - tel.position.t > limit or now - tel.attitude.t > limit:
             self.state_problem = "stale-state"
@@ -509,6 +515,7 @@ class Bridge:
             self._mode_mark = self.telemetry.heartbeat.n
             if self.telemetry.position is not None:        # still on the ground: altitude 0
                 self.state_map.set_ground(self.telemetry.position.msg.z)
+                self.row["ground_set"] = 1
             self._enter(Phase.TAKEOFF, now)
         elif res == "refused" or now - self.phase_t0 > 10.0:
             self._fail(now, f"not armed: {self.commander.last_error or 'timeout'}")

@@ -250,14 +250,18 @@ class ExcitationController:
 
 
 def fly_excitation(connect: str, design: str, log: str, excitation: Excitation,
-                   hover_thrust: float) -> dict:
-    """Take off, fly the excitation at the design's hover point, land; returns the summary."""
+                   hover_thrust: float = 0.49, lockstep: bool = False, on_bridge=None) -> dict:
+    """Take off, fly the excitation at the design's hover point, land; returns the summary.
+
+    ``on_bridge(bridge)`` is called once the bridge is bound (to start a mock at its port)."""
     from .bridge import Bridge, BridgeConfig
     from .missions import Hold, Mission
     config = BridgeConfig(connect=connect, design=design, controller="python", log=log,
-                          hover_thrust=hover_thrust,
+                          hover_thrust=hover_thrust, lockstep=lockstep,
                           max_wall_s=excitation.duration + 120.0)
     bridge = Bridge(config)
+    if on_bridge is not None:
+        on_bridge(bridge)
     bridge.controller = ExcitationController(bridge.art, excitation, bridge.g)
     bridge.mission = Mission("identify", (Hold(0.0, bridge.hover_altitude, excitation.duration),))
     return bridge.run()
@@ -279,8 +283,16 @@ class Flight:
     v_down: np.ndarray
 
 
-def read_flight(path: str | Path, autopilot: int = 1) -> Flight:
-    """Setpoints sent and ATTITUDE / LOCAL_POSITION_NED received, from a bridge's tlog."""
+def read_flight(path: str | Path, autopilot: int = 1, clock: str = "wall") -> Flight:
+    """Setpoints sent and ATTITUDE / LOCAL_POSITION_NED received, from a bridge's tlog.
+
+    ``clock="wall"``: the tlog's own time stamps (when each packet was sent or received; a
+    real-time flight). ``"vehicle"``: every message's ``time_boot_ms`` (a lockstep flight,
+    whose simulated time is not the wall clock; a setpoint carries the time of the state it
+    was computed from, which is when a lockstep vehicle applies it).
+    """
+    if clock not in ("wall", "vehicle"):
+        raise IdentifyError(f"clock must be 'wall' or 'vehicle', got {clock!r}")
     from pymavlink import mavutil
     path = Path(path)
     if not path.is_file():
@@ -294,7 +306,7 @@ def read_flight(path: str | Path, autopilot: int = 1) -> Flight:
             raise IdentifyError(f"tlog {path}: unreadable ({exc})") from None
         if msg is None:
             break
-        t = float(msg._timestamp)
+        t = float(msg._timestamp) if clock == "wall" else msg.time_boot_ms * 1e-3
         kind = msg.get_type()
         if kind == "SET_ATTITUDE_TARGET":
             w, x, y, z = msg.q
@@ -481,6 +493,8 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--design", default="generated/drone", help="generated controller folder")
     p.add_argument("--hover-thrust", type=float, default=0.5,
                    help="throttle assumed during take-off (default %(default)s)")
+    p.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
+                   help="time axis of --tlog: wall (real-time flight) or vehicle (lockstep)")
     p.add_argument("--max-delay", type=float, default=1.0 / 30.0,
                    help="largest dead time [s] to fit: the design's period, since its model "
                         "keeps one past command (default %(default).4f)")
@@ -499,7 +513,7 @@ def cmd_identify(args) -> int:
                                  args.hover_thrust)
         if summary["result"] != "completed":
             raise IdentifyError(f"the excitation flight ended {summary['result']!r}")
-    flight = read_flight(tlog)
+    flight = read_flight(tlog, clock="wall" if args.connect else args.clock)
     loop, facts = fit_attitude(flight, Excitation(), args.max_delay)
     hover = fit_hover_throttle(flight, Excitation())
     path = write_identified(out, loop, hover, facts, Path(tlog).name)

@@ -36,7 +36,7 @@ def columns(n: int, nd: int) -> dict[str, int]:
 
 _COLUMNS = {
     "k": 1, "t": 1, "wall": 1, "phase": 1, "hold": 1, "stamp_ms": 1, "state_age": 1,
-    "p_ned": 3, "v_ned": 3, "att": 3, "model_gap": 1, "r": 2,
+    "p_ned": 3, "v_ned": 3, "att": 3, "model_gap": 1, "lead_s": 1, "ground_set": 1, "r": 2,
     "sent": 1, "reset": 1, "stepped": 1, "apc": 1, "ok": 1, "fallback": 1,
     "fallback_count": 1, "iterations": 1,
     "u": 2, "u_cmd": 2, "saturated": 1, "input_excess": 1, "clipped": 1,

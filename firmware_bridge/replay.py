@@ -58,6 +58,9 @@ class Flight:
         The autopilot's LOCAL_POSITION_NED and ATTITUDE messages in file order.
     setpoints : list of tuple
         ``(SET_ATTITUDE_TARGET, newest position, newest attitude)`` per bridge setpoint.
+    arrivals : list of list
+        Per bridge setpoint, the ``(position, newest attitude)`` pairs that arrived since the
+        previous one (what the bridge's state filter took in before that step).
     counts : dict
         Messages per type (all systems).
     """
@@ -65,13 +68,14 @@ class Flight:
     positions: list = field(default_factory=list)
     attitudes: list = field(default_factory=list)
     setpoints: list = field(default_factory=list)
+    arrivals: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)
 
 
 def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
     """Read a tlog with pymavlink (the bridge's, QGroundControl's or MAVProxy's)."""
     conn = mavutil.mavlink_connection(str(path))
-    flight, pos, att = Flight(), None, None
+    flight, pos, att, arrived = Flight(), None, None, []
     try:
         while (msg := conn.recv_match(blocking=False)) is not None:
             kind = msg.get_type()
@@ -80,11 +84,14 @@ def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
             if src == tuple(autopilot) and kind == "LOCAL_POSITION_NED":
                 pos = msg
                 flight.positions.append(msg)
+                arrived.append((msg, att))
             elif src == tuple(autopilot) and kind == "ATTITUDE":
                 att = msg
                 flight.attitudes.append(msg)
             elif src == tuple(bridge) and kind == "SET_ATTITUDE_TARGET":
                 flight.setpoints.append((msg, pos, att))
+                flight.arrivals.append(arrived)
+                arrived = []
     finally:
         conn.close()
     return flight
@@ -212,6 +219,7 @@ def open_loop(flight: Flight, controller, state_map: StateMap, reference_fn,
     grid, pos, att = _resample(flight, art.ts)
     times, inputs, fallbacks, unsolved, started = [], [], 0, 0, False
     for t, p, a in zip(grid, pos, att):
+        state_map.observe(p, a)
         st = state_map.build(p, a)
         if not np.all(art.X.A @ st.x <= art.X.b):
             continue
@@ -244,7 +252,8 @@ def _sent_input(msg, curve) -> tuple[float, float]:
     return roll, 1.0 - curve.ratio(thr)
 
 
-def regression(flight: Flight, steps, controller, state_map: StateMap, curve) -> dict:
+def regression(flight: Flight, steps, controller, state_map: StateMap, curve,
+               ground: float = 0.0) -> dict:
     """Re-run every recorded bridge step and compare the setpoints (see the module doc)."""
     a, _, _ = steps
     rows = np.flatnonzero(a["sent"] == 1)
@@ -255,10 +264,14 @@ def regression(flight: Flight, steps, controller, state_map: StateMap, curve) ->
     for j, i in zip(range(n), rows):
         msg, pos, att = flight.setpoints[j]
         misaligned += int(msg.time_boot_ms) != int(a["sp_time_boot_ms"][i])
+        for arrived_pos, arrived_att in flight.arrivals[j]:
+            state_map.observe(arrived_pos, arrived_att)
         if not np.isfinite(a["stamp_ms"][i]) or pos is None or att is None:
             state_map.advance(_sent_input(msg, curve))
             continue
-        st = state_map.build(pos, att)
+        st = state_map.build(pos, att, float(np.nan_to_num(a["lead_s"][i])))
+        if "ground_set" in a and a["ground_set"][i] == 1:   # the bridge took the ground here
+            state_map.set_ground(ground)
         state_map.advance(_sent_input(msg, curve))   # as the bridge did after sending
         worst["state"] = max(worst["state"], float(np.nanmax(np.abs(st.x - a["x"][i]))))
         if a["reset"][i] == 1:
@@ -314,9 +327,10 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     hover, g = float(vehicle.get("hover_altitude", 0.0)), float(vehicle.get("g", 9.8))
     ground = float(steps[2].get("ground_z", 0.0)) if steps else 0.0
 
-    def smap() -> StateMap:
+    def smap(at_ground: bool = True) -> StateMap:
         state_map = StateMap(StateConfig.from_artifact(ctrl.art))
-        state_map.set_ground(ground)
+        if at_ground:
+            state_map.set_ground(ground)
         return state_map
     ref = np.array([0.0, 0.0]) if reference is None else \
         np.array([reference[0], -(reference[1] - hover)])
@@ -329,9 +343,11 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
             report["regression"] = {"reproduced": False,
                                     "error": "the log was flown with another design"}
         else:
-            curve = ThrustCurve(cfg.get("hover_thrust", 0.5), cfg.get("thrust_model_factor", 0.0))
+            curve = ThrustCurve(cfg.get("hover_thrust", 0.49),
+                                cfg.get("thrust_model_factor", 0.0))
+            # the bridge's state map starts at ground 0 and takes the ground at arming
             report["regression"] = regression(flight, steps, make_controller(kind, design),
-                                              smap(), curve)
+                                              smap(at_ground=False), curve, ground)
     ctrl.close()
     return report
 

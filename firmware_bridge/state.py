@@ -19,6 +19,10 @@ of as noise on the states (the measured roll rate is ±0.35 rad/s off the model 
 to the next on PX4 SIH). The measured values are kept beside them (``x_raw``), and their gap
 (``model_gap``) is watched by the bridge.
 
+Positions and velocities come from :class:`~firmware_bridge.estimator.KinematicFilter` over
+every LOCAL_POSITION_NED (:meth:`StateMap.observe`), predicted to the control step; the raw
+values stay in ``x_raw``.
+
 A design without names is the paper's drone: (p_y, p_z, v_y, v_z), nothing predicted.
 """
 
@@ -28,6 +32,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from .estimator import FilterConfig, KinematicFilter
 
 __all__ = ["StateConfig", "VehicleState", "StateMap", "MEASURED", "DEFAULT_STATES"]
 
@@ -52,6 +58,10 @@ class StateConfig:
     A, B : numpy.ndarray
         The design model; only the rows of the predicted states are used, and they may
         depend on predicted states and inputs only.
+    g : float
+        Gravitational acceleration [m/s²] of the design.
+    filter : FilterConfig or None
+        The position/velocity filter; None hands the autopilot's values on unfiltered.
     """
 
     hover_altitude: float = 1.6
@@ -59,6 +69,8 @@ class StateConfig:
     predicted: tuple = ()
     A: np.ndarray | None = None
     B: np.ndarray | None = None
+    g: float = 9.8
+    filter: FilterConfig | None = FilterConfig()
 
     def __post_init__(self):
         unknown = [s for s in self.names if s not in MEASURED]
@@ -81,7 +93,7 @@ class StateConfig:
         return [self.names.index(s) for s in self.predicted]
 
     @classmethod
-    def from_artifact(cls, art) -> "StateConfig":
+    def from_artifact(cls, art, filter: FilterConfig | None = FilterConfig()) -> "StateConfig":
         """The configuration a design artifact asks for (its ``[vehicle]`` table)."""
         vehicle = art.extra.get("vehicle", {})
         names = tuple(vehicle.get("states") or DEFAULT_STATES)
@@ -89,7 +101,8 @@ class StateConfig:
             raise ValueError(f"design {art.name!r} has {art.n} states but [vehicle] names "
                              f"{len(names)}: {list(names)}")
         return cls(float(vehicle.get("hover_altitude", 0.0)), names,
-                   tuple(vehicle.get("predicted") or ()), art.A, art.B)
+                   tuple(vehicle.get("predicted") or ()), art.A, art.B,
+                   float(vehicle.get("g", 9.8)), filter)
 
 
 @dataclass(frozen=True)
@@ -109,9 +122,12 @@ class VehicleState:
     x_raw : numpy.ndarray
         Every state as measured (the predicted ones too, where measurable).
     x : numpy.ndarray
-        The state handed to the controller: measured, with the predicted states from the model.
+        The state handed to the controller: filtered position and velocity, the predicted
+        states from the model.
     model_gap : float
         Measured minus predicted roll [rad] (0 when the roll is not predicted).
+    lead_s : float
+        How far the filter predicted from its newest sample to this step [s].
     """
 
     stamp_ms: int
@@ -124,6 +140,7 @@ class VehicleState:
     x_raw: np.ndarray
     x: np.ndarray
     model_gap: float
+    lead_s: float = 0.0
 
     @property
     def finite(self) -> bool:
@@ -147,26 +164,51 @@ class StateMap:
         self._p = config.predicted_index
         self._x_pred: np.ndarray | None = None
         self._last_u: np.ndarray | None = None
+        self.filter = (KinematicFilter(config.filter, config.g) if config.filter is not None
+                       else None)
 
     def set_ground(self, z_ned: float) -> None:
-        """The NED z of the ground (taken while the vehicle stands on it, before take-off)."""
+        """The NED z of the ground (taken while the vehicle stands on it, before take-off);
+        the filter starts again from here (on the ground it saw no thrust's effect)."""
         if math.isfinite(z_ned):
             self.ground_z = float(z_ned)
+        if self.filter is not None:
+            self.filter.reset()
 
-    def build(self, position, attitude) -> VehicleState:
-        """The state from one LOCAL_POSITION_NED and one ATTITUDE message."""
+    def observe(self, position, attitude) -> None:
+        """Take one LOCAL_POSITION_NED (with the newest ATTITUDE, or None) into the filter."""
+        if self.filter is None or attitude is None:
+            return
+        ratio = 1.0 - self._last_u[1] if self._last_u is not None else 0.0
+        self.filter.update(position.time_boot_ms * 1e-3,
+                           (position.x, position.y, position.z),
+                           (position.vx, position.vy, position.vz),
+                           (attitude.roll, attitude.pitch, attitude.yaw), ratio)
+
+    def _values(self, p: np.ndarray, v: np.ndarray, att: np.ndarray, rates: np.ndarray) -> dict:
+        cy, sy = math.cos(att[2]), math.sin(att[2])
+        vb = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2]])
+        return {"p_y": p[1], "p_z": p[2] - self.ground_z + self.config.hover_altitude,
+                "v_y": vb[1], "v_z": vb[2], "v_v": vb[1], "v_w": vb[2],
+                "roll": att[0], "roll_rate": rates[0],
+                "roll_cmd_prev": 0.0 if self._last_u is None else self._last_u[0]}
+
+    def build(self, position, attitude, lead: float = 0.0) -> VehicleState:
+        """The state from the newest LOCAL_POSITION_NED and ATTITUDE; position and velocity
+        from the filter, predicted ``lead`` seconds past its newest sample (the time since
+        that sample arrived)."""
         p = np.array([position.x, position.y, position.z], float)
         v = np.array([position.vx, position.vy, position.vz], float)
         att = np.array([attitude.roll, attitude.pitch, attitude.yaw], float)
         rates = np.array([attitude.rollspeed, attitude.pitchspeed, attitude.yawspeed], float)
-        cy, sy = math.cos(att[2]), math.sin(att[2])
-        vb = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2]])
-        measured = {"p_y": p[1], "p_z": p[2] - self.ground_z + self.config.hover_altitude,
-                    "v_y": vb[1], "v_z": vb[2], "v_v": vb[1], "v_w": vb[2],
-                    "roll": att[0], "roll_rate": rates[0],
-                    "roll_cmd_prev": 0.0 if self._last_u is None else self._last_u[0]}
-        x_raw = np.array([measured[s] for s in self.config.names])
+        names = self.config.names
+        x_raw = np.array([self._values(p, v, att, rates)[s] for s in names])
         x = x_raw.copy()
+        if self.filter is not None and self.filter.ready:
+            pf, vf, lead = self.filter.at(self.filter.t + lead)
+            filtered = self._values(pf, vf, att, rates)
+            x = np.array([filtered[s] if s in ("p_y", "p_z", "v_y", "v_z", "v_v", "v_w")
+                          else x_raw[i] for i, s in enumerate(names)])
         gap = 0.0
         if self._p:
             if self._x_pred is None and np.all(np.isfinite(x_raw[self._p])):
@@ -176,8 +218,10 @@ class StateMap:
             if "roll" in self.config.predicted:
                 i = self.config.names.index("roll")
                 gap = float(x_raw[i] - x[i])
+        cy, sy = math.cos(att[2]), math.sin(att[2])
+        vb = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2]])
         return VehicleState(int(position.time_boot_ms), p, v, att, rates, vb,
-                            -(p[2] - self.ground_z), x_raw, x, gap)
+                            -(p[2] - self.ground_z), x_raw, x, gap, lead)
 
     def advance(self, u) -> None:
         """The inputs ``u`` (design units) sent this step: run the predicted states one step."""

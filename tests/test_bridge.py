@@ -250,9 +250,9 @@ def test_replay_reproduces_the_recorded_setpoints(middle, generated):
     reg = report["regression"]
     assert reg["reproduced"], reg
     assert reg["compared_steps"] == int(np.nansum(middle.steps["apc"]))
-    assert reg["max_throttle_error"] == 0.0 and reg["max_roll_error"] < 1e-6
-    # The predicted attitude states are re-run on the setpoints as the tlog holds them
-    # (float32 quaternions), not on the bridge's float64 commands.
+    # The predicted attitude states and the state filter's thrust are re-run on the setpoints
+    # as the tlog holds them (float32), not on the bridge's float64 commands.
+    assert reg["max_throttle_error"] < 1e-6 and reg["max_roll_error"] < 1e-6
     assert reg["max_state_error"] < 1e-6
     ol = report["open_loop"]
     assert ol["steps"] > 1000 and ol["no_solution_steps"] == 0

@@ -132,3 +132,37 @@ def test_log_without_doublets_is_a_clear_error(tmp_path):
                                                           roll_doublets=1, thrust_doublets=0))
     with pytest.raises(IdentifyError, match="doublets"):
         fit_attitude(quiet, Excitation())
+
+
+def test_identify_flight_against_the_mock_finds_its_loop(drone_design, tmp_path):
+    """The same flight and fit as against PX4 (tests/test_px4_missions.py), through the bridge
+    and the lockstep mock: they find the loop the mock flies, which is PX4's identified one."""
+    import threading
+
+    from firmware_bridge.identify import fly_excitation
+    from firmware_bridge.mock_vehicle import MockConfig, MockVehicle
+    art_dir = tmp_path / "drone"
+    drone_design.save(art_dir)
+    started = {}
+
+    def start_mock(bridge):
+        vehicle = MockVehicle(MockConfig(listen=("127.0.0.1", 0), target=bridge.address,
+                                         lockstep=True))
+        stop = threading.Event()
+        thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
+        thread.start()
+        started.update(vehicle=vehicle, stop=stop, thread=thread)
+
+    log = tmp_path / "excitation.tlog"
+    try:
+        summary = fly_excitation("udpin:127.0.0.1:0", str(art_dir), str(log), Excitation(),
+                                 lockstep=True, on_bridge=start_mock)
+    finally:
+        if started:
+            started["stop"].set()
+            started["thread"].join(timeout=5)
+            started["vehicle"].close()
+    assert summary["result"] == "completed", summary["failsafes"]
+    loop, _ = fit_attitude(read_flight(log, clock="vehicle"), Excitation(), max_delay=TS)
+    identified, _ = load_identified(IDENTIFIED)
+    np.testing.assert_allclose(loop.step_times(), identified.step_times(), rtol=0.05)
