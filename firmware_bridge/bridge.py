@@ -158,6 +158,12 @@ class BridgeConfig:
         Failsafe timeouts (see the module docstring).
     max_fallback_steps : int
         Consecutive controller fallbacks flown before a landing starts.
+    max_model_gap, model_gap_steps : float, int
+        The measured roll may differ from the design model's predicted roll by at most
+        ``max_model_gap`` [rad] for ``model_gap_steps`` consecutive steps of APC; beyond that
+        the vehicle is not flying the identified attitude loop (a wrong design, a failing
+        actuator) and the bridge lands. PX4 SIH's largest gap in a wind test is 0.036 rad;
+        0.1 rad is a lateral acceleration error of about 1 m/s², twice D_1's bound.
     connect_timeout_s, takeoff_timeout_s, landing_timeout_s : float
         Phase time limits.
     climb_rate, descent_rate, landing_ramp_s : float
@@ -187,6 +193,8 @@ class BridgeConfig:
     state_loss_land_s: float = 0.5
     heartbeat_timeout_s: float = 2.5
     max_fallback_steps: int = 15
+    max_model_gap: float = 0.1
+    model_gap_steps: int = 15
     connect_timeout_s: float = 30.0
     takeoff_timeout_s: float = 30.0
     landing_timeout_s: float = 60.0
@@ -206,6 +214,8 @@ class BridgeConfig:
             raise ValueError("stream_before_offboard_s must be at least 1 s (PX4)")
         if not 1 <= self.max_fallback_steps:
             raise ValueError("max_fallback_steps must be at least 1")
+        if not (self.max_model_gap > 0 and self.model_gap_steps >= 1):
+            raise ValueError("max_model_gap must be positive and model_gap_steps at least 1")
         if not (0 < self.state_loss_land_s < 1.0 and self.stale_periods > 0):
             raise ValueError("state_loss_land_s must lie in (0, 1) s (PX4's COM_OF_LOSS_T)")
 
@@ -258,7 +268,7 @@ class Bridge:
         self._last_own_hb, self._landing_reason = -math.inf, "completed"
         self._entered_n, self._ap_landing, self.state_problem = 0, False, None
         self.steady_roll, self._engaged, self._resume_d, self._disengaged_t0 = 0.0, False, None, 0.0
-        self._reengage_at, self.row = None, {}
+        self._reengage_at, self.row, self._gap_n = None, {}, 0
         self._u_s_box = _box(self.art.sets["U_s"], self.art.m)
         self._u_saturation, self._clip_warned = InputSaturation(self.art.U), False
         self._wall0 = time.monotonic()
@@ -660,6 +670,12 @@ class Bridge:
         if step.fallback_count > self.config.max_fallback_steps:
             self._event(now, "controller-fallback",
                         f"land after {step.fallback_count - 1} consecutive fallback steps")
+            return self._begin_landing(now, "landed-after-failsafe", st)
+        self._gap_n = self._gap_n + 1 if abs(st.model_gap) > self.config.max_model_gap else 0
+        if self._gap_n >= self.config.model_gap_steps:
+            self._event(now, "attitude-model-mismatch",
+                        f"land: the roll left the design's attitude model by more than "
+                        f"{self.config.max_model_gap:g} rad for {self._gap_n} steps")
             return self._begin_landing(now, "landed-after-failsafe", st)
         return self._apc_setpoint(step, st)
 

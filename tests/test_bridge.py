@@ -487,6 +487,19 @@ def test_inputs_flown_stay_in_u_when_the_controller_asks_for_more(generated, tmp
     assert landed_and_disarmed(f)
 
 
+def test_a_vehicle_off_the_attitude_model_makes_the_bridge_land(generated, tmp_path):
+    """A mock whose roll loop is three times slower than the identified one (ω_n 2.9 rad/s):
+    its roll leaves the predicted one by more than 0.1 rad on the first reference jump, and the
+    bridge lands instead of flying a controller certified for another vehicle."""
+    f = fly(generated, tmp_path, mission="wind-test", scale=0.2,
+            mock={"attitude_omega_n": 2.9, "attitude_zeta": 0.6})
+    assert "attitude-model-mismatch" in f.events()
+    assert f.summary["result"] == "landed-after-failsafe"
+    gap = np.abs(f.steps["model_gap"][f.steps["apc"] == 1])
+    assert np.nanmax(gap) > 0.1
+    assert landed_and_disarmed(f)
+
+
 def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_path):
     def lose(c: Ctx) -> None:
         c.mock.command(CMD_INTERVAL, HEARTBEAT, -1)

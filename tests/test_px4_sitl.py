@@ -263,7 +263,7 @@ def test_a_held_lock_is_waited_for_then_a_clear_error(tmp_path):
 def test_offboard_sequence_against_px4(hover, px4):
     """Connect, stream, OFFBOARD, arm, take off, fly APC, land, disarm: against PX4 itself.
 
-    Sequence and safety only (today's lateral loop may oscillate). A one-step HOLD on a late
+    Sequence and safety only (tracking: tests/test_px4_missions.py). A one-step HOLD on a late
     LOCAL_POSITION_NED (stale state, recovered at once) is a working failsafe, not a failure.
     """
     summary, steps, log = hover
