@@ -6,7 +6,10 @@ mavlink/c_uart_interface_example. What it guarantees:
 
 - it talks only to the address it is given (``udpout``) or, with ``udpin``, only to the address
   the configured autopilot (system/component id, and a valid signature when signing is on)
-  last spoke from; a spoofed or garbage datagram never redirects the setpoint stream;
+  first spoke from: that endpoint is *pinned* for the life of the port, and a packet that
+  claims the autopilot's ids from any other address or port is dropped (``unpinned``), so a
+  spoofed datagram can neither redirect the setpoint stream nor change what the bridge
+  believes about the vehicle (with ``udpout``, only the given address counts);
 - every datagram is parsed on its own (pymavlink's parser is restarted), so a truncated packet
   cannot swallow the next one, and nothing a datagram holds can raise out of :meth:`receive`;
 - with a signing key it signs what it sends and drops (and counts) unsigned or badly signed
@@ -102,6 +105,7 @@ class LinkStats:
     garbage: int = 0
     rejected_signature: int = 0
     foreign: int = 0
+    unpinned: int = 0
     sent: int = 0
     unsent: int = 0
     send_errors: int = 0
@@ -249,8 +253,12 @@ class UdpPort:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._id.autopilot:
             self.stats.foreign += 1
             return False
-        if self.endpoint.mode == "udpin":
-            self.peer = (addr[0], addr[1])
+        source = (addr[0], addr[1])
+        if self.peer is None and self.endpoint.mode == "udpin":
+            self.peer = source                      # pinned: the first valid autopilot packet
+        if source != self.peer:
+            self.stats.unpinned += 1
+            return False
         return True
 
     def close(self) -> None:

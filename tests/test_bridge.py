@@ -579,6 +579,32 @@ def test_spoofed_packets_from_another_system_are_ignored(generated, tmp_path):
     assert landed_and_disarmed(f)
 
 
+def test_a_spoofer_with_the_autopilots_ids_on_another_port_is_ignored(generated, tmp_path):
+    """Issue 12's attack: HEARTBEATs from system 1/1 on another UDP port saying AUTO.LAND and
+    armed, then disarmed, and false positions. The bridge pinned the mock's endpoint at the
+    first valid packet: it neither yields nor exits, and sends nothing to the spoofer."""
+    spoofer = Injector(system=1, component=1)
+    land = 4 << 16 | 6 << 24
+    armed = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+    def spoof(c: Ctx) -> None:
+        spoofer.to(c.bridge.address)
+        spoofer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                   armed if c.bridge.k % 2 else
+                                   mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, land,
+                                   mavlink.MAV_STATE_ACTIVE)
+        spoofer.position(50.0)
+    f = fly(generated, tmp_path, actions={n: spoof for n in range(20, 60)})
+    spoofer.sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        spoofer.sock.recvfrom(65535)                      # nothing was sent to the spoofer
+    spoofer.close()
+    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["link"]["unpinned"] >= 2 * 40
+    assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
+    assert landed_and_disarmed(f)
+
+
 def test_signing_drops_unsigned_and_badly_signed_packets(generated, tmp_path):
     key = parse_signing_key("apc bridge test key")
     unsigned = Injector(system=1, component=1)
