@@ -296,6 +296,9 @@ class Bridge:
             self.port.close()
             if self.tlog is not None:
                 self.tlog.close()
+                if self.tlog.error:
+                    log.error("the tlog stopped: %s (%d packets not logged; control went on)",
+                              self.tlog.error, self.tlog.dropped)
         return self.finish()
 
     def finish(self) -> dict:
@@ -305,9 +308,15 @@ class Bridge:
         summary = summarize(self.steps.arrays(), self.art, self.mission, self.curve,
                             self._run_facts())
         if self.config.log:
+            summary["tlog"] = self.tlog.facts()
             paths = companion_paths(self.config.log)
-            self.steps.save(paths["steps"], [p.name for p in Phase], self._meta())
-            paths["summary"].write_text(json.dumps(summary, indent=1) + "\n")
+            try:
+                self.steps.save(paths["steps"], [p.name for p in Phase], self._meta())
+                paths["summary"].write_text(json.dumps(summary, indent=1) + "\n")
+            except OSError as exc:              # the flight is over; report, do not raise
+                summary["records_error"] = f"{exc.filename or self.config.log}: {exc.strerror}"
+                log.error("the flight records could not be written: %s",
+                          summary["records_error"])
         return summary
 
     # -- loop ---------------------------------------------------------------------------------

@@ -56,31 +56,56 @@ def companion_paths(log: str | Path) -> dict[str, Path]:
 
 
 class TlogWriter:
-    """Append raw packets with their time to a tlog.
+    """Append raw packets with their time to a tlog; a failing disk never stops the caller.
+
+    A write that raises (a full disk, a removed medium) ends the log: the error is kept in
+    ``error`` and later packets are counted in ``dropped``, and :meth:`close` never raises. The
+    file is flushed every ``flush_s`` seconds, so a killed process loses at most that much.
 
     Parameters
     ----------
     path : str or Path
         The file (created, parent folders too).
+    flush_s : float
+        Longest time between flushes [s].
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, flush_s: float = 1.0):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
-        self.packets = 0
+        self.flush_s, self._flushed = float(flush_s), time.monotonic()
+        self.packets = self.dropped = 0
+        self.error: str | None = None
 
     def __call__(self, packet: bytes) -> None:
         """Write one packet stamped with the current wall-clock time."""
-        if self._f.closed:
+        if self._f.closed or self.error is not None:
+            self.dropped += 1
             return
-        self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + packet)
+        try:
+            self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + packet)
+            if time.monotonic() - self._flushed >= self.flush_s:
+                self._f.flush()
+                self._flushed = time.monotonic()
+        except OSError as exc:
+            self.error = f"{self.path}: {exc.strerror or exc}"
+            self.dropped += 1
+            return
         self.packets += 1
 
     def close(self) -> None:
-        """Flush and close (idempotent)."""
-        if not self._f.closed:
+        """Flush and close (idempotent, never raises)."""
+        if self._f.closed:
+            return
+        try:
             self._f.close()
+        except OSError as exc:
+            self.error = self.error or f"{self.path}: {exc.strerror or exc}"
+
+    def facts(self) -> dict:
+        """What the summary reports about the log."""
+        return {"packets": self.packets, "dropped": self.dropped, "error": self.error}
 
 
 class StepLog:

@@ -500,6 +500,39 @@ def test_a_vehicle_off_the_attitude_model_makes_the_bridge_land(generated, tmp_p
     assert landed_and_disarmed(f)
 
 
+class _FullDisk:
+    """A file whose writes fail after ``ok`` of them, and whose close fails too (ENOSPC)."""
+
+    def __init__(self, ok: int):
+        self.ok, self.closed = ok, False
+
+    def write(self, data: bytes) -> int:
+        self.ok -= 1
+        if self.ok < 0:
+            raise OSError(28, "No space left on device")
+        return len(data)
+
+    def flush(self) -> None:
+        if self.ok < 0:
+            raise OSError(28, "No space left on device")
+
+    def close(self) -> None:
+        self.closed = True
+        raise OSError(28, "No space left on device")
+
+
+def test_a_tlog_that_cannot_be_written_never_stops_control(generated, tmp_path):
+    """The disk fills mid-flight (issue 12, defect 3): the tlog ends, the flight does not."""
+    def fill(c: Ctx) -> None:
+        c.bridge.tlog._f = _FullDisk(ok=200)
+    f = fly(generated, tmp_path, actions={10: fill})
+    assert f.summary["result"] == "completed" and f.events() == []
+    tlog = f.summary["tlog"]
+    assert "No space left" in tlog["error"] and tlog["dropped"] > 1000
+    assert f.summary["controller_steps"] > 0.9 * 0.2 * 60 * 30
+    assert landed_and_disarmed(f)
+
+
 def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_path):
     def lose(c: Ctx) -> None:
         c.mock.command(CMD_INTERVAL, HEARTBEAT, -1)
