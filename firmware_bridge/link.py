@@ -216,7 +216,14 @@ class UdpPort:
 
     # -- receiving ----------------------------------------------------------------------------
     def receive(self, timeout: float) -> list:
-        """Wait up to ``timeout`` s for data, then return the autopilot's messages pending."""
+        """Wait up to ``timeout`` s for data, then return the autopilot's messages pending.
+
+        Datagrams are read until the socket is empty, ``_MAX_DATAGRAMS`` were read, or the
+        ``timeout`` (at least 2 ms) is used up (checked after each datagram, so at least one is
+        read): a flood delays the loop by about that much at most, and what it leaves in the
+        socket waits for the next call.
+        """
+        deadline = time.monotonic() + max(0.0, timeout, 0.002)
         try:
             readable, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
         except (OSError, ValueError):
@@ -232,6 +239,8 @@ class UdpPort:
             except OSError:
                 break
             out += self._datagram(data, addr)
+            if time.monotonic() > deadline:
+                break
         return out
 
     def _datagram(self, data: bytes, addr) -> list:
@@ -246,6 +255,11 @@ class UdpPort:
                 self.stats.rejected_signature += 1
             else:
                 self.stats.garbage += 1
+            return False
+        if isinstance(msg, mavlink.MAVLink_unknown):
+            # An unknown message id: pymavlink cannot check its CRC (no CRC_EXTRA) or its
+            # signature, so it is garbage to the bridge and does not go to the tlog.
+            self.stats.garbage += 1
             return False
         self.stats.messages += 1
         if self._id.tap is not None:

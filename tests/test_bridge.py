@@ -657,6 +657,27 @@ def test_signing_drops_unsigned_and_badly_signed_packets(generated, tmp_path):
     assert landed_and_disarmed(f)
 
 
+def test_frames_of_unknown_message_ids_stay_out_of_the_tlog(generated, tmp_path):
+    """pymavlink returns MAVLink_unknown for an unknown id before any CRC or signature check
+    (issue 12, defect 5): such frames are garbage to the bridge, not flight-log records."""
+    noise = Injector()
+    frame = bytes([0xFD, 4, 0, 0, 7, 1, 1, 0xF0, 0xFF, 0x00, 1, 2, 3, 4, 0xAB, 0xCD])
+
+    def inject(c: Ctx) -> None:
+        for _ in range(20):
+            noise.sock.sendto(frame, c.bridge.address)
+    f = fly(generated, tmp_path, actions={n: inject for n in range(10, 30)})
+    noise.close()
+    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["link"]["garbage"] >= 400
+    conn = mavutil.mavlink_connection(str(f.log))
+    kinds = set()
+    while (msg := conn.recv_match(blocking=False)) is not None:
+        kinds.add(msg.get_type())
+    conn.close()
+    assert kinds and not any(k.startswith("UNKNOWN") for k in kinds), kinds
+
+
 def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
     rng = np.random.default_rng(11)
     noise = Injector()
