@@ -61,13 +61,14 @@ def _feasibility_stress(art: Artifact) -> Scenario:
                     np.array([-2.0, 1.0]), np.array([9.0, -9.0]), d, r)
 
 
-def _accel(art: Artifact, a_y: float, a_z: float) -> np.ndarray:
+def acceleration_disturbance(art: Artifact, a_y: float, a_z: float) -> np.ndarray:
     """Disturbance of a constant acceleration (a_y, a_z) under the exact ZOH (drone frame,
-    B_d = I): ``(t_s²/2 a, t_s a)`` on the design's (p, v) states, by their names."""
+    B_d = I): ``(t_s²/2 a, t_s a)`` on the design's (p, v) states, by their names
+    (``[vehicle] states``; ``v_v``, ``v_w`` are older names of ``v_y``, ``v_z``)."""
     ts = art.ts
     names = art.extra.get("vehicle", {}).get("states") or ["p_y", "p_z", "v_y", "v_z"]
     pull = {"p_y": ts * ts / 2 * a_y, "p_z": ts * ts / 2 * a_z, "v_y": ts * a_y,
-            "v_z": ts * a_z}
+            "v_z": ts * a_z, "v_v": ts * a_y, "v_w": ts * a_z}
     return np.array([pull.get(s, 0.0) for s in names])
 
 
@@ -81,8 +82,8 @@ def _drone_steps(art: Artifact) -> Scenario:
     """Wind-test references A -> B -> C (10 s each) under constant pulls inside D_1."""
     ref = lambda y, h: _drone_ref(y, h, art)  # noqa: E731
     r = _piecewise([(300, ref(-1, 2)), (300, ref(-1, 1)), (300, ref(1, 1))])
-    d = _piecewise([(300, _accel(art, 0.2, 0.5)), (300, _accel(art, 0.35, 1.0)),
-                    (300, _accel(art, 0.45, 1.2))])
+    pull = lambda a_y, a_z: acceleration_disturbance(art, a_y, a_z)  # noqa: E731
+    d = _piecewise([(300, pull(0.2, 0.5)), (300, pull(0.35, 1.0)), (300, pull(0.45, 1.2))])
     return Scenario("drone-steps", "drone", "wind-test references on the linear model",
                     np.zeros(art.n), np.zeros(art.nd), d, r)
 

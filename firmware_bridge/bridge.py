@@ -64,6 +64,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.errors import ApcError
 from apc_codegen.saturation import InputSaturation
+from apc_codegen.sim import acceleration_disturbance
 
 from .clock import LockstepClock, RealTimeClock
 from .commands import Commander, Status
@@ -613,11 +614,8 @@ class Bridge:
     def _guide_estimate(self) -> np.ndarray:
         """d̂(0) for a hand-over from the position hold's integrators (accelerations), which
         enter the design's disturbance (B_d = I) as (t_s²/2 a, t_s a) on (p, v)."""
-        a_y, a_down = -self.guide.y.integral, -self.guide.z.integral
-        ts = self.period
-        pull = {"p_y": ts * ts / 2 * a_y, "p_z": ts * ts / 2 * a_down, "v_y": ts * a_y,
-                "v_z": ts * a_down, "v_v": ts * a_y, "v_w": ts * a_down}
-        return np.array([pull.get(s, 0.0) for s in self.state_map.config.names])
+        return acceleration_disturbance(self.art, -self.guide.y.integral,
+                                        -self.guide.z.integral)
 
     def _inside_x(self, st: VehicleState) -> bool:
         X = self.art.X

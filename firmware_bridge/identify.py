@@ -34,6 +34,8 @@ from scipy.optimize import least_squares
 
 from apc_codegen.errors import ApcError
 
+from .state import StateConfig
+
 __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",
            "fit_hover_throttle", "attitude_model", "lateral_model", "drone_model",
            "DRONE_STATES", "load_identified", "add_parsers"]
@@ -222,7 +224,7 @@ class ExcitationController:
 
     def __init__(self, art, excitation: Excitation, g: float = 9.8):
         self.art, self.excitation, self.g = art, excitation, g
-        names = list(art.extra.get("vehicle", {}).get("states") or ["p_y", "p_z", "v_y", "v_z"])
+        names = list(StateConfig.from_artifact(art, filter=None).names)
         self._idx = [names.index(s) for s in ("p_y", "p_z", "v_y", "v_z")]
         self._k = 0
 

@@ -324,7 +324,7 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     flight = read_log(log, autopilot, (cfg.get("system_id", 255), cfg.get("component_id", 191)))
     ctrl = make_controller(kind, design)
     vehicle = ctrl.art.extra.get("vehicle", {})
-    hover, g = float(vehicle.get("hover_altitude", 0.0)), float(vehicle.get("g", 9.8))
+    hover = float(vehicle.get("hover_altitude", 0.0))
     ground = float(steps[2].get("ground_z", 0.0)) if steps else 0.0
 
     def smap(at_ground: bool = True) -> StateMap:

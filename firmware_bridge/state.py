@@ -39,6 +39,8 @@ __all__ = ["StateConfig", "VehicleState", "StateMap", "MEASURED", "DEFAULT_STATE
 
 #: The quantities the bridge can measure, by state name.
 MEASURED = ("p_y", "p_z", "v_y", "v_z", "v_v", "v_w", "roll", "roll_rate", "roll_cmd_prev")
+#: The states that come from the position/velocity filter.
+_KINEMATIC = ("p_y", "p_z", "v_y", "v_z", "v_v", "v_w")
 #: The states of a vehicle design that does not name them (the paper's drone).
 DEFAULT_STATES = ("p_y", "p_z", "v_y", "v_z")
 
@@ -166,6 +168,12 @@ class StateMap:
         self._last_u: np.ndarray | None = None
         self.filter = (KinematicFilter(config.filter, config.g) if config.filter is not None
                        else None)
+        # The states the filter gives (positions, velocities), and the model rows of the
+        # predicted ones (fixed: taken once, not at 30 Hz).
+        self._kinematic = [i for i, s in enumerate(config.names) if s in _KINEMATIC]
+        if self._p:
+            self._A_pp = config.A[np.ix_(self._p, self._p)]
+            self._B_p = config.B[self._p]
 
     def set_ground(self, z_ned: float) -> None:
         """The NED z of the ground (taken while the vehicle stands on it, before take-off);
@@ -188,7 +196,8 @@ class StateMap:
     def _values(self, p: np.ndarray, v: np.ndarray, att: np.ndarray, rates: np.ndarray) -> dict:
         cy, sy = math.cos(att[2]), math.sin(att[2])
         vb = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2]])
-        return {"p_y": p[1], "p_z": p[2] - self.ground_z + self.config.hover_altitude,
+        return {"v_body": vb,
+                "p_y": p[1], "p_z": p[2] - self.ground_z + self.config.hover_altitude,
                 "v_y": vb[1], "v_z": vb[2], "v_v": vb[1], "v_w": vb[2],
                 "roll": att[0], "roll_rate": rates[0],
                 "roll_cmd_prev": 0.0 if self._last_u is None else self._last_u[0]}
@@ -201,14 +210,13 @@ class StateMap:
         v = np.array([position.vx, position.vy, position.vz], float)
         att = np.array([attitude.roll, attitude.pitch, attitude.yaw], float)
         rates = np.array([attitude.rollspeed, attitude.pitchspeed, attitude.yawspeed], float)
-        names = self.config.names
-        x_raw = np.array([self._values(p, v, att, rates)[s] for s in names])
+        measured = self._values(p, v, att, rates)
+        x_raw = np.array([measured[s] for s in self.config.names])
         x = x_raw.copy()
         if self.filter is not None and self.filter.ready:
             pf, vf, lead = self.filter.at(self.filter.t + lead)
             filtered = self._values(pf, vf, att, rates)
-            x = np.array([filtered[s] if s in ("p_y", "p_z", "v_y", "v_z", "v_v", "v_w")
-                          else x_raw[i] for i, s in enumerate(names)])
+            x[self._kinematic] = [filtered[self.config.names[i]] for i in self._kinematic]
         gap = 0.0
         if self._p:
             if self._x_pred is None and np.all(np.isfinite(x_raw[self._p])):
@@ -218,9 +226,7 @@ class StateMap:
             if "roll" in self.config.predicted:
                 i = self.config.names.index("roll")
                 gap = float(x_raw[i] - x[i])
-        cy, sy = math.cos(att[2]), math.sin(att[2])
-        vb = np.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2]])
-        return VehicleState(int(position.time_boot_ms), p, v, att, rates, vb,
+        return VehicleState(int(position.time_boot_ms), p, v, att, rates, measured["v_body"],
                             -(p[2] - self.ground_z), x_raw, x, gap, lead)
 
     def advance(self, u) -> None:
@@ -230,5 +236,4 @@ class StateMap:
             return
         self._last_u = u.copy()
         if self._p and self._x_pred is not None:
-            c = self.config
-            self._x_pred = c.A[np.ix_(self._p, self._p)] @ self._x_pred + c.B[self._p] @ u
+            self._x_pred = self._A_pp @ self._x_pred + self._B_p @ u
