@@ -22,9 +22,13 @@ __all__ = ["build", "GeneratedController", "BuildError", "write_trajectory"]
 
 
 class BuildError(ApcError):
-    """The generated C did not build."""
+    """The generated C did not build (``detail``: make's whole output, shown under -v)."""
 
     exit_code = 4
+
+    def __init__(self, message: str, detail: str = ""):
+        super().__init__(message)
+        self.detail = detail
 
 
 def build(folder: str | Path) -> Path:
@@ -33,7 +37,12 @@ def build(folder: str | Path) -> Path:
     cmd = ["make", "-s", "-C", str(folder), "-j2"]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
-        raise BuildError(f"building {folder} failed:\n{res.stdout}{res.stderr}")
+        output = f"{res.stdout}{res.stderr}"
+        lines = [ln.strip() for ln in output.splitlines() if ln.strip()]
+        first = next((ln for ln in lines if "error" in ln.lower()), lines[-1] if lines else "")
+        raise BuildError(f"{folder}: building the generated C failed (got make exit "
+                         f"{res.returncode}: {first[:200]}; rerun with -v for make's output)",
+                         output)
     return folder / "libapc.so"
 
 

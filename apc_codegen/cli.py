@@ -1,8 +1,10 @@
 """The ``apc`` command line: one subcommand per pipeline stage.
 
-Every :class:`~apc_codegen.errors.ApcError` becomes one line on stderr and its exit code
-(2: malformed input, 3: the design does not certify, 4: a numerical failure); a user mistake
-never shows a traceback.
+Every :class:`~apc_codegen.errors.ApcError` becomes one line on stderr,
+``apc COMMAND: error: where: what (got X, want Y)``, and its exit code (README, "Exit codes":
+2 bad input, 3 the design does not certify, 4 a numerical failure or an internal error). A
+user mistake never shows a traceback; an internal error (a bug) says so, exits 4 and shows
+its traceback only under ``apc -v``.
 """
 
 from __future__ import annotations
@@ -10,13 +12,32 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import traceback
+import warnings
 from pathlib import Path
 
 from .config import load_design_file
 from .design import Design, build_design
-from .errors import ApcError, CertificationError
+from .errors import ApcError, CertificationError, UsageError, describe
+from .validate import check_flags, check_out_dir
 
-__all__ = ["main", "console_main"]
+__all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
+
+#: Exit codes of every command (the README's table).
+EXIT_CODES = {0: "success", 1: "apc replay: the regression did not reproduce the setpoints",
+              2: "bad input: design file, artifact, flag, path, mission file or log",
+              3: "the design does not certify", 4: "numerical failure or internal error",
+              5: "apc bridge: landed after a failsafe, autopilot landed, or yielded",
+              6: "apc bridge: failed or aborted",
+              7: "apc bridge: vehicle lost (telemetry timed out)",
+              130: "interrupted (Ctrl-C)"}
+
+
+class ApcArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors (``apc design: error: ... (see apc design --help)``)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _fmt_status(ok: bool | None) -> str:
@@ -49,6 +70,8 @@ def print_design_table(d: Design, out=sys.stdout) -> None:
 
 
 def cmd_design(args) -> int:
+    if args.out:
+        check_out_dir(args.out)
     design = build_design(load_design_file(args.design_file))
     if args.out:
         out = Path(args.out)
@@ -66,18 +89,32 @@ def cmd_design(args) -> int:
     return 0
 
 
-def load_any_design(path: str):
-    """A design file (TOML, computed now) or a design artifact (design.json or its folder)."""
+def load_any_design(path: str, before_build=None):
+    """A design file (TOML, computed now) or a design artifact (design.json or its folder).
+
+    ``before_build(spec)`` runs once the file is read and validated (``spec`` has the name and
+    the dimensions), before the (slow) sets are computed: the commands check their output
+    paths and flags against the design there.
+    """
     from .design import load_artifact
     p = Path(path)
     if p.is_dir() or p.suffix == ".json":
-        return load_artifact(p)
-    return build_design(load_design_file(p)).artifact()
+        art = load_artifact(p)
+        if before_build is not None:
+            before_build(art)
+        return art
+    spec = load_design_file(p)
+    if before_build is not None:
+        before_build(spec)
+    return build_design(spec).artifact()
 
 
 def cmd_sim(args) -> int:
-    from .sim import scenario, simulate
-    art = load_any_design(args.design)
+    from .sim import check_scenario, scenario, simulate
+    if args.out:
+        check_out_dir(args.out)
+    art = load_any_design(args.design, before_build=lambda spec: check_scenario(args.scenario,
+                                                                                spec))
     if not art.verified:
         if not args.force:
             raise CertificationError(f"design {art.name!r} does not certify; run `apc design` "
@@ -108,11 +145,16 @@ def cmd_sim(args) -> int:
 def cmd_codegen(args) -> int:
     from .binding import build
     from .codegen import generate
-    art = load_any_design(args.design)
+
+    def out_of(name: str) -> Path:
+        return Path(args.out) if args.out else Path("generated") / name
+
+    art = load_any_design(args.design, before_build=lambda spec: check_out_dir(
+        out_of(spec.name), "--out" if args.out else "the default --out generated/<name>"))
     if not art.verified and not args.force:
         raise CertificationError(f"design {art.name!r} does not certify; no code is generated "
                                  "for it (run `apc design` for the failing condition)")
-    out = Path(args.out or Path("generated") / art.name)
+    out = out_of(art.name)
     files = generate(art, out, float_type="float" if args.float else None, backend=args.backend)
     print(f"apc codegen {art.name}: {len(files)} files in {out} (hash {art.hash[:12]})")
     if not args.no_build:
@@ -123,6 +165,8 @@ def cmd_codegen(args) -> int:
 
 def cmd_bench(args) -> int:
     from .bench import bench
+    if args.out:
+        check_out_dir(args.out)
     result = bench(args.generated, steps=args.steps, with_peers=args.peers, out_dir=args.out,
                    repeats=args.repeats)
     if args.json:
@@ -148,8 +192,12 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="apc", description="apc: certified augmented predictive "
-                                "control, from a design file to embedded C and a MAVLink bridge")
+    p = ApcArgumentParser(prog="apc", description="apc: certified augmented predictive "
+                          "control, from a design file to embedded C and a MAVLink bridge",
+                          epilog="exit codes: " + "; ".join(f"{k} {v}"
+                                                            for k, v in EXIT_CODES.items()))
+    p.add_argument("-v", "--verbose", dest="apc_verbose", action="store_true",
+                   help="tracebacks of internal errors and the details of build failures")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("design", help="compute and verify gains, sets and checks of a design")
     d.add_argument("design_file", help="design file (TOML), e.g. designs/drone.toml")
@@ -198,15 +246,47 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(text: str) -> str:
+    return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ApcError as exc:
-        print(f"apc {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
+    """Run one ``apc`` command; returns its exit code (README, "Exit codes")."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    verbose = bool(args.apc_verbose or getattr(args, "verbose", False))
+    name = f"apc {args.command}"
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    with warnings.catch_warnings():
+        if not verbose:     # numpy's and scipy's RuntimeWarnings are not for the user
+            warnings.simplefilter("ignore")
+        try:
+            check_flags(args, sub.choices[args.command])
+            return args.func(args)
+        except ApcError as exc:
+            print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
+            if verbose and getattr(exc, "detail", ""):
+                print(exc.detail, file=sys.stderr)
+            return exc.exit_code
+        except KeyboardInterrupt:
+            print(f"{name}: interrupted", file=sys.stderr)
+            return 130
+        except OSError as exc:
+            where = exc.filename if exc.filename is not None else "a file"
+            print(f"{name}: error: " + describe(str(where), "cannot read or write it",
+                                                 exc.strerror or type(exc).__name__,
+                                                 "a path apc may use"), file=sys.stderr)
+            if verbose:
+                traceback.print_exc()
+            return 2
+        except (Exception, RecursionError, MemoryError) as exc:   # a bug: say so, exit 4
+            print(f"{name}: internal error: {type(exc).__name__}: {_one_line(exc)[:300]} "
+                  "(not a problem of your input: please report it with the command line and "
+                  f"its input files; `apc -v {args.command} ...` shows the traceback)",
+                  file=sys.stderr)
+            if verbose:
+                traceback.print_exc()
+            return 4
 
 
 def console_main() -> None:

@@ -26,6 +26,7 @@ import osqp
 import scipy.sparse as sp
 
 from . import qp as Q
+from .config import check_codegen_table, check_name
 from .design import Artifact
 from .errors import DesignFileError
 from .saturation import InputSaturation
@@ -84,12 +85,12 @@ class CodegenOptions:
 
     @classmethod
     def from_artifact(cls, art: Artifact, **override) -> "CodegenOptions":
-        table = {**art.extra.get("codegen", {}), **{k: v for k, v in override.items()
-                                                    if v is not None}}
-        unknown = set(table) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise DesignFileError(f"[codegen]: unknown keys {sorted(unknown)}")
-        opts = cls(**table)
+        where = f"design {art.name}: [codegen]"
+        table = {**check_codegen_table(art.extra.get("codegen", {}), where),
+                 **{k: v for k, v in override.items() if v is not None}}
+        check_codegen_table(table, where)
+        opts = cls(**{k: (float(v) if k in ("backoff", "accept_tol") else v)
+                      for k, v in table.items()})
         single = opts.float_type == "float"
         if opts.backoff is None:
             opts = replace(opts, backoff=1e-4 if single else 6e-5 if opts.backend == "osqp"
@@ -259,11 +260,16 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
     A_csc = pn.A.tocsc()
     maps = {k: _c_array(pn.maps[k][0]) for k in ("x[1]", f"x[{art.N}]", "x_s", "u_s")}
     sat = InputSaturation(art.U)
+    # The name reaches C comments, a C string, the Makefile and README: it must be an
+    # identifier (checked at load already; checked again here, where it is pasted).
+    check_name(art.name, "design name")
+    if not re.fullmatch(r"[0-9a-f]{64}", str(art.hash)):
+        raise DesignFileError(f"design {art.name}: hash: not a SHA-256 digest")
     return {
         "name": art.name, "hash": art.hash, "osqp_version": osqp.__version__,
         "daqp_version": DAQP_VERSION, "backend": opts.backend,
-        "float_type": opts.float_type, "backoff": repr(opts.backoff),
-        "accept_tol": repr(opts.accept_tol),
+        "float_type": opts.float_type, "backoff": repr(float(opts.backoff)),
+        "accept_tol": repr(float(opts.accept_tol)),
         "nx": art.n, "nu": art.m, "nd": art.nd, "ny": art.p, "N": art.N,
         "qps": [_qp_context(qps[name], prefix) for name, prefix in PREFIXES],
         "K": _c_array(art.K), "K_bar": _c_array(art.K_bar), "L": _c_array(L),

@@ -6,6 +6,8 @@ naming the file and the key. The schema is documented in ``docs/design-file.md``
 
 from __future__ import annotations
 
+import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,10 +15,27 @@ from typing import Any
 
 import numpy as np
 
-from .errors import DesignFileError
+from .errors import DesignFileError, NumericalError, describe, short_repr
 from .polytope import Polytope
 
-__all__ = ["Dimensions", "DesignSpec", "load_design_file", "parse_design"]
+__all__ = ["Dimensions", "DesignSpec", "load_design_file", "parse_design", "NAME_PATTERN",
+           "check_name", "check_codegen_table", "check_vehicle_table", "MAX_ABS", "MAX_DIM",
+           "read_text_file"]
+
+#: A design name is a C identifier: it becomes the generated code's symbol prefix and the
+#: default folder ``generated/<name>``, so it can never be a path or carry C or make syntax.
+NAME_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,31}")
+#: Largest magnitude of any number of a design (matrices, sets, gains): beyond it the LPs and
+#: the DARE lose every digit (1e300 overflows them).
+MAX_ABS = 1e8
+#: Largest dimension (n, m, n_d, p) and number of rows of a set.
+MAX_DIM = 64
+MAX_ROWS = 2000
+#: Largest design file read (bytes).
+MAX_FILE_BYTES = 4 << 20
+#: Bounds of the numbers of the [codegen] table.
+BACKOFF_RANGE = (0.0, 1e-2)
+ACCEPT_TOL_RANGE = (1e-15, 1e-3)
 
 
 class Dimensions:
@@ -85,8 +104,11 @@ class _Reader:
 
     def get(self, key: str, default: Any = ...):
         node: Any = self.data
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
+        parts = key.split(".")
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict):
+                self.fail(".".join(parts[:i]), f"expected a table, got {short_repr(node)}")
+            if part not in node:
                 if default is not ...:
                     return default
                 self.fail(key, "missing key")
@@ -107,16 +129,41 @@ class _Reader:
         return M
 
     def _numbers(self, key: str, val: Any, ndim: int) -> np.ndarray:
-        try:
-            M = np.array(val, dtype=float)
-        except (TypeError, ValueError):
-            self.fail(key, "expected numbers in a " + ("list" if ndim == 1 else "list of rows"))
-        if M.ndim != ndim:
-            self.fail(key, f"expected a {'list' if ndim == 1 else 'list of equal-length rows'}"
-                      f" of numbers, got {M.ndim}-D data")
-        if not np.all(np.isfinite(M)):
-            self.fail(key, "contains a non-finite number")
-        return M
+        """A list (``ndim`` 1) or a list of equal-length rows (2) of finite, bounded numbers.
+
+        Every element is checked for its type first (no bool, no string, no deeper nesting),
+        so nothing is coerced: ``true`` is not 1.0.
+        """
+        want = "a list of numbers" if ndim == 1 else "a list of equal-length rows of numbers"
+        if isinstance(val, np.ndarray):
+            val = val.tolist()
+        if not isinstance(val, list) or not val:
+            self.fail(key, describe("", "expected " + want, val)[2:])
+        rows = [val] if ndim == 1 else val
+        width = None
+        for i, row in enumerate(rows):
+            if ndim == 2 and (not isinstance(row, list) or not row):
+                self.fail(f"{key}[{i}]", f"expected a non-empty row of numbers, got "
+                          f"{short_repr(row)}")
+            if width is None:
+                width = len(row)
+            elif len(row) != width:
+                self.fail(key, f"rows of unequal length (got {len(row)} in row {i}, want "
+                          f"{width})")
+            for j, v in enumerate(row):
+                where = f"{key}[{j}]" if ndim == 1 else f"{key}[{i}][{j}]"
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    self.fail(where, f"expected a number (got {short_repr(v)}, want a finite "
+                              "number; true and false are not numbers)")
+                if not math.isfinite(v):
+                    self.fail(where, f"not a finite number (got {short_repr(v)}, want a finite "
+                              "number)")
+                if abs(v) > MAX_ABS:
+                    self.fail(where, f"out of range (got {v:g}, want |value| <= {MAX_ABS:g})")
+        if len(rows) > MAX_ROWS or (width or 0) > MAX_ROWS:
+            self.fail(key, f"too large (got {len(rows)}x{width}, want at most {MAX_ROWS} rows "
+                      "and columns)")
+        return np.array(val, dtype=float)
 
     def only(self, key: str, allowed: set):
         """Fail on keys of the table ``key`` that the schema does not know (likely typos)."""
@@ -164,23 +211,96 @@ class _Reader:
     def number(self, key: str, default: Any = ..., kind=float, lo=None, hi=None,
                open_interval: bool = False):
         val = self.get(key, default)
-        if isinstance(val, bool) or not isinstance(val, (int, float)):
-            self.fail(key, f"expected a number, got {val!r}")
-        if kind is int and int(val) != val:
-            self.fail(key, f"expected an integer, got {val!r}")
-        val = kind(val)
-        below = lo is not None and (val <= lo if open_interval else val < lo)
-        above = hi is not None and (val >= hi if open_interval else val > hi)
-        if below or above:
-            brackets = "()" if open_interval else "[]"
-            self.fail(key, f"is {val:g}, must lie in {brackets[0]}{lo}, {hi}{brackets[1]}")
-        return val
+        try:
+            return check_number(val, kind, lo, hi, open_interval)
+        except ValueError as exc:
+            self.fail(key, str(exc))
+
+
+def check_number(val, kind=float, lo=None, hi=None, open_interval: bool = False):
+    """``val`` as ``kind`` if it is a finite number (not a bool) in range, else ValueError
+    with the message ``what (got X, want Y)``."""
+    brackets = "()" if open_interval else "[]"
+    rng = (f"in {brackets[0]}{'-inf' if lo is None else f'{lo:g}'}, "
+           f"{'inf' if hi is None else f'{hi:g}'}{brackets[1]}")
+    noun = "an integer" if kind is int else "a number"
+    if isinstance(val, bool) or not isinstance(val, (int, float)):
+        raise ValueError(f"expected {noun} (got {short_repr(val)}, want {noun} {rng})")
+    if not math.isfinite(val):
+        raise ValueError(f"not a finite number (got {short_repr(val)}, want {noun} {rng})")
+    if kind is int and int(val) != val:
+        raise ValueError(f"expected an integer (got {short_repr(val)}, want {noun} {rng})")
+    val = kind(val)
+    below = lo is not None and (val <= lo if open_interval else val < lo)
+    above = hi is not None and (val >= hi if open_interval else val > hi)
+    if below or above:
+        raise ValueError(f"out of range (got {val:g}, want {noun} {rng})")
+    return val
+
+
+def check_name(name, where: str) -> str:
+    """The design name, if it is a C identifier of at most 32 characters."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise DesignFileError(describe(where, "not a C identifier", name,
+                                       "[A-Za-z_][A-Za-z0-9_]{0,31}, e.g. \"drone\""))
+    return name
+
+
+def check_codegen_table(table, where: str) -> dict:
+    """The ``[codegen]`` table: known keys, choices and numbers in their documented ranges."""
+    if not isinstance(table, dict):
+        raise DesignFileError(describe(where, "expected a table", table,
+                                       '[codegen] with backend = "osqp" | "daqp", ...'))
+    allowed = {"backend": ("osqp", "daqp"), "float_type": ("double", "float")}
+    ranges = {"backoff": BACKOFF_RANGE, "accept_tol": ACCEPT_TOL_RANGE}
+    for key, val in table.items():
+        if key in allowed:
+            if val not in allowed[key] or not isinstance(val, str):
+                raise DesignFileError(describe(f"{where}.{key}", "unknown value", val,
+                                               " or ".join(map(repr, allowed[key]))))
+        elif key in ranges:
+            try:
+                check_number(val, float, *ranges[key])
+            except ValueError as exc:
+                raise DesignFileError(f"{where}.{key}: {exc}") from None
+        else:
+            raise DesignFileError(describe(where, f"unknown key {short_repr(key)}",
+                                           want=f"one of {sorted([*allowed, *ranges])}"))
+    return table
+
+
+#: The numbers of [vehicle] the bridge, the sim and the report read, and their ranges.
+_VEHICLE_NUMBERS = {"mass": (0.0, 1e4), "g": (0.0, 100.0), "hover_altitude": (0.0, 1e4)}
+
+
+def check_vehicle_table(table, where: str) -> dict:
+    """The ``[vehicle]`` table: positive mass and g, a hover altitude, lists of state names."""
+    if not isinstance(table, dict):
+        raise DesignFileError(describe(where, "expected a table", table,
+                                       "[vehicle] with mass, g, hover_altitude, states"))
+    for key, (lo, hi) in _VEHICLE_NUMBERS.items():
+        if key in table:
+            try:
+                check_number(table[key], float, lo, hi, open_interval=key != "hover_altitude")
+            except ValueError as exc:
+                raise DesignFileError(f"{where}.{key}: {exc}") from None
+    for key in ("states", "predicted"):
+        if key in table:
+            val = table[key]
+            if not isinstance(val, list) or not all(isinstance(v, str) and len(v) <= 64
+                                                    for v in val):
+                raise DesignFileError(describe(f"{where}.{key}", "expected a list of state "
+                                               "names", val, 'e.g. ["p_y", "p_z", "v_y", "v_z"]'))
+    return table
 
 
 def _positive_definite(r: _Reader, key: str, M: np.ndarray, semi: bool = False):
     if not np.allclose(M, M.T, atol=1e-12 * max(1.0, np.abs(M).max())):
         r.fail(key, "is not symmetric")
-    lo = float(np.min(np.linalg.eigvalsh(M)))
+    try:
+        lo = float(np.min(np.linalg.eigvalsh(M)))
+    except np.linalg.LinAlgError:
+        raise NumericalError(f"{r.source}: {key}: the eigenvalues did not converge") from None
     if lo < 0 or (lo == 0 and not semi):
         r.fail(key, f"is not positive definite (smallest eigenvalue {lo:.3g})")
 
@@ -198,9 +318,18 @@ _SCHEMA = {
 
 def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
     """Validate a parsed TOML tree and build the :class:`DesignSpec`."""
+    if not isinstance(data, dict):
+        raise DesignFileError(describe(source, "expected a table of design keys", data,
+                                       "name, [model], [constraints], ..."))
     r = _Reader(source, data)
     for table, allowed in _SCHEMA.items():
+        if table in data and not isinstance(data[table], dict):
+            r.fail(table, f"expected a table (got {short_repr(data[table])}, want [{table}])")
         r.only(table, allowed)
+    name = check_name(r.get("name"), f"{source}: name")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        r.fail("description", f"expected a string (got {short_repr(description)})")
     A = r.matrix("model.A", (None, None))
     n = A.shape[0]
     if A.shape[1] != n:
@@ -211,8 +340,12 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
     nd = Bd.shape[1]
     C = r.matrix("model.C", (None, n))
     p = C.shape[0]
+    for key, dim in (("model.A", n), ("model.B", m), ("model.Bd", nd), ("model.C", p)):
+        if dim > MAX_DIM:
+            r.fail(key, f"too large (got dimension {dim}, want at most {MAX_DIM})")
+    ts = r.get("model.ts", None)
     spec = dict(
-        name=str(r.get("name")),
+        name=name,
         A=A, B=B, Bd=Bd, C=C,
         X=r.polytope("constraints.X", n), U=r.polytope("constraints.U", m),
         D1=r.polytope("constraints.D1", nd), D2=r.polytope("constraints.D2", nd),
@@ -221,16 +354,19 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
         K=r.matrix("gains.K", (m, n)), L=r.matrix("gains.L", (nd, n)),
         N=r.number("horizon.N", kind=int, lo=1, hi=200),
         lam=r.number("horizon.lambda", 0.99, lo=0.0, hi=1.0, open_interval=True),
-        ts=r.number("model.ts", None) if r.get("model.ts", None) is not None else None,
+        ts=None if ts is None else r.number("model.ts", lo=0.0, hi=3600.0,
+                                            open_interval=True),
         template_facets=r.number("sets.template_facets", 24, kind=int, lo=4, hi=256),
     )
+    if spec["ts"] is not None and spec["ts"] >= 3600.0:
+        r.fail("model.ts", f"out of range (got {spec['ts']:g}, want 0 < ts < 3600 s)")
     for key in ("Q", "R", "Py", "Pd"):
         _positive_definite(r, "weights." + key, spec[key], semi=(key == "Q"))
     for key in ("P", "K_bar"):
         val = r.get("gains." + key, "dare")
         if isinstance(val, str):
             if val != "dare":
-                r.fail("gains." + key, f'expected a matrix or "dare", got {val!r}')
+                r.fail("gains." + key, f'expected a matrix or "dare", got {short_repr(val)}')
             spec[key] = None
         else:
             spec[key] = r.matrix("gains." + key, (n, n) if key == "P" else (m, n))
@@ -241,18 +377,44 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
     spec["extra"] = {k: v for k, v in data.items()
                      if k not in ("name", "description", "model", "constraints", "weights",
                                   "gains", "horizon", "sets")}
+    if "codegen" in spec["extra"]:
+        check_codegen_table(spec["extra"]["codegen"], f"{source}: [codegen]")
+    if "vehicle" in spec["extra"]:
+        check_vehicle_table(spec["extra"]["vehicle"], f"{source}: [vehicle]")
     return DesignSpec(**spec)
+
+
+def read_text_file(path: Path, what: str, error=DesignFileError,
+                   limit: int = MAX_FILE_BYTES) -> str:
+    """The UTF-8 text of a file, or ``error`` naming the file and what is wrong with it."""
+    try:
+        if path.is_dir():
+            raise error(describe(str(path), f"cannot read the {what}", "a folder", "a file"))
+        with open(path, "rb") as f:
+            raw = f.read(limit + 1)
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+    if len(raw) > limit:
+        raise error(describe(str(path), f"the {what} is too large", f"more than {limit} bytes",
+                             f"at most {limit} bytes"))
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise error(describe(str(path), f"the {what} is not UTF-8 text",
+                             f"byte 0x{raw[exc.start]:02x} on line {line}",
+                             "UTF-8 text: save the file as UTF-8")) from None
 
 
 def load_design_file(path: str | Path) -> DesignSpec:
     """Read and validate a design file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise DesignFileError(f"{path}: cannot read the design file ({exc.strerror})") from None
+    text = read_text_file(path, "design file")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise DesignFileError(f"{path}: malformed TOML: {exc}") from None
+    except RecursionError:
+        raise DesignFileError(describe(str(path), "malformed TOML: nested too deeply",
+                                       want="arrays and tables nested a few levels")) from None
     return parse_design(data, str(path))

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from . import sets as S
-from .config import DesignSpec, Dimensions
-from .errors import DesignFileError
+from .config import DesignSpec, Dimensions, _Reader, check_name, parse_design, read_text_file
+from .errors import DesignFileError, NumericalError, describe, short_repr
 from .gains import Gains, compute_gains
 from .invariance import invariance_margin
 from .polytope import LP_TOL, Polytope
@@ -243,19 +243,96 @@ def content_hash(body: dict) -> str:
 
 
 def load_design(path: str | Path) -> dict:
-    """Read a ``design.json`` (or the folder holding one) and check its hash."""
+    """Read a ``design.json`` (or the folder holding one), check its hash and its content.
+
+    Every field later stages read is validated as a design file is (a crafted or damaged
+    artifact is a :class:`DesignFileError`, exit 2, never a traceback).
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "design.json"
+    text = read_text_file(path, "design artifact", limit=256 << 20)
     try:
-        body = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DesignFileError(f"{path}: cannot read the design artifact ({exc})") from None
+        body = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DesignFileError(f"{path}: cannot read the design artifact (malformed JSON: "
+                              f"{exc})") from None
+    except RecursionError:
+        raise DesignFileError(describe(str(path), "malformed design artifact: JSON nested too "
+                                       "deeply")) from None
+    if not isinstance(body, dict):
+        raise DesignFileError(describe(str(path), "not a design artifact", type(body).__name__,
+                                       f"a JSON object of format {FORMAT!r}"))
     if body.get("format") != FORMAT:
-        raise DesignFileError(f"{path}: not an {FORMAT} artifact")
-    if content_hash(body) != body.get("hash"):
+        raise DesignFileError(describe(str(path), f"not an {FORMAT} artifact",
+                                       body.get("format"), repr(FORMAT)))
+    try:
+        digest = content_hash(body)
+    except (TypeError, ValueError, RecursionError):
+        raise DesignFileError(f"{path}: malformed design artifact") from None
+    if digest != body.get("hash"):
         raise DesignFileError(f"{path}: content hash mismatch: the artifact was edited by hand")
+    validate_artifact(body, str(path))
     return body
+
+
+#: The sets of an artifact later stages read, with their dimension as a function of (n, m, n_d).
+ARTIFACT_SETS = {
+    "D_L": lambda n, m, nd: nd, "D_s": lambda n, m, nd: nd, "W_L": lambda n, m, nd: n,
+    "S_K": lambda n, m, nd: n, "K_S_K": lambda n, m, nd: m, "X_bar": lambda n, m, nd: n,
+    "U_bar": lambda n, m, nd: m, "Theta": lambda n, m, nd: 2 * n + m,
+    "X_s": lambda n, m, nd: n, "U_s": lambda n, m, nd: m, "X_f0": lambda n, m, nd: n,
+}
+_RESERVED = ("name", "description", "model", "constraints", "weights", "gains", "horizon", "sets")
+
+
+def validate_artifact(body: dict, source: str) -> None:
+    """Check an artifact's JSON body field by field (the spec part as a design file is)."""
+    r = _Reader(source, body)
+    for key in ("name", "dims", "model", "constraints", "weights", "gains", "lambda",
+                "template_facets", "sets", "verified"):
+        r.get(key)
+    check_name(body["name"], f"{source}: name")
+    for key in ("dims", "model", "constraints", "weights", "gains", "sets"):
+        if not isinstance(body[key], dict):
+            r.fail(key, f"expected an object (got {short_repr(body[key])})")
+    if "ts" not in body["model"]:
+        r.fail("model.ts", "missing key (want the sample time in s, or null for a design "
+               "without one)")
+    if not isinstance(body["verified"], bool):
+        r.fail("verified", f"expected true or false (got {short_repr(body['verified'])})")
+    extra = body.get("extra", {})
+    if not isinstance(extra, dict) or any(k in extra for k in _RESERVED):
+        r.fail("extra", f"expected an object of pass-through tables (got {short_repr(extra)})")
+    mdl, g = body["model"], body["gains"]
+    tree = {
+        "name": body["name"],
+        "model": {k: mdl.get(k) for k in ("A", "B", "Bd", "C") if k in mdl},
+        "constraints": body["constraints"], "weights": body["weights"],
+        "gains": {k: g[k] for k in ("K", "L", "P", "K_bar") if k in g},
+        "horizon": {"N": body["dims"].get("N"), "lambda": body["lambda"]},
+        "sets": {"template_facets": body["template_facets"]},
+        **extra,
+    }
+    if mdl["ts"] is not None:
+        tree["model"]["ts"] = mdl["ts"]
+    spec = parse_design(tree, source)
+    dims = {"n": spec.n, "m": spec.m, "nd": spec.nd, "p": spec.p, "N": spec.N}
+    for key, want in dims.items():
+        got = body["dims"].get(key)
+        if isinstance(got, bool) or got != want:
+            r.fail(f"dims.{key}", f"does not match the matrices (got {short_repr(got)}, "
+                   f"want {want})")
+    for name, dim_of in ARTIFACT_SETS.items():
+        dim = dim_of(spec.n, spec.m, spec.nd)
+        val = r.get(f"sets.{name}")
+        if not isinstance(val, dict) or set(val) != {"A", "b"}:
+            r.fail(f"sets.{name}", f"expected an object {{A, b}} (got {short_repr(val)})")
+        A = r._numbers(f"sets.{name}.A", val["A"], 2)
+        b = r._numbers(f"sets.{name}.b", val["b"], 1)
+        if A.shape[1] != dim or b.size != A.shape[0]:
+            r.fail(f"sets.{name}", f"wrong shape (got A {A.shape[0]}x{A.shape[1]} and "
+                   f"{b.size} offsets, want {dim} columns and one offset per row)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,6 +366,14 @@ class Artifact(Dimensions):
     #: The JSON body it was read from (written out again unchanged by code generation).
     body: dict
 
+    def require_ts(self, what: str) -> float:
+        """The sample time, or a :class:`DesignFileError` saying ``what`` needs one."""
+        if self.ts is None:
+            raise DesignFileError(describe(f"design {self.name}: model.ts", f"missing: {what} "
+                                           "needs the sample time", None,
+                                           "a number of seconds > 0 in [model] ts"))
+        return float(self.ts)
+
 
 def artifact_from_dict(body: dict) -> Artifact:
     """Rebuild the :class:`Artifact` from the JSON body of ``design.json``."""
@@ -307,8 +392,13 @@ def artifact_from_dict(body: dict) -> Artifact:
 
 
 def load_artifact(path: str | Path) -> Artifact:
-    """Read ``design.json`` (hash checked) as an :class:`Artifact`."""
-    return artifact_from_dict(load_design(path))
+    """Read ``design.json`` (hash and content checked) as an :class:`Artifact`."""
+    body = load_design(path)
+    try:
+        return artifact_from_dict(body)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        raise DesignFileError(f"{path}: malformed design artifact ({type(exc).__name__}: "
+                              f"{short_repr(str(exc))})") from None
 
 
 # ---------------------------------------------------------------------- the offline stage
@@ -333,8 +423,31 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
             "K_S_K": S_K.set.linear_map(K) if len(u) else None}
 
 
+#: What a numerical routine raises when the numbers of a design defeat it (overflow, a
+#: singular matrix, NaNs reaching scipy): a numerical failure (exit 4), not a traceback.
+_NUMERICAL = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError,
+              ValueError)
+
+
 def build_design(spec: DesignSpec) -> Design:
-    """Compute gains and every set of the design, and verify each by LPs."""
+    """Compute gains and every set of the design, and verify each by LPs.
+
+    Raises
+    ------
+    CertificationError
+        A gain check fails (ρ >= 1) or the DARE has no stabilising solution.
+    NumericalError
+        A numerical routine failed on the design's numbers.
+    """
+    try:
+        return _build_design(spec)
+    except _NUMERICAL as exc:
+        raise NumericalError(f"design {spec.name}: numerical failure while computing the sets "
+                             f"(got {type(exc).__name__}: {short_repr(str(exc), 120)}; want "
+                             "better-scaled matrices and sets)") from exc
+
+
+def _build_design(spec: DesignSpec) -> Design:
     t0 = time.perf_counter()
     seconds = {}
     gains = compute_gains(spec)

@@ -56,7 +56,18 @@ class Gains:
 def compute_gains(spec: DesignSpec) -> Gains:
     """Compute P and K̄ if asked, and check ρ(A_K), ρ(A_L), ρ(A_K̄) < 1 (fatal) and (23)."""
     if spec.P is None:
-        P, K_bar = dare_gain(spec.A, spec.B, spec.Q, spec.R)
+        try:
+            P, K_bar = dare_gain(spec.A, spec.B, spec.Q, spec.R)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise CertificationError(
+                f'design {spec.name}: gains.P = "dare": the DARE of (A, B, Q, R) has no '
+                f'stabilising solution (got '
+                f'"{str(exc).strip()}", want (A, B) stabilisable and no mode of A that Q does not '
+                'see on the unit circle; or give P and K_bar)') from None
+        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(K_bar))):
+            raise CertificationError(f'design {spec.name}: gains.P = "dare": the DARE of (A, B, '
+                                     'Q, R) has no finite solution (want (A, B) stabilisable; '
+                                     'or give P and K_bar)')
         source = "dare"
     else:
         P, K_bar, source = spec.P, spec.K_bar, "given"

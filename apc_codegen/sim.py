@@ -14,10 +14,10 @@ import numpy as np
 from . import qp as Q
 from .controller import OsqpSolver, make_controller
 from .design import Artifact
-from .errors import DesignFileError
+from .errors import DesignFileError, describe
 
-__all__ = ["Scenario", "SimResult", "SCENARIOS", "scenario", "simulate", "random_scenario",
-           "reachable_reference"]
+__all__ = ["Scenario", "SimResult", "SCENARIOS", "scenario", "check_scenario", "simulate",
+           "random_scenario", "reachable_reference"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,8 +124,33 @@ SCENARIOS = {
 }
 
 
+def check_scenario(name: str, spec) -> None:
+    """The named scenario can run on ``spec`` (a DesignSpec or an Artifact), else exit 2.
+
+    Checked before any set is computed: the paper's scenarios need its 2-state design, the
+    drone's steps a sample time and the (p_y, p_z) output of the drone's [vehicle] states.
+    """
+    if name not in SCENARIOS:
+        raise DesignFileError(describe("--scenario", "unknown scenario", name,
+                                       f"one of {sorted(SCENARIOS)}"))
+    dims = f"n={spec.n}, n_d={spec.nd}, p={spec.p}"
+    if name in ("paper-fig7", "feasibility-stress") and (spec.n, spec.nd, spec.p) != (2, 2, 2):
+        raise DesignFileError(describe("--scenario", f"{name!r} is written for the "
+                                       f"paper_example design, not for {spec.name!r}", dims,
+                                       "n=2, n_d=2, p=2"))
+    if name == "drone-steps":
+        names = (spec.extra.get("vehicle", {}).get("states")
+                 or ["p_y", "p_z", "v_y", "v_z"])
+        if spec.ts is None or spec.p != 2 or not (len(names) == spec.n == spec.nd):
+            raise DesignFileError(describe(
+                "--scenario", f"'drone-steps' is written for the drone design, not for "
+                f"{spec.name!r}", f"{dims}, ts={spec.ts}",
+                "a model.ts, p=2 and n = n_d = the [vehicle] states"))
+
+
 def scenario(name: str, art: Artifact) -> Scenario:
     """The named scenario for this design (its dimensions must fit)."""
+    check_scenario(name, art)
     sc = SCENARIOS[name](art)
     if sc.d.shape[1] != art.nd or sc.r.shape[1] != art.p or sc.x0.size != art.n:
         raise DesignFileError(f"scenario {name!r} is written for the {sc.design} design, "

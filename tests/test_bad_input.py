@@ -39,7 +39,7 @@ def edit(old, new):
      r"constraints\.D2: is unbounded"),
     (edit("Q  = { diag = [1.0, 1.0] }", "Q  = { diag = [1.0, -1.0] }"),
      r"weights\.Q: is not positive definite"),
-    (edit("lambda = 0.99", "lambda = 1.0"), r"horizon\.lambda: is 1, must lie in \(0"),
+    (edit("lambda = 0.99", "lambda = 1.0"), r"horizon\.lambda: out of range \(got 1, want a number in \(0, 1\)\)"),
     (edit('P = "dare"', 'P = "riccati"'), r'gains\.P: expected a matrix or "dare"'),
     (edit("\nN = 3\n", "\nN = 3\nlamda = 0.9\n"), r"horizon: unknown key 'lamda'"),
     (edit("D1 = { lower = [-0.4, -0.4], upper = [0.8, 0.8] }",
