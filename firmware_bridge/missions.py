@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.errors import ApcError
+from apc_codegen.config import read_text_file
+from apc_codegen.errors import ApcError, describe, short_repr
 
 __all__ = ["Hold", "Mission", "MissionError", "BUILTIN_MISSIONS", "load_mission"]
 
@@ -67,8 +68,10 @@ class Mission:
 
     def scaled(self, factor: float) -> "Mission":
         """The same mission with every duration multiplied by ``factor`` (> 0)."""
-        if not (math.isfinite(factor) and factor > 0):
-            raise MissionError(f"--duration-scale must be positive, got {factor}")
+        if isinstance(factor, bool) or not isinstance(factor, (int, float)) or \
+                not (math.isfinite(factor) and factor > 0):
+            raise MissionError(describe("--duration-scale", "not a positive number", factor,
+                                        "a finite number > 0"))
         return replace(self, holds=tuple(replace(h, duration=h.duration * factor)
                                          for h in self.holds))
 
@@ -95,32 +98,42 @@ BUILTIN_MISSIONS = {
 }
 
 
-def _hold(i: int, entry) -> Hold:
+#: Ranges of a hold's numbers: (low, high, low open) in m, m and s. A mission is flown
+#: indoors (the paper's 3 x 3 m room): 1 km and a day are generous bounds, not limits.
+HOLD_RANGES = {"p_y": (-1000.0, 1000.0, False), "altitude": (0.0, 1000.0, True),
+               "duration": (0.0, 86400.0, True)}
+
+
+def _hold(where: str, i: int, entry) -> Hold:
+    here = f"{where}: holds[{i}]"
     if not isinstance(entry, dict):
-        raise MissionError(f"holds[{i}] must be a table with p_y, altitude, duration")
+        raise MissionError(describe(here, "expected a table", entry,
+                                    "{p_y = ..., altitude = ..., duration = ...}"))
     missing = {"p_y", "altitude", "duration"} - set(entry)
     unknown = set(entry) - {"p_y", "altitude", "duration"}
     if missing or unknown:
-        raise MissionError(f"holds[{i}]: missing {sorted(missing)}, unknown {sorted(unknown)}")
-    try:
-        hold = Hold(float(entry["p_y"]), float(entry["altitude"]), float(entry["duration"]))
-    except (TypeError, ValueError):
-        raise MissionError(f"holds[{i}]: p_y, altitude and duration must be numbers") from None
-    if not all(math.isfinite(v) for v in (hold.p_y, hold.altitude, hold.duration)):
-        raise MissionError(f"holds[{i}]: values must be finite")
-    if hold.duration <= 0 or hold.altitude <= 0:
-        raise MissionError(f"holds[{i}]: duration and altitude must be positive")
-    return hold
+        raise MissionError(f"{here}: missing {sorted(missing)}, unknown {sorted(unknown)} "
+                           "(want exactly p_y, altitude, duration)")
+    values = {}
+    for key, (lo, hi, lo_open) in HOLD_RANGES.items():
+        v = entry[key]
+        want = f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise MissionError(describe(f"{here}.{key}", "expected a number", v, want))
+        if not math.isfinite(v) or (v <= lo if lo_open else v < lo) or v > hi:
+            raise MissionError(describe(f"{here}.{key}", "out of range", v, want))
+        values[key] = float(v)
+    return Hold(values["p_y"], values["altitude"], values["duration"])
 
 
 def _read(path: Path) -> dict:
+    text = read_text_file(path, "mission file", MissionError, limit=1 << 20)
     try:
-        text = path.read_text()
         return json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except OSError as exc:
-        raise MissionError(f"mission file {path}: {exc.strerror}") from None
+    except RecursionError:
+        raise MissionError(f"{path}: malformed mission file: nested too deeply") from None
     except (ValueError, tomllib.TOMLDecodeError) as exc:
-        raise MissionError(f"mission file {path}: {exc}") from None
+        raise MissionError(f"{path}: malformed mission file ({exc})") from None
 
 
 def load_mission(spec: str, duration_scale: float = 1.0) -> Mission:
@@ -145,9 +158,16 @@ def load_mission(spec: str, duration_scale: float = 1.0) -> Mission:
         raise MissionError(f"mission {spec!r}: not one of {sorted(BUILTIN_MISSIONS)} and no "
                            "such file")
     body = _read(path)
+    if not isinstance(body, dict):
+        raise MissionError(describe(str(path), "expected a table with name and holds",
+                                    type(body).__name__, '{"name": ..., "holds": [...]}'))
     holds = body.get("holds")
-    if not isinstance(holds, list) or not holds:
-        raise MissionError(f"mission file {path}: needs a non-empty [[holds]] list")
-    mission = Mission(str(body.get("name", path.stem)),
-                      tuple(_hold(i, h) for i, h in enumerate(holds)))
+    if not isinstance(holds, list) or not holds or len(holds) > 10000:
+        raise MissionError(describe(str(path), "needs a non-empty [[holds]] list",
+                                    short_repr(holds), "1 to 10000 holds"))
+    name = body.get("name", path.stem)
+    if not isinstance(name, str) or not name or len(name) > 64 or not name.isprintable():
+        raise MissionError(describe(f"{path}: name", "expected a short printable string", name,
+                                    'e.g. "box"'))
+    mission = Mission(name, tuple(_hold(str(path), i, h) for i, h in enumerate(holds)))
     return mission.scaled(duration_scale)

@@ -45,6 +45,7 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -71,6 +72,8 @@ FORCE_DISARM_MAGIC = 21196
 """param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (PX4)."""
 
 _EPS = 1e-9
+#: Most simulated time [s] integrated in one pass of the real-time loop.
+_MAX_SIM_STEP = 0.25
 _SIGNING_EPOCH = 1420070400          # MAVLink signing timestamps count 10 us from 2015-01-01
 
 _ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -549,8 +552,21 @@ class MockVehicle:
                 self.poll(0.05)
             else:
                 with self._lock:
-                    self._advance_to(self._sim_now())
-                    wait = (self._next_due() - self.t) / self.config.speed_factor
+                    # Behind by more than _MAX_SIM_STEP (a speed factor beyond what the
+                    # machine integrates): catch up in chunks for at most 50 ms of wall time,
+                    # then let the clock fall behind, so the socket is still polled and
+                    # --duration and the stop event are honoured.
+                    target = self._sim_now()
+                    if target - self.t <= _MAX_SIM_STEP:
+                        self._advance_to(target)
+                        wait = (self._next_due() - self.t) / self.config.speed_factor
+                    else:
+                        budget = time.monotonic() + 0.05
+                        while self.t < target - _EPS and time.monotonic() < budget:
+                            self._advance_to(min(target, self.t + _MAX_SIM_STEP))
+                        if self.t < target - _EPS:
+                            self._sim0, self._wall0 = self.t, time.monotonic()
+                        wait = 0.0
                 self.poll(min(max(wait, 0.0), 0.02))
 
     def close(self) -> None:
@@ -940,9 +956,13 @@ class MockVehicle:
 # -- command line -------------------------------------------------------------------------------
 
 def _noise(text: str) -> tuple[float, float, float]:
-    parts = [float(x) for x in text.split(",")]
-    if not 1 <= len(parts) <= 3 or min(parts) < 0:
-        raise argparse.ArgumentTypeError("--noise takes POS[,VEL[,ATT]] non-negative std devs")
+    try:
+        parts = [float(x) for x in text.split(",")]
+    except ValueError:
+        parts = []
+    if not 1 <= len(parts) <= 3 or not all(math.isfinite(v) and 0 <= v <= 100 for v in parts):
+        raise argparse.ArgumentTypeError(f"not POS[,VEL[,ATT]] (got {text!r}, want "
+                                         "1 to 3 finite std devs in [0, 100], e.g. 0.01,0.02)")
     pos = parts[0]
     vel = parts[1] if len(parts) > 1 else pos
     att = parts[2] if len(parts) > 2 else pos / 10.0
@@ -1013,11 +1033,44 @@ def main(argv=None) -> int:
     return cmd_mock_vehicle(_parser().parse_args(argv))
 
 
+def _check_args(args) -> Path | None:
+    """Flags the configuration does not check itself; returns the file --record writes.
+
+    Raises ValueError with a one-line ``--flag: what (got X, want Y)``.
+    """
+    def finite(flag, values, lo=None, hi=None, lo_open=False):
+        for v in values:
+            if not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo)) \
+                    or (hi is not None and v > hi):
+                rng = f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, " \
+                      f"{hi if hi is not None else 'inf'}]"
+                raise ValueError(f"{flag}: out of range (got {v:g}, want a finite number in "
+                                 f"{rng})")
+    finite("--position", args.position, -1e4, 1e4)
+    finite("--speed-factor", [args.speed_factor], 0.0, None, lo_open=True)
+    finite("--bungee-k", [args.bungee_k], 0.0, 1e4)
+    finite("--bungee-l", [args.bungee_l], 0.0, 1e3)
+    finite("--hover-throttle", [args.hover_throttle], 0.0, 1.0, lo_open=True)
+    if args.duration is not None:
+        finite("--duration", [args.duration], 0.0, None, lo_open=True)
+    if not 0 <= args.seed < 2**63:
+        raise ValueError(f"--seed: out of range (got {args.seed}, want 0 <= seed < 2**63)")
+    if not args.record:
+        return None
+    from apc_codegen.validate import check_out_file
+    from apc_codegen.errors import ApcError
+    try:                               # numpy appends .npz to a name without it
+        return check_out_file(args.record, "--record", ".npz")
+    except ApcError as exc:
+        raise ValueError(str(exc)) from None
+
+
 def cmd_mock_vehicle(args) -> int:
     """``apc mock-vehicle``: run until Ctrl-C / SIGTERM (or ``--duration``); exit status."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s mock_vehicle %(message)s")
     try:
+        record = _check_args(args)
         listen = args.listen if isinstance(args.listen, tuple) else parse_address(args.listen)
         target = args.target if isinstance(args.target, tuple) else parse_address(args.target)
         pos_std, vel_std, att_std = args.noise
@@ -1051,9 +1104,14 @@ def cmd_mock_vehicle(args) -> int:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
         vehicle.close()
-        if args.record:
-            vehicle.save_record(args.record)
-            print(f"mock vehicle: trajectory saved to {args.record}", file=sys.stderr)
+        if record is not None:
+            try:
+                vehicle.save_record(record)
+            except OSError as exc:
+                print(f"mock vehicle: error: --record: cannot write {record} "
+                      f"({exc.strerror or exc})", file=sys.stderr)
+                return 2
+            print(f"mock vehicle: trajectory saved to {record}", file=sys.stderr)
     return 0
 
 
