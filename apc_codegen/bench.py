@@ -25,7 +25,8 @@ import scipy.sparse as sp
 from . import qp as Q
 from .binding import GeneratedController, build, write_trajectory
 from .controller import OsqpSolver
-from .design import artifact_from_dict
+from .design import load_artifact
+from .errors import UsageError, describe
 from .sim import random_scenario
 
 __all__ = ["record_trajectory", "run_harness", "module_stats", "peers", "daqp_ratio", "bench",
@@ -226,8 +227,10 @@ def bench(folder: str | Path, steps: int = 10000, with_peers: bool = False,
           out_dir: str | Path | None = None, repeats: int = 3, seed: int = 1) -> dict:
     """Record, replay, time and (optionally) compare; writes JSON and PNGs to ``out_dir``."""
     folder = Path(folder)
-    body = json.loads((folder / "design.json").read_text())
-    art = artifact_from_dict(body)
+    if not (folder / "Makefile").is_file() or not (folder / "apc_controller.h").is_file():
+        raise UsageError(describe(str(folder), "not a generated controller folder",
+                                  want="the --out folder of apc codegen, e.g. generated/drone"))
+    art = load_artifact(folder)
     if not (folder / "bench").exists():
         build(folder)
     out = Path(out_dir) if out_dir else folder / "bench_out"

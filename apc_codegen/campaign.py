@@ -497,6 +497,8 @@ def add_parsers(subparsers) -> None:
 
 def cmd_campaign(args) -> int:
     """``apc campaign``: 0 when no run left X or U, 1 otherwise."""
+    from .validate import check_out_dir
+    check_out_dir(args.out)
     summary = campaign(args.design, args.runs, args.steps, args.seed, args.controller,
                        args.backend, args.python, args.scheduler, args.workers, args.out,
                        args.batch, args.force, show_progress=True)

@@ -246,6 +246,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _precheck(args) -> None:
+    """What the flight commands would find out only after connecting: checked first here."""
+    if args.command == "bridge":
+        from firmware_bridge.missions import load_mission
+        from .design import load_artifact
+        from .validate import check_out_file
+        load_artifact(args.design).require_ts("apc bridge")
+        load_mission(args.mission, args.duration_scale)
+        if args.log:
+            check_out_file(args.log, "--log")
+    elif args.command == "identify" and getattr(args, "out", None):
+        check_out_dir(args.out)
+
+
 def _one_line(text: str) -> str:
     return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
 
@@ -262,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
             warnings.simplefilter("ignore")
         try:
             check_flags(args, sub.choices[args.command])
+            _precheck(args)
             return args.func(args)
         except ApcError as exc:
             print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)

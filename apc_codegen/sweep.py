@@ -52,6 +52,9 @@ PARAMETERS = {
     **{name: (table, name, "matrix") for table, names in
        (("gains", ("L", "K")), ("weights", ("Q", "R", "Py", "Pd"))) for name in names},
 }
+#: Largest COUNT of one --param axis, and the largest grid.
+MAX_COUNT = 1000
+MAX_POINTS = 100_000
 #: Rows of the Markdown table and bars of the figure (best first).
 TOP = 10
 _SIZE_NAMES = {1: "length", 2: "area", 3: "volume"}
@@ -71,16 +74,21 @@ def parse_param(text: str) -> tuple[str, tuple]:
         count = int(parts[2])
     except ValueError:
         count = 0
-    if count < 1:
-        raise DesignFileError(f"--param {text!r}: COUNT must be a positive integer")
+    if not 1 <= count <= MAX_COUNT:
+        raise DesignFileError(f"--param {text!r}: COUNT out of range (got {parts[2].strip()!r}, "
+                              f"want an integer in [1, {MAX_COUNT}])")
     return name, (parts[0].strip(), parts[1].strip(), count)
 
 
 def _number(name: str, text) -> float:
     try:
-        return float(text)
+        value = float(text)
     except (TypeError, ValueError):
         raise DesignFileError(f"parameter {name}: {text!r} is not a number") from None
+    if not np.isfinite(value):
+        raise DesignFileError(f"parameter {name}: not a finite number (got {text!r}, want a "
+                              "finite number)")
+    return value
 
 
 def _endpoint(name: str, text, base: np.ndarray) -> tuple[float, str, np.ndarray]:
@@ -161,6 +169,10 @@ def grid(design_file: str | Path, params: dict) -> tuple[dict, list[dict]]:
         if len(spec) != 3 or int(spec[2]) < 1:
             raise DesignFileError(f"parameter {name}: expected (lo, hi, count), got {spec!r}")
         axes.append([(name, v) for v in _values(name, spec, base_spec)])
+    size = int(np.prod([len(a) for a in axes]))
+    if size > MAX_POINTS:
+        raise DesignFileError(f"--param: the grid is too large (got {size} points, want at most "
+                              f"{MAX_POINTS})")
     return data, [{name: v for name, v in combo} for combo in itertools.product(*axes)]
 
 
@@ -352,6 +364,8 @@ def cmd_sweep(args) -> int:
     if not args.param:
         raise DesignFileError("apc sweep needs at least one --param NAME=LO:HI:COUNT")
     params = dict(parse_param(p) for p in args.param)
+    from .validate import check_out_dir
+    check_out_dir(args.out)
     sweep(args.design_file, params, args.scheduler, args.workers, args.out)
     out = Path(args.out)
     if args.json:

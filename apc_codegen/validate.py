@@ -93,6 +93,7 @@ FLAG_RANGES = {
     "runs": (1, 100_000_000, False, False),
     "batch": (1, 1_000_000, False, False),
     "seed": (0, 2**63 - 1, False, False),
+    "workers": (1, 1024, False, False),
     # apc bridge / replay / identify
     "target_system": (1, 255, False, False),
     "target_component": (0, 255, False, False),

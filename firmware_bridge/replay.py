@@ -32,6 +32,7 @@ from pymavlink import mavutil
 from pyulog import ULog
 from pyulog.exceptions import ULogException
 
+from apc_codegen.errors import ApcError, UsageError, describe, short_repr
 from apc_codegen.saturation import InputSaturation
 
 from .controllers import CONTROLLER_KINDS, MODULES, make_controller
@@ -74,10 +75,14 @@ class Flight:
 
 def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
     """Read a tlog with pymavlink (the bridge's, QGroundControl's or MAVProxy's)."""
-    conn = mavutil.mavlink_connection(str(path))
+    try:
+        conn = mavutil.mavlink_connection(str(path))
+    except Exception as exc:                   # pymavlink's own errors have no common base
+        raise ValueError(describe(str(path), "not a readable tlog", f"{type(exc).__name__}: "
+                                  f"{short_repr(str(exc))}", "a MAVLink telemetry log")) from None
     flight, pos, att, arrived = Flight(), None, None, []
     try:
-        while (msg := conn.recv_match(blocking=False)) is not None:
+        while (msg := _next_message(conn)) is not None:
             kind = msg.get_type()
             flight.counts[kind] = flight.counts.get(kind, 0) + 1
             src = (msg.get_srcSystem(), msg.get_srcComponent())
@@ -95,6 +100,14 @@ def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
     finally:
         conn.close()
     return flight
+
+
+def _next_message(conn):
+    """The next message of a tlog, or None at its end or at a damaged tail."""
+    try:
+        return conn.recv_match(blocking=False)
+    except Exception:                          # a truncated or garbled packet ends the log
+        return None
 
 
 #: PX4 topics a ULog replay needs, and the fields read from each.
@@ -116,8 +129,10 @@ def read_ulog(path: str | Path) -> Flight:
     """
     try:
         log = ULog(str(path), message_name_filter_list=list(ULOG_TOPICS))
-    except ULogException as exc:
-        raise ValueError(f"{path}: not a readable ULog ({exc})") from None
+    except (ULogException, ValueError, IndexError, KeyError, EOFError, OSError,
+            UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable ULog ({type(exc).__name__}: "
+                         f"{short_repr(str(exc))})") from None
     data = {}
     for topic, fields in ULOG_TOPICS.items():
         try:
@@ -318,11 +333,23 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
         The JSON report.
     """
     steps_path = companion_paths(log)["steps"]
-    steps = load_steps(steps_path) if steps_path.exists() else None
+    steps = _load_steps(steps_path) if steps_path.exists() else None
     cfg = steps[2]["config"] if steps else {}
     kind = controller or cfg.get("controller", "c")
+    if kind not in CONTROLLER_KINDS:
+        raise UsageError(describe(f"{steps_path}: config.controller", "unknown controller",
+                                  kind, f"one of {list(CONTROLLER_KINDS)}"))
     flight = read_log(log, autopilot, (cfg.get("system_id", 255), cfg.get("component_id", 191)))
+    _check_flight(log, flight, autopilot)
     ctrl = make_controller(kind, design)
+    ctrl.art.require_ts("apc replay")
+    try:
+        StateConfig.from_artifact(ctrl.art)
+    except ValueError as exc:
+        ctrl.close()
+        raise UsageError(describe(f"--design {design}", "not a vehicle design the log can be "
+                                  f"replayed on ({exc})", want="the generated folder of the "
+                                  "design the vehicle flew, e.g. generated/drone")) from None
     vehicle = ctrl.art.extra.get("vehicle", {})
     hover = float(vehicle.get("hover_altitude", 0.0))
     ground = float(steps[2].get("ground_z", 0.0)) if steps else 0.0
@@ -349,7 +376,51 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
             report["regression"] = regression(flight, steps, make_controller(kind, design),
                                               smap(at_ground=False), curve, ground)
     ctrl.close()
+    if report["open_loop"]["steps"] == 0:
+        raise UsageError(describe(str(log), "nothing replayed: no sample of the log lies inside "
+                                  "the design's X", f"{report['open_loop']['samples']} samples",
+                                  "a flight of this design's vehicle (or the right --design)"))
     return report
+
+
+#: The step-log columns the regression reads.
+_STEP_COLUMNS = ("sent", "sp_time_boot_ms", "stamp_ms", "lead_s", "x", "reset", "d_hat0",
+                 "stepped", "r", "apc")
+
+
+def _load_steps(path: Path):
+    """The ``.steps.npz`` beside a tlog, checked; a damaged one is a UsageError (exit 2)."""
+    try:
+        arrays, phases, meta = load_steps(path)
+    except Exception as exc:          # zipfile, numpy and json each raise their own errors
+        raise UsageError(describe(str(path), "unreadable step log", f"{type(exc).__name__}: "
+                                  f"{short_repr(str(exc))}", "the .steps.npz the bridge wrote "
+                                  "beside the tlog, or none")) from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("config", {}), dict):
+        raise UsageError(describe(str(path), "step log without its configuration",
+                                  type(meta).__name__, "the bridge's meta object"))
+    meta.setdefault("config", {})
+    missing = [c for c in _STEP_COLUMNS if c not in arrays]
+    if missing:
+        raise UsageError(describe(str(path), "step log without the columns the regression "
+                                  "reads", missing, "every column of records.columns()"))
+    lengths = {len(arrays[c]) for c in _STEP_COLUMNS}
+    if len(lengths) != 1:
+        raise UsageError(describe(str(path), "step log with columns of unequal length",
+                                  sorted(lengths), "one row per bridge step"))
+    return arrays, phases, meta
+
+
+def _check_flight(log, flight: Flight, autopilot) -> None:
+    """A log with no state of the autopilot is an error (exit 2), not an empty success."""
+    if len(flight.positions) < 2 or len(flight.attitudes) < 2:
+        total = sum(flight.counts.values())
+        raise UsageError(describe(
+            str(log), "no flight to replay: the log holds no LOCAL_POSITION_NED and ATTITUDE "
+            f"stream of the autopilot {tuple(autopilot)}",
+            f"{len(flight.positions)} positions and {len(flight.attitudes)} attitudes in "
+            f"{total} messages", "a tlog or ULog of a flight (--target-system/-component "
+            "name the autopilot)"))
 
 
 # -- command line -------------------------------------------------------------------------------
@@ -379,14 +450,20 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 def cmd_replay(args) -> int:
     """``apc replay``: 0 when the replay ran (and the regression, if any, reproduced)."""
     if not Path(args.log).is_file():
-        print(f"apc replay: error: no such log {args.log}", file=sys.stderr)
+        print(f"apc replay: error: {args.log}: no such log (want a tlog or .ulg file)",
+              file=sys.stderr)
+        return 2
+    if not (1 <= args.target_system <= 255 and 0 <= args.target_component <= 255):
+        print(f"apc replay: error: --target-system/--target-component: out of range (got "
+              f"{args.target_system}/{args.target_component}, want 1..255 / 0..255)",
+              file=sys.stderr)
         return 2
     try:
         report = replay(args.log, args.design, args.controller, args.reference,
                         (args.target_system, args.target_component))
-    except ValueError as exc:
+    except (ValueError, OSError, ApcError) as exc:
         print(f"apc replay: error: {exc}", file=sys.stderr)
-        return 2
+        return getattr(exc, "exit_code", 2)
     if args.json:
         print(json.dumps(report, indent=1))
     else:
