@@ -117,6 +117,7 @@ def template_dir() -> Path:
 
 def generate(art: Artifact, out_dir: str | Path, **override) -> list[Path]:
     """Emit the C controller of ``art`` into ``out_dir``; returns the files written."""
+    check_name(art.name, "design name")              # before anything is written
     opts = CodegenOptions.from_artifact(art, **override)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -91,3 +91,539 @@ def test_assumption17_failure_exits_3(tmp_path, capsys):
                     .replace("Py = { diag = [1.0, 1.0] }", "Py = { diag = [1.0] }"), capsys)
     assert code == 3
     assert "Assumption 17 fails" in err and "rank" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 13: every defect found by probing the commands from outside, one test each.
+# The CLI runs in-process (``main(argv)``); each case asserts the exit code, one line on
+# stderr, no traceback and the words of the message.
+
+import copy
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from apc_codegen.config import NAME_PATTERN, load_design_file
+from apc_codegen.design import content_hash
+from apc_codegen.errors import DesignFileError
+
+from .conftest import ROOT
+
+READ_ONLY = Path("/proc/apc-test-out")       # a read-only file system, whoever runs the test
+
+
+def cli(argv, capsys):
+    """``apc ARGV`` in-process: (exit code, the one line on stderr)."""
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:           # argparse
+        code = exc.code
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err, err
+    if code != 0:
+        assert len(err.splitlines()) == 1, err
+    return code, err
+
+
+def design_case(tmp_path, capsys, text, *argv):
+    path = tmp_path / "case.toml"
+    path.write_text(text) if isinstance(text, str) else path.write_bytes(text)
+    return cli(["design", path, *argv], capsys)
+
+
+@pytest.fixture(scope="module")
+def paper_body(paper_design):
+    return paper_design.to_dict()
+
+
+def write_artifact(folder: Path, body, rehash=True) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    if isinstance(body, dict) and rehash:
+        body = dict(body)
+        body["hash"] = content_hash(body)
+    (folder / "design.json").write_text(json.dumps(body))
+    return folder
+
+
+def modified(body, fn):
+    body = copy.deepcopy(body)
+    fn(body)
+    return body
+
+
+@pytest.fixture
+def paper_art(tmp_path, paper_body):
+    return write_artifact(tmp_path / "paper", paper_body)
+
+
+@pytest.fixture
+def paper_ts_art(tmp_path, paper_body):
+    """The paper's design with a sample time: flyable by the bridge's checks, not a vehicle."""
+    return write_artifact(tmp_path / "paper_ts",
+                          modified(paper_body, lambda b: b["model"].__setitem__("ts", 0.1)))
+
+
+def files_under(root: Path) -> set:
+    return {p.relative_to(root) for p in root.rglob("*")}
+
+
+# -- 1. the design name ------------------------------------------------------------------------
+@pytest.mark.parametrize("name", [
+    'x\\nall:\\n\\ttouch pwned\\nfoo',        # a make rule
+    "a */ int injected; /* b",               # C injected into a comment
+    'a\\" \\nint x; //',                      # out of the C string
+    "../../x", "/abs/dir", "", "a b", "1abc", "a" * 33, "ünï",
+])
+def test_design_name_must_be_a_c_identifier(tmp_path, capsys, name):
+    code, err = design_case(tmp_path, capsys,
+                            edit('name = "paper_example"', f'name = "{name}"'))
+    assert code == 2
+    assert "name: not a C identifier" in err and "want [A-Za-z_]" in err
+
+
+def test_design_name_that_is_not_a_string(tmp_path, capsys):
+    code, err = design_case(tmp_path, capsys, edit('name = "paper_example"', "name = 5"))
+    assert code == 2 and "name: not a C identifier (got 5" in err
+
+
+def test_reference_design_names_are_identifiers():
+    for path in sorted((ROOT / "designs").glob("*.toml")):
+        text = path.read_text()
+        if "[model]" in text:
+            assert NAME_PATTERN.fullmatch(load_design_file(path).name)
+
+
+def test_codegen_of_a_crafted_artifact_name_writes_nothing(tmp_path, capsys, paper_body):
+    """A re-hashed design.json whose name carries a make rule: rejected, no file written."""
+    evil = modified(paper_body, lambda b: b.__setitem__("name", "x\nall:\n\ttouch pwned"))
+    art = write_artifact(tmp_path / "evil", evil)
+    out = tmp_path / "out"
+    code, err = cli(["codegen", art, "--out", out], capsys)
+    assert code == 2 and "name: not a C identifier" in err
+    assert not out.exists() and not (tmp_path / "pwned").exists()
+
+
+def test_generate_refuses_a_bad_name_before_writing(tmp_path, paper_design):
+    from apc_codegen.codegen import generate
+    art = replace(paper_design.artifact(), name="a*/x/*")
+    with pytest.raises(DesignFileError, match="not a C identifier"):
+        generate(art, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_codegen_default_out_is_generated_name(tmp_path, capsys, paper_art, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "generated").write_text("a file where the folder should be")
+    code, err = cli(["codegen", paper_art, "--no-build"], capsys)
+    assert code == 2 and "the default --out generated/<name>" in err
+
+
+# -- 2. model.ts -------------------------------------------------------------------------------
+@pytest.mark.parametrize("ts, words", [
+    ("nan", "model.ts: not a finite number (got nan"), ("inf", "model.ts: not a finite number"),
+    ("0", "model.ts: out of range (got 0, want a number in (0, 3600))"),
+    ("-0.03", "model.ts: out of range (got -0.03"), ('"fast"', "model.ts: expected a number"),
+    ("true", "model.ts: expected a number (got True"),
+])
+def test_model_ts_is_finite_and_positive(tmp_path, capsys, ts, words):
+    code, err = design_case(tmp_path, capsys, edit("[model]\n", f"[model]\nts = {ts}\n"))
+    assert code == 2 and words in err, err
+
+
+def test_bridge_on_a_design_without_ts(capsys, paper_art):
+    code, err = cli(["bridge", "--design", paper_art], capsys)
+    assert code == 2 and "model.ts: missing: apc bridge needs the sample time" in err
+
+
+@pytest.mark.parametrize("ts, words", [(None, "model.ts: missing key"),
+                                       (float("nan"), "model.ts: not a finite number"),
+                                       (0.0, "model.ts: out of range"),
+                                       (-1.0, "model.ts: out of range")])
+def test_artifact_ts_is_checked(tmp_path, capsys, paper_body, ts, words):
+    def set_ts(b):
+        if ts is None:
+            del b["model"]["ts"]
+        else:
+            b["model"]["ts"] = ts
+    art = write_artifact(tmp_path / "a", modified(paper_body, set_ts))
+    for argv in (["codegen", art, "--no-build", "--out", tmp_path / "o"],
+                 ["bridge", "--design", art]):
+        code, err = cli(argv, capsys)
+        assert code == 2 and words in err, err
+
+
+# -- 3. tracebacks where exit 2, 3 or 4 was promised -------------------------------------------
+def test_non_utf8_design_file(tmp_path, capsys):
+    code, err = design_case(tmp_path, capsys, PAPER.encode() + b"\n# \xff\n")
+    assert code == 2 and "not UTF-8 text (got 'byte 0xff on line" in err
+    code, err = design_case(tmp_path, capsys, "# Sécti".encode("latin-1") + PAPER.encode())
+    assert code == 2 and "not UTF-8 text (got 'byte 0xe9 on line 1'" in err
+
+
+def test_array_nested_20000_deep(tmp_path, capsys):
+    deep = "[" * 20000 + "]" * 20000
+    code, err = design_case(tmp_path, capsys, f"x = {deep}\n" + PAPER)
+    assert code == 2 and "nested too deeply" in err
+    code, err = design_case(tmp_path, capsys, edit("N = 3", f"N = {deep}"))
+    assert code == 2
+
+
+@pytest.mark.parametrize("old, new, words", [
+    ("lambda = 0.99", "lambda = nan", "horizon.lambda: not a finite number (got nan, want a "
+     "number in (0, 1))"),
+    ("N = 3", "N = inf", "horizon.N: not a finite number (got inf, want an integer in [1, 200])"),
+    ("N = 3", "N = nan", "horizon.N: not a finite number (got nan"),
+    ("N = 3", "N = true", "horizon.N: expected an integer (got True"),
+    ("N = 3", "N = 3.5", "horizon.N: expected an integer (got 3.5"),
+    ("N = 3", "N = 1e300", "horizon.N: out of range"),
+    ("template_facets = 24", "template_facets = inf", "sets.template_facets: not a finite"),
+    ("template_facets = 24", "template_facets = nan", "sets.template_facets: not a finite"),
+    ("A  = [[0.5, 1.0], [1.0, 1.0]]", "A  = [[0.5, 1e300], [1.0, 1.0]]",
+     "model.A[0][1]: out of range (got 1e+300, want |value| <= 1e+08)"),
+    ("Q  = { diag = [1.0, 1.0] }", "Q  = { diag = [1e300, 1.0] }",
+     "weights.Q.diag[0]: out of range (got 1e+300"),
+    ("A  = [[0.5, 1.0], [1.0, 1.0]]", "A  = [[0.5, true], [1.0, 1.0]]",
+     "model.A[0][1]: expected a number (got True"),
+    ("K = [[-0.72, -0.80], [-0.44, -0.72]]", "K = [[-0.72, false], [-0.44, -0.72]]",
+     "gains.K[0][1]: expected a number (got False"),
+    ("X  = { lower = [-5.0, -5.0], upper = [4.0, 4.0] }",
+     "X  = { lower = [-5.0, true], upper = [4.0, 4.0] }", "constraints.X.lower[1]: expected a "
+     "number"),
+    ("A  = [[0.5, 1.0], [1.0, 1.0]]", 'A  = [[0.5, "1.0"], [1.0, 1.0]]',
+     "model.A[0][1]: expected a number (got '1.0'"),
+    ("A  = [[0.5, 1.0], [1.0, 1.0]]", "A  = [[0.5, 1.0], [1.0]]", "model.A: rows of unequal"),
+    ("A  = [[0.5, 1.0], [1.0, 1.0]]", "A  = [[[0.5], 1.0], [1.0, 1.0]]",
+     "model.A[0][0]: expected a number"),
+    ("[model]\n", "model = 5\n[modelx]\n", "model: expected a table (got 5"),
+    ('backend = "daqp"', 'backend = "daqp"\nbackoff = "abc"',
+     "[codegen].backoff: expected a number (got 'abc', want a number in [0, 0.01])"),
+    ('backend = "daqp"', 'backend = "cvxgen"', "[codegen].backend: unknown value"),
+    ('backend = "daqp"', 'backend = "daqp"\nfloat_type = 4', "[codegen].float_type: unknown"),
+    ('backend = "daqp"', 'backend = "daqp"\nbackof = 1e-6', "[codegen]: unknown key 'backof'"),
+])
+def test_numbers_and_tables_exit_2(tmp_path, capsys, old, new, words):
+    code, err = design_case(tmp_path, capsys, edit(old, new))
+    assert code == 2, err
+    assert words in err, err
+
+
+def test_codegen_that_is_not_a_table(tmp_path, capsys):
+    text = edit('name = "paper_example"\n', 'name = "paper_example"\ncodegen = 5\n').replace(
+        "[codegen]\n", "[codegen_notes]\n")
+    code, err = design_case(tmp_path, capsys, text)
+    assert code == 2 and "[codegen]: expected a table (got 5" in err, err
+
+
+def test_unstabilizable_dare_exits_3(tmp_path, capsys):
+    # x1 unstable (2.0) and reached by no input: (A, B) is not stabilizable.
+    text = edit("A  = [[0.5, 1.0], [1.0, 1.0]]", "A  = [[2.0, 0.0], [0.0, 0.5]]").replace(
+        "B  = [[0.0, 1.0], [1.0, 0.0]]", "B  = [[0.0, 0.0], [1.0, 0.0]]")
+    code, err = design_case(tmp_path, capsys, text)
+    assert code == 3
+    assert 'gains.P = "dare": the DARE of (A, B, Q, R) has no stabilising solution' in err
+
+
+@pytest.mark.parametrize("case, words", [
+    ("list", "not a design artifact (got 'list', want a JSON object"),
+    ("non-utf8", "the design artifact is not UTF-8 text (got 'byte 0xff"),
+    ("no-sets", "sets: missing key"),
+    ("N-three", "horizon.N: expected an integer (got 'three'"),
+    ("no-theta", "sets.Theta: missing key"),
+    ("theta-shape", "sets.Theta: wrong shape"),
+    ("dims", "dims.n: does not match the matrices"),
+    ("codegen", "[codegen]: expected a table"),
+    ("verified", "verified: expected true or false"),
+    ("deep", "nested too deeply"),
+    ("not-json", "malformed JSON"),
+    ("edited", "content hash mismatch"),
+    ("lambda-nan", "horizon.lambda: not a finite number"),
+])
+def test_crafted_design_artifact_exits_2(tmp_path, capsys, paper_body, case, words):
+    art = tmp_path / "a"
+    raw = {"non-utf8": b'{"format": "apc-design/1", "name": "\xff"}',
+           "deep": b'{"x": ' + b"[" * 100000 + b"]" * 100000 + b"}",
+           "not-json": b'{"format": '}.get(case)
+    if raw is not None:
+        art.mkdir()
+        (art / "design.json").write_bytes(raw)
+    elif case == "list":
+        write_artifact(art, [1, 2, 3])
+    elif case == "edited":
+        write_artifact(art, modified(paper_body, lambda b: b.__setitem__("lambda", 0.5)),
+                       rehash=False)
+    else:
+        edits = {"no-sets": lambda b: b.pop("sets"),
+                 "N-three": lambda b: b["dims"].__setitem__("N", "three"),
+                 "no-theta": lambda b: b["sets"].pop("Theta"),
+                 "theta-shape": lambda b: b["sets"]["Theta"].__setitem__("A", [[1.0]]),
+                 "dims": lambda b: b["dims"].__setitem__("n", 3),
+                 "codegen": lambda b: b["extra"].__setitem__("codegen", 5),
+                 "verified": lambda b: b.__setitem__("verified", "yes"),
+                 "lambda-nan": lambda b: b.__setitem__("lambda", float("nan"))}
+        write_artifact(art, modified(paper_body, edits[case]))
+    out = tmp_path / "out"
+    for argv in (["codegen", art, "--no-build", "--out", out],
+                 ["sim", art, "--scenario", "paper-fig7"]):
+        code, err = cli(argv, capsys)
+        assert code == 2 and words in err, err
+    assert not out.exists()
+
+
+def test_sim_drone_steps_on_the_paper_example(capsys, paper_art):
+    code, err = cli(["sim", paper_art, "--scenario", "drone-steps"], capsys)
+    assert code == 2
+    assert "--scenario: 'drone-steps' is written for the drone design, not for " in err
+
+
+def test_sim_paper_scenario_on_a_design_file_of_other_dimensions(tmp_path, capsys):
+    text = edit("C  = [[1.0, 0.0], [0.0, 1.0]]", "C  = [[1.0, 0.0]]").replace(
+        "Py = { diag = [1.0, 1.0] }", "Py = { diag = [1.0] }")
+    path = tmp_path / "p1.toml"
+    path.write_text(text)
+    t0 = time.perf_counter()
+    code, err = cli(["sim", path, "--scenario", "paper-fig7"], capsys)
+    assert code == 2 and "'paper-fig7' is written for the paper_example design" in err
+    assert time.perf_counter() - t0 < 5, "checked before the sets are computed"
+
+
+@pytest.mark.parametrize("command", ["design", "codegen", "sim"])
+@pytest.mark.parametrize("where", ["file", "under-file", "read-only"])
+def test_out_is_checked_before_any_work(tmp_path, capsys, paper_art, command, where):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = {"file": afile, "under-file": afile / "sub", "read-only": READ_ONLY}[where]
+    words = {"file": "--out: is an existing file, not a folder",
+             "under-file": "--out: lies under the file", "read-only": "is not writable"}[where]
+    source = DESIGNS / "paper_example.toml" if command == "design" else paper_art
+    argv = {"design": ["design", source], "codegen": ["codegen", source, "--no-build"],
+            "sim": ["sim", source, "--scenario", "paper-fig7"]}[command]
+    t0 = time.perf_counter()
+    code, err = cli([*argv, "--out", out], capsys)
+    assert code == 2 and words in err, err
+    assert time.perf_counter() - t0 < 5, "the output path is checked first"
+    assert afile.read_text() == "x"
+
+
+def test_mock_record_to_a_read_only_path(capsys):
+    code, err = cli(["mock-vehicle", "--record", READ_ONLY / "run.npz", "--duration", "0.1"],
+                    capsys)
+    assert code == 2 and "--record: the folder /proc is not writable" in err
+
+
+@pytest.mark.parametrize("body, words", [
+    ("[1, 2]", "expected a table with name and holds (got 'list'"),
+    ('{"holds": [{"p_y": 1e300, "altitude": 1.0, "duration": 5}]}',
+     "holds[0].p_y: out of range (got 1e+300, want a number in [-1000, 1000])"),
+    ('{"holds": [{"p_y": 0, "altitude": "1.5", "duration": 5}]}',
+     "holds[0].altitude: expected a number (got '1.5'"),
+    ('{"holds": [{"p_y": 0, "altitude": 1.5, "duration": true}]}',
+     "holds[0].duration: expected a number (got True"),
+    ('{"holds": [{"p_y": 0, "altitude": 1.5, "duration": 1e300}]}',
+     "holds[0].duration: out of range"),
+    ('{"holds": [3]}', "holds[0]: expected a table"),
+    ('{"holds": []}', "needs a non-empty [[holds]] list"),
+    ('{"name": 5, "holds": [{"p_y": 0, "altitude": 1.5, "duration": 5}]}',
+     "name: expected a short printable string"),
+    ('{"holds": ', "malformed mission file"),
+])
+def test_mission_file_exits_2(tmp_path, capsys, paper_ts_art, body, words):
+    path = tmp_path / "mission.json"
+    path.write_text(body)
+    code, err = cli(["bridge", "--design", paper_ts_art, "--mission", path], capsys)
+    assert code == 2 and words in err, err
+
+
+def test_mission_file_not_utf8(tmp_path):
+    from firmware_bridge.missions import MissionError, load_mission
+    path = tmp_path / "m.toml"
+    path.write_bytes(b'name = "\xe9"\n')
+    with pytest.raises(MissionError, match="not UTF-8"):
+        load_mission(str(path))
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["bridge", "--target-system", "300"], "--target-system: out of range (got 300, want [1, 255])"),
+    (["bridge", "--target-component", "-1"], "--target-component: out of range"),
+    (["bridge", "--duration-scale", "nan"], "--duration-scale: not a finite number (got nan"),
+    (["bridge", "--duration-scale", "0"], "--duration-scale: out of range"),
+    (["bridge", "--hover-thrust", "1.5"], "--hover-thrust: out of range"),
+    (["bridge", "--max-fallback-steps", "0"], "--max-fallback-steps: out of range"),
+    (["replay", "x.tlog", "--target-system", "300"], "--target-system: out of range"),
+    (["replay", "x.tlog", "--reference", "nan", "1"], "--reference: not a finite number"),
+    (["bench", "generated/none", "--steps", "0"], "--steps: out of range"),
+    (["bench", "generated/none", "--repeats", "1"], "--repeats: out of range"),
+    (["mock-vehicle", "--speed-factor", "inf"], "--speed-factor: not a finite number"),
+    (["mock-vehicle", "--speed-factor", "-2"], "--speed-factor: out of range"),
+    (["mock-vehicle", "--duration", "nan"], "--duration: not a finite number"),
+    (["mock-vehicle", "--position", "nan", "nan", "nan"], "--position: not a finite number"),
+    (["mock-vehicle", "--noise", "nan"], "--noise: not POS[,VEL[,ATT]] (got 'nan'"),
+    (["mock-vehicle", "--noise", "-1"], "--noise: not POS[,VEL[,ATT]]"),
+    (["mock-vehicle", "--hover-throttle", "0"], "--hover-throttle: out of range"),
+    (["campaign", "x.toml", "--seed", "-1"], "--seed: out of range"),
+    (["identify", "--tlog", "x", "--max-delay", "inf"], "--max-delay: not a finite number"),
+    (["sweep", "x.toml", "--param", "lambda=0.9:0.99:100000000"], "COUNT out of range"),
+    (["design"], "the following arguments are required: design_file"),
+    (["sim", "x.toml", "--scenario", "nope"], "argument --scenario: invalid choice"),
+])
+def test_flags_exit_2_on_one_line(tmp_path, capsys, monkeypatch, argv, words):
+    monkeypatch.chdir(tmp_path)
+    code, err = cli(argv, capsys)
+    assert code == 2 and words in err, err
+
+
+def test_mock_vehicle_module_checks_its_flags(capsys):
+    from firmware_bridge.mock_vehicle import main as mock_main
+    assert mock_main(["--position", "nan", "0", "0"]) == 2
+    assert "--position: out of range (got nan" in capsys.readouterr().err
+
+
+# -- 4. replay -------------------------------------------------------------------------------
+def write_tlog(path: Path, seconds=2.0, rate=30.0) -> Path:
+    """A tlog of a vehicle hovering still: LOCAL_POSITION_NED and ATTITUDE of system 1."""
+    from pymavlink.dialects.v20 import common as mavlink
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = bytearray()
+    for k in range(int(seconds * rate)):
+        t_ms = 1000 + int(k * 1000 / rate)
+        for msg in (mavlink.MAVLink_local_position_ned_message(t_ms, 0, 0, -1.6, 0, 0, 0),
+                    mavlink.MAVLink_attitude_message(t_ms, 0, 0, 0, 0, 0, 0)):
+            out += struct.pack(">Q", t_ms * 1000) + msg.pack(mav)
+    path.write_bytes(bytes(out))
+    return path
+
+
+@pytest.mark.parametrize("content", [b"", b"1234567", os.urandom(4096),
+                                     b"\xfe" * 300, "truncated"])
+def test_replay_of_a_log_without_a_flight_exits_2(tmp_path, capsys, paper_ts_art, content):
+    log = tmp_path / "flight.tlog"
+    if content == "truncated":
+        full = write_tlog(tmp_path / "full.tlog").read_bytes()
+        content = full[:40]                 # less than two samples, cut mid-packet
+    log.write_bytes(content)
+    code, err = cli(["replay", log, "--design", paper_ts_art, "--controller", "python"],
+                    capsys)
+    assert code == 2
+    assert "no flight to replay: the log holds no LOCAL_POSITION_NED and ATTITUDE" in err
+
+
+def test_replay_with_the_wrong_design(tmp_path, capsys, paper_ts_art, paper_art):
+    log = write_tlog(tmp_path / "flight.tlog")
+    code, err = cli(["replay", log, "--design", paper_ts_art, "--controller", "python"], capsys)
+    assert code == 2 and "not a vehicle design the log can be replayed on" in err
+    code, err = cli(["replay", log, "--design", paper_art, "--controller", "python"], capsys)
+    assert code == 2 and "model.ts: missing: apc replay needs the sample time" in err
+    code, err = cli(["replay", log, "--design", tmp_path / "nothing"], capsys)
+    assert code == 2 and "cannot read the design artifact" in err
+
+
+@pytest.mark.parametrize("steps, words", [
+    (b"", "unreadable step log (got \"EOFError"),
+    (b"PK\x03\x04\x14\x00", "unreadable step log (got \"BadZipFile"),
+    ("truncated", "unreadable step log"),
+    ("columns", "step log without the columns the regression reads"),
+])
+def test_replay_with_a_damaged_steps_npz(tmp_path, capsys, paper_ts_art, steps, words):
+    log = write_tlog(tmp_path / "flight.tlog")
+    npz = tmp_path / "flight.steps.npz"
+    if steps in ("truncated", "columns"):
+        np.savez(npz, phase_names=np.array(["a"]), meta=json.dumps({"config": {}}),
+                 k=np.arange(100.0), **({"x": np.zeros((100, 2))} if steps == "columns" else
+                                        {c: np.zeros(100) for c in ("sent", "x", "r")}))
+        if steps == "truncated":
+            npz.write_bytes(npz.read_bytes()[:300])
+    else:
+        npz.write_bytes(steps)
+    code, err = cli(["replay", log, "--design", paper_ts_art], capsys)
+    assert code == 2 and words in err, err
+
+
+def test_replay_module_reports_design_errors(tmp_path, capsys):
+    from firmware_bridge.replay import main as replay_main
+    log = write_tlog(tmp_path / "flight.tlog")
+    assert replay_main([str(log), "--design", str(tmp_path / "none"), "--controller",
+                        "python"]) == 2
+    assert "cannot read the design artifact" in capsys.readouterr().err
+
+
+# -- 5. the mocked vehicle ------------------------------------------------------------------
+def test_mock_record_reports_the_file_it_wrote(tmp_path, capsys):
+    record = tmp_path / "run"
+    code, err = cli(["mock-vehicle", "--listen", "127.0.0.1:0", "--duration", "0.2",
+                     "--record", record], capsys)
+    assert code == 0
+    assert (tmp_path / "run.npz").is_file() and not record.exists()
+    assert f"trajectory saved to {tmp_path / 'run.npz'}" in err
+
+
+def test_mock_huge_speed_factor_honours_duration(tmp_path, capsys):
+    t0 = time.monotonic()
+    code, _ = cli(["mock-vehicle", "--listen", "127.0.0.1:0", "--speed-factor", "1e9",
+                   "--duration", "1", "--record", tmp_path / "fast.npz"], capsys)
+    assert code == 0 and time.monotonic() - t0 < 4
+    with np.load(tmp_path / "fast.npz") as f:
+        assert len(f["t"]) > 10
+
+
+def test_mock_huge_speed_factor_stops_on_sigint(tmp_path):
+    record = tmp_path / "sig.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock_vehicle",
+                             "--listen", "127.0.0.1:0", "--speed-factor", "1e9",
+                             "--record", str(record)], cwd=ROOT, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:           # up once it has said where it listens
+            line = proc.stderr.readline()
+            if "listening" in line or not line:
+                break
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert record.is_file()
+
+
+# -- 6. internal errors and the verbose flag --------------------------------------------------
+def test_internal_error_exits_4_with_a_hint(monkeypatch, capsys):
+    import apc_codegen.cli as cli_module
+
+    def broken(spec):
+        return 1 / 0
+    monkeypatch.setattr(cli_module, "build_design", broken)
+    code, err = cli(["design", DESIGNS / "paper_example.toml"], capsys)
+    assert code == 4
+    assert "internal error: ZeroDivisionError" in err and "please report it" in err
+    assert main(["-v", "design", str(DESIGNS / "paper_example.toml")]) == 4
+    assert "Traceback" in capsys.readouterr().err
+
+
+def test_numerical_failure_exits_4(monkeypatch, capsys):
+    import apc_codegen.design as design_module
+
+    def singular(*args, **kwargs):
+        raise np.linalg.LinAlgError("Singular matrix")
+    monkeypatch.setattr(design_module, "compute_gains", singular)
+    code, err = cli(["design", DESIGNS / "paper_example.toml"], capsys)
+    assert code == 4 and "numerical failure while computing the sets" in err
+    assert "LinAlgError" in err
+
+
+def test_build_failure_is_one_line(tmp_path, capsys, paper_art):
+    from apc_codegen.binding import BuildError, build
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "Makefile").write_text("all:\n\t@echo 'x.c:1: error: nope' >&2; false\n")
+    with pytest.raises(BuildError) as info:
+        build(tmp_path / "broken")
+    assert "\n" not in str(info.value) and "error: nope" in str(info.value)
+    assert "x.c:1" in info.value.detail
