@@ -54,6 +54,7 @@ codegen: setup
 # Timing evidence: per-module histogram of the drone's generated C and the peers (JSON + PNG).
 bench: codegen
 	$(BIN)/apc bench generated/drone --steps 10000 --peers --out build/bench
+	$(BIN)/python -m firmware_bridge.link_bench --design generated/drone --out build/link-bench
 
 # pytest exits 5 when it collected nothing; that must fail, and it does (non-zero).
 # In a loopback-only network namespace where the machine allows it (tests/isolated.sh).

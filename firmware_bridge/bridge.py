@@ -1,11 +1,19 @@
-"""The 30 Hz MAVLink bridge: PX4's offboard sequence around Algorithm 1, with failsafes.
+"""The 30 Hz MAVLink bridge: PX4's offboard sequence around Algorithm 1, under a supervisor.
 
 One step of the loop (``Bridge._tick``): wait for the next step (:mod:`.clock`), take what
 arrived, build the state x from the newest LOCAL_POSITION_NED and ATTITUDE (:mod:`.state`),
-run the handler of the current phase, send exactly one SET_ATTITUDE_TARGET (from STREAMING on;
-the stream never stops until DONE) and record the step (:mod:`.records`).
+hand the step's events to the supervisor, run the handler of the current phase, send at most
+one SET_ATTITUDE_TARGET and record the step (:mod:`.records`).
 
-Phases (a small explicit state machine)::
+Where the flight goes next is decided in one place, the transition table of
+:mod:`.supervisor` ((phase, event) -> next phase, result, action; docs/supervisor.md). The
+events come from the operator (SIGINT/SIGTERM: the first lands, the second aborts), from
+:mod:`.watch` (HEARTBEAT loss, vehicle loss, mode and arming changes believed only when
+consistent), from each phase's time limit, and from the phase handlers below (a command
+confirmed or refused, APC engaged, the mission over, a state lost, a controller failsafe).
+The handlers compute setpoints; the entry actions (``_ON_ENTRY``) prepare a phase.
+
+Phases::
 
     CONNECTING  wait for the autopilot's HEARTBEAT
     STREAMING   idle setpoints (level, thrust 0); MAV_CMD_SET_MESSAGE_INTERVAL for
@@ -20,37 +28,37 @@ Phases (a small explicit state machine)::
     LANDING     position hold descending, then the thrust ramped down (PX4 detects a landing
                 only on low thrust)
     DISARMING   disarm (retried while the autopilot says "not landed"), fresh HEARTBEAT
-    DONE
-  failsafe states:
+    DONE, FAILED  the end (FAILED: the result says why; nothing is armed by the bridge)
+  failsafe phases:
     HOLD        no fresh state for > stale_periods periods, or a non-finite one: level hover
-                setpoint; resume when the state is back, AUTOPILOT_LAND if it persists
+                setpoint; resume when the state is back, AUTO.LAND if it persists
                 state_loss_land_s (0.5 s, shorter than PX4's COM_OF_LOSS_T = 1 s)
     AUTOPILOT_LAND  the autopilot lands (AUTO.LAND via DO_SET_MODE); wait for its disarm
     REENGAGE    the HEARTBEAT came back after a loss and the vehicle is no longer in OFFBOARD:
-                keep streaming, request OFFBOARD again, then resume
-    YIELDED     someone else switched the vehicle out of OFFBOARD while the link was fine:
-                the bridge does not fight it, streams on and waits for the disarm
-    FAILED      the sequence could not be completed before take-off (nothing is armed)
+                request OFFBOARD again, then resume
+    YIELDED     the vehicle left OFFBOARD (confirmed by consecutive HEARTBEATs) while the link
+                was fine: the bridge does not fight it and waits for the disarm. It streams a
+                closed-loop position hold where it yielded (nothing without a state), never
+                open-loop setpoints; seen in OFFBOARD again, it lands under closed-loop
+                control rather than resume the mission, since it did not ask for OFFBOARD.
 
 The controller's fallback (P_N unsolved or not certified: the shifted solution of A.1) is
 flown; after ``max_fallback_steps`` consecutive fallbacks the next one starts LANDING. Every
 input flown lies in U: the controllers saturate it, and the bridge checks it against U again
 before it becomes a setpoint (roll clipped directly, the thrust input 1 - T/(m g) before it is
 converted to a throttle).
-Ctrl-C / SIGTERM (or :meth:`Bridge.request_stop`) land first; a second request ends the loop
-at once.
 
 The HEARTBEAT comes at 1 Hz (PX4's rate is fixed), so its loss cannot be detected in less than
 PX4's COM_OF_LOSS_T: ``heartbeat_timeout_s`` is 2.5 s. Its loss changes nothing the bridge sends
 (the setpoint stream, which is what COM_OF_LOSS_T watches, never stops); it only makes the
-bridge re-check the mode when the HEARTBEAT returns.
+bridge re-check the mode when the HEARTBEAT returns. Nothing at all for ``vehicle_lost_s``
+(5 s) ends the flight with exit code 7.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import enum
 import json
 import logging
 import math
@@ -75,7 +83,9 @@ from .missions import load_mission
 from .mock_vehicle import parse_signing_key
 from .records import StepLog, TlogWriter, companion_paths, summarize
 from .state import StateConfig, StateMap, VehicleState
+from .supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
 from .telemetry import OFFBOARD_MAIN_MODE, Telemetry
+from .watch import LinkWatch, VehicleReport
 
 __all__ = ["Phase", "BridgeConfig", "Bridge", "EXIT_CODES", "add_parsers", "cmd_bridge",
            "main"]
@@ -90,31 +100,10 @@ _OFFBOARD = (_CUSTOM, OFFBOARD_MAIN_MODE, 0)
 _AUTO_LAND = (_CUSTOM, 4, 6)
 
 
-class Phase(enum.IntEnum):
-    """Bridge phases; the step log stores the integer."""
-
-    CONNECTING = 0
-    STREAMING = 1
-    OFFBOARD = 2
-    ARMING = 3
-    TAKEOFF = 4
-    MISSION = 5
-    LANDING = 6
-    DISARMING = 7
-    DONE = 8
-    HOLD = 9
-    AUTOPILOT_LAND = 10
-    REENGAGE = 11
-    YIELDED = 12
-    FAILED = 13
-
-
-_FLYING = {Phase.TAKEOFF, Phase.MISSION, Phase.LANDING, Phase.HOLD}
-_NEEDS_STATE = {Phase.TAKEOFF, Phase.MISSION, Phase.LANDING}
-
-#: Process exit status per result.
+#: Process exit status per result (README: exit codes).
 EXIT_CODES = {"completed": 0, "stopped": 0, "landed-after-failsafe": 5, "autopilot-landed": 5,
-              "yielded": 5, "failed": 6, "aborted": 6}
+              "yielded": 5, "failed": 6, "aborted": 6, "vehicle-lost": 7, "gave-up": 7}
+
 
 
 @dataclass(frozen=True)
@@ -165,8 +154,16 @@ class BridgeConfig:
         the vehicle is not flying the identified attitude loop (a wrong design, a failing
         actuator) and the bridge lands. PX4 SIH's largest gap in a wind test is 0.036 rad;
         0.1 rad is a lateral acceleration error of about 1 m/s², twice D_1's bound.
-    connect_timeout_s, takeoff_timeout_s, landing_timeout_s : float
-        Phase time limits.
+    vehicle_lost_s : float
+        Nothing at all from the autopilot for this long (wall clock) ends the flight with
+        ``vehicle-lost`` (exit 7): the vehicle's own failsafes (COM_OF_LOSS_T) act by then.
+    mode_confirm_s : float
+        A mode or arming change is believed when consecutive HEARTBEATs say it over at least
+        this long (:mod:`.watch`).
+    connect_timeout_s, command_timeout_s, takeoff_timeout_s, landing_timeout_s, \
+disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
+        Phase time limits (:func:`.supervisor.phase_timeouts`): CONNECTING and STREAMING;
+        OFFBOARD, ARMING and REENGAGE; TAKEOFF; LANDING; DISARMING; AUTOPILOT_LAND; YIELDED.
     climb_rate, descent_rate, landing_ramp_s : float
         Take-off climb and landing descent [m/s]; thrust ramp-down after touchdown [s].
     max_wall_s : float, optional
@@ -196,9 +193,15 @@ class BridgeConfig:
     max_fallback_steps: int = 15
     max_model_gap: float = 0.1
     model_gap_steps: int = 15
+    vehicle_lost_s: float = 5.0
+    mode_confirm_s: float = 0.5
     connect_timeout_s: float = 30.0
+    command_timeout_s: float = 10.0
     takeoff_timeout_s: float = 30.0
     landing_timeout_s: float = 60.0
+    disarm_timeout_s: float = 20.0
+    autopilot_land_timeout_s: float = 60.0
+    yield_timeout_s: float = 120.0
     climb_rate: float = 0.6
     descent_rate: float = 0.4
     landing_ramp_s: float = 1.0
@@ -219,6 +222,15 @@ class BridgeConfig:
             raise ValueError("max_model_gap must be positive and model_gap_steps at least 1")
         if not (0 < self.state_loss_land_s < 1.0 and self.stale_periods > 0):
             raise ValueError("state_loss_land_s must lie in (0, 1) s (PX4's COM_OF_LOSS_T)")
+        limits = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if f.name.endswith(("_timeout_s", "_lost_s", "_confirm_s"))}
+        for name, value in limits.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite positive number of seconds "
+                                 f"(got {value!r})")
+        if self.max_wall_s is not None and not (math.isfinite(self.max_wall_s)
+                                                and self.max_wall_s > 0):
+            raise ValueError(f"max_wall_s must be finite and positive (got {self.max_wall_s!r})")
 
     def describe(self) -> dict:
         """JSON-friendly view (the signing key is reduced to whether there is one)."""
@@ -227,8 +239,36 @@ class BridgeConfig:
         return d
 
 
+@dataclass
+class _PhaseData:
+    """Scratch of the current phase, new at every entry (nothing carries over by accident)."""
+
+    entered_n: int = 0                       # telemetry.received when the phase was entered
+    await_hb: int | None = None              # _confirm: ACKed at message n, wait for a HEARTBEAT
+    intervals_done: int = 0                  # STREAMING: stream rates acknowledged
+    takeoff0: tuple | None = None            # TAKEOFF: (t, p_y, altitude) at its first state
+    land: dict | None = None                 # LANDING: start, touchdown, thrust ratio
+    hold_at: tuple | None = None             # REENGAGE, YIELDED, AUTOPILOT_LAND: (p_y, altitude)
+    mode_asked: bool = False                 # AUTOPILOT_LAND: AUTO.LAND confirmed
+
+
+@dataclass
+class _Handover:
+    """APC's hand-over: engaged or not, the d̂(0) to restart with, the mission clock."""
+
+    engaged: bool = False
+    d_hat0: np.ndarray | None = None         # d̂(0) of the next hand-over (None: the hold's)
+    since: float = 0.0                       # when APC was last disengaged
+    mission_t0: float = 0.0
+    gap_steps: int = 0                       # consecutive steps off the attitude model
+
+
+_SAME = object()
+"""What :meth:`Bridge._next` returns when the event left the phase unchanged."""
+
+
 class Bridge:
-    """One flight: port, telemetry, clock, controller, state machine and records.
+    """One flight: port, telemetry, clock, controller, supervisor and records.
 
     Parameters
     ----------
@@ -248,31 +288,30 @@ class Bridge:
         self.g = float(vehicle.get("g", 9.8))
         self.period = float(self.art.ts)
         self.tlog = TlogWriter(config.log) if config.log else None
-        self.port = UdpPort(Endpoint.parse(config.connect, config.allow_remote),
-                            config.system_id, config.component_id,
+        endpoint = Endpoint.parse(config.connect, config.allow_remote)
+        if config.signing_key is None and not endpoint.loopback:
+            log.warning("the link to %s is not signed: anyone on that network can send the "
+                        "bridge telemetry (pass --signing-key)", endpoint)
+        self.port = UdpPort(endpoint, config.system_id, config.component_id,
                             config.autopilot, config.signing_key, tap=self.tlog)
         self.telemetry = Telemetry(config.system_id)
+        self.watch = LinkWatch(self.telemetry, config.heartbeat_timeout_s,
+                               config.vehicle_lost_s, config.mode_confirm_s)
         self.clock = LockstepClock(self.period) if config.lockstep else RealTimeClock(self.period)
         self.commander = Commander(self.port, self.telemetry, config.autopilot)
         self.curve = ThrustCurve(config.hover_thrust, config.thrust_model_factor)
         self.state_map = StateMap(StateConfig.from_artifact(self.art))
         self.guide = PositionHold(self.curve, self.g)
         self.steps = StepLog(self.art.n, self.art.nd)
+        self.sup = Supervisor({})
+        self.scratch, self.handover = _PhaseData(), _Handover()
         self.failsafes: list[dict] = []
-        self.phase, self.phase_t0, self.k = Phase.CONNECTING, 0.0, 0
-        self.result: str | None = None
-        self.steady_ratio, self.last_d_f = 1.0, np.zeros(self.art.nd)
-        self._resume, self._await_hb, self._intervals_done = Phase.MISSION, None, 0
-        self._hb_lost, self._hb_lost_n, self._mode_mark = False, 0, 0
-        self._stop, self._stop_handled, self._abort = 0, False, False
-        self._mission_t0, self._land, self._takeoff0 = 0.0, None, None
-        self._last_own_hb, self._landing_reason = -math.inf, "completed"
-        self._entered_n, self._ap_landing, self.state_problem = 0, False, None
-        self.steady_roll, self._engaged, self._resume_d, self._disengaged_t0 = 0.0, False, None, 0.0
-        self._reengage_at, self.row, self._gap_n = None, {}, 0
+        self.k, self.row, self.state_problem = 0, {}, None
+        self.steady_roll, self.steady_ratio = 0.0, 1.0
+        self.last_d_f = np.zeros(self.art.nd)
         self._u_s_box = _box(self.art.sets["U_s"], self.art.m)
-        self._u_saturation, self._clip_warned = InputSaturation(self.art.U), False
-        self._wall0 = time.monotonic()
+        self._u_saturation = InputSaturation(self.art.U)
+        self._last_own_hb, self._wall0, self._clips = -math.inf, time.monotonic(), 0
 
     # -- public -------------------------------------------------------------------------------
     @property
@@ -280,17 +319,28 @@ class Bridge:
         """The bridge's bound UDP address."""
         return self.port.address
 
+    @property
+    def phase(self) -> Phase:
+        """The supervisor's current phase."""
+        return self.sup.phase
+
+    @property
+    def result(self) -> str | None:
+        """The flight's result so far (a key of EXIT_CODES, possibly with ": why")."""
+        return self.sup.result
+
     def request_stop(self) -> None:
-        """Land and exit (first call); end the loop at once (second call). Thread-safe."""
-        self._stop += 1
+        """Land and exit (first call); end the loop at once (second call). Thread-safe: it
+        only counts, the loop reacts at its next step."""
+        self.sup.signals += 1
 
     def run(self) -> dict:
         """Fly until DONE or FAILED; returns the summary (records are written if ``log``)."""
+        self.sup.timeouts = phase_timeouts(self.config, self.mission.duration)
         try:
-            while self.phase not in (Phase.DONE, Phase.FAILED) and not self._abort:
+            while self.phase not in TERMINAL:
                 self.clock.wait(self._pump)
                 self._tick()
-                self._guard_wall()
                 if self.on_step is not None:
                     self.on_step(self)
         finally:
@@ -304,8 +354,8 @@ class Bridge:
 
     def finish(self) -> dict:
         """Summary of the flight; with a log, the step log and the summary are written."""
-        if self.result is None:
-            self.result = "aborted" if self._abort else "failed"
+        if self.sup.result is None:
+            self.sup.result = "failed"
         summary = summarize(self.steps.arrays(), self.art, self.mission, self.curve,
                             self._run_facts())
         if self.config.log:
@@ -316,6 +366,7 @@ class Bridge:
                 paths["summary"].write_text(json.dumps(summary, indent=1) + "\n")
             except OSError as exc:              # the flight is over; report, do not raise
                 summary["records_error"] = f"{exc.filename or self.config.log}: {exc.strerror}"
+                summary["log_errors"] += 1
                 log.error("the flight records could not be written: %s",
                           summary["records_error"])
         return summary
@@ -331,34 +382,87 @@ class Bridge:
                 self.state_map.observe(msg, tel.attitude.msg if tel.attitude else None)
         return msgs
 
-    def _guard_wall(self) -> None:
-        limit = self.config.max_wall_s
-        if limit is None:
-            return
-        elapsed = time.monotonic() - self._wall0
-        if elapsed > limit and not self._stop:
-            log.warning("wall-clock guard of %.0f s reached: landing", limit)
-            self.request_stop()
-        if elapsed > 1.5 * limit:
-            self._abort = True
-
     def _tick(self) -> None:
+        """One step: the state, the supervisor's events, the phase's setpoint, the record."""
         now = self.clock.now()
         self.row = {"k": self.k, "t": now, "wall": time.monotonic(), "hold": -1,
                     "state_age": self.telemetry.state_age(now)}
         phase = self.phase
         state = self._state(now) if phase is not Phase.CONNECTING else None
-        self._watch_link(now)
-        self._watch_stop(now)
-        if self._abort:
-            return
-        sp = _HANDLERS[self.phase](self, now, state)
+        for event, detail in self._events(now, state):
+            self._dispatch(event, now, detail)
+        sp = self._handle(now, state) if self.phase not in TERMINAL else None
         if sp is not None:
             self._send_setpoint(sp, state, now)
         self._own_heartbeat(now)
         self.row["phase"] = int(phase)
         self.steps.append(**self.row)
         self.k += 1
+
+    def _events(self, now: float, st: VehicleState | None):
+        """(event, detail) of this step that no phase handler raises, most urgent first."""
+        self._guard_wall()
+        signal_event = self.sup.take_signal()
+        if signal_event is not None:
+            yield signal_event, ""
+        if self.phase in TERMINAL:
+            return
+        for event in self.watch.events(now, None if st is None else st.altitude):
+            yield event, self._detail(event)
+            if self.phase in TERMINAL:
+                return
+        if self.sup.expired(now):
+            yield Event.TIMEOUT, f"{self.sup.timeouts[self.phase]:g} s"
+
+    def _detail(self, event: Event) -> str:
+        if event is Event.VEHICLE_LOST:
+            system, component = self.config.autopilot
+            return (f"nothing from system {system}/{component} on {self.config.connect} for "
+                    f"{self.config.vehicle_lost_s:g} s")
+        return ""
+
+    def _guard_wall(self) -> None:
+        limit = self.config.max_wall_s
+        if limit is None:
+            return
+        elapsed = time.monotonic() - self._wall0
+        if elapsed > limit and self.sup.signals == 0:
+            log.warning("wall-clock guard of %.0f s reached: landing", limit)
+            self.request_stop()
+        if elapsed > 1.5 * limit:
+            self.sup.signals = max(self.sup.signals, 2)
+
+    def _handle(self, now: float, st: VehicleState | None) -> Setpoint | None:
+        return _HANDLERS[self.phase](self, now, st)
+
+    def _dispatch(self, event: Event, now: float, detail: str = "") -> bool:
+        """Apply ``event``'s row of the table; True if the phase changed."""
+        before = self.phase
+        row, entered = self.sup.apply(event, now)
+        if row.failsafe:
+            kind = event.name.lower().replace("_", "-")
+            log.warning("t=%.2f %s in %s%s: %s", now, kind, before.name,
+                        f" ({detail})" if detail else "", row.note)
+            self.failsafes.append({"t": round(now, 3), "phase": before.name, "kind": kind,
+                                   "detail": detail, "action": row.note})
+        if entered is None:
+            return False
+        log.info("t=%.2f %s -> %s on %s", now, before.name, entered.name, event.name)
+        self.scratch = _PhaseData(entered_n=self.telemetry.received)
+        self.commander.cancel()
+        entry = _ON_ENTRY.get(entered)
+        if entry is not None:
+            entry(self, now, before)
+        return True
+
+    def _next(self, event: Event, now: float, st, detail: str = "", setpoint=_SAME):
+        """A handler's event: the new phase's setpoint (``setpoint`` if given, else its
+        handler's) when the phase changed, else :data:`_SAME`."""
+        if not self._dispatch(event, now, detail):
+            return _SAME
+        if self.phase in TERMINAL:
+            return self._idle() if self.phase is Phase.DONE else None
+        return self._handle(now, st) if setpoint is _SAME else setpoint
 
     def _state(self, now: float) -> VehicleState | None:
         """The state of this step, or None (``self.state_problem`` says why)."""
@@ -396,96 +500,46 @@ class Bridge:
                 mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                 mavlink.MAV_STATE_ACTIVE))
 
-    # -- transitions --------------------------------------------------------------------------
-    def _enter(self, phase: Phase, now: float) -> None:
-        if phase is not self.phase:
-            log.info("t=%.2f %s -> %s", now, self.phase.name, phase.name)
-        self.phase, self.phase_t0, self._await_hb = phase, now, None
-        self._entered_n = self.telemetry.received
-        self.commander.cancel()
-
-    def _event(self, now: float, kind: str, action: str) -> None:
-        log.warning("t=%.2f failsafe %s in %s: %s", now, kind, self.phase.name, action)
-        self.failsafes.append({"t": round(now, 3), "phase": self.phase.name, "kind": kind,
-                               "action": action})
-
-    def _fail(self, now: float, why: str) -> None:
-        log.error("t=%.2f %s", now, why)
-        self.result = f"failed: {why}"
-        self._enter(Phase.FAILED, now)
-
-    def _done(self, now: float, result: str) -> None:
-        self.result = result
-        self._enter(Phase.DONE, now)
-
-    def _confirm(self, now: float, command: int, params: tuple, confirmed) -> str:
+    def _confirm(self, now: float, command: int, params: tuple, confirmed) -> Event | None:
         """Send ``command`` until accepted, then wait for a fresh HEARTBEAT where
-        ``confirmed()`` holds; returns "pending", "confirmed" or "refused"."""
-        if self._await_hb is None:
+        ``confirmed()`` holds; CONFIRMED, REFUSED or None (pending)."""
+        s = self.scratch
+        if s.await_hb is None:
             status = self.commander.run(command, params, now)
             if status is Status.FAILED:
-                return "refused"
+                return Event.REFUSED
             if status is Status.ACCEPTED:
-                self._await_hb = self.commander.acked_at
-            return "pending"
-        if self.telemetry.heartbeat_after(self._await_hb) is None:
-            return "pending"
-        self._await_hb = None
-        return "confirmed" if confirmed() else "pending"
+                s.await_hb = self.commander.acked_at
+            return None
+        if self.telemetry.heartbeat_after(s.await_hb) is None:
+            return None
+        s.await_hb = None
+        return Event.CONFIRMED if confirmed() else None
 
-    # -- watchers -----------------------------------------------------------------------------
-    def _watch_link(self, now: float) -> None:
-        tel, hb = self.telemetry, self.telemetry.heartbeat
-        if self.phase in (Phase.CONNECTING, Phase.DONE, Phase.FAILED) or hb is None:
-            return
-        if not self._hb_lost and now - hb.t > self.config.heartbeat_timeout_s:
-            self._hb_lost, self._hb_lost_n = True, tel.received
-            self._event(now, "heartbeat-lost", "keep streaming")
-        elif self._hb_lost and tel.heartbeat_after(self._hb_lost_n) is not None:
-            self._hb_lost = False
-            self._mode_mark = tel.heartbeat.n
-            lost_offboard = self.phase in _FLYING and tel.armed and not tel.offboard
-            self._event(now, "heartbeat-returned",
-                        "re-engage OFFBOARD" if lost_offboard else "continue")
-            if lost_offboard:
-                self._resume = self._resume if self.phase is Phase.HOLD else self.phase
-                self._reengage_at = None
-                self._enter(Phase.REENGAGE, now)
-        elif (not self._hb_lost and self.phase in _FLYING
-              and tel.heartbeat_after(self._mode_mark) is not None
-              and not (tel.offboard and tel.armed)):
-            self._mode_changed(now)
+    # -- entry actions --------------------------------------------------------------------------
+    def _on_takeoff(self, now: float, before: Phase) -> None:
+        if before is Phase.ARMING:
+            self.watch.believe(VehicleReport(armed=True, offboard=True))
+            if self.telemetry.position is not None:        # still on the ground: altitude 0
+                self.state_map.set_ground(self.telemetry.position.msg.z)
+                self.row["ground_set"] = 1
+        self._back_from(before)
 
-    def _mode_changed(self, now: float) -> None:
-        """OFFBOARD or armed lost while the link is fine: a landing that ended, or a take-over."""
-        if self.phase is Phase.LANDING and self._land and self._land["t_touch"] is not None \
-                and not self.telemetry.armed:
-            self._done(now, self._landing_reason)          # PX4 disarmed after touchdown
-            return
-        self._event(now, "mode-changed", "yield to the autopilot")
-        self._enter(Phase.YIELDED, now)
+    def _on_mission(self, now: float, before: Phase) -> None:
+        if before is Phase.TAKEOFF:
+            self.handover.mission_t0 = now
+        else:                                              # back after a HOLD or REENGAGE
+            self._disengage(now, self.last_d_f)
+        self._back_from(before)
 
-    def _watch_stop(self, now: float) -> None:
-        if self._stop > 1:
-            self._abort, self.result = True, "aborted"
-            return
-        if not self._stop or self._stop_handled:
-            return
-        self._stop_handled = True
-        phase = self.phase
-        if phase in (Phase.CONNECTING, Phase.STREAMING, Phase.OFFBOARD):
-            self._event(now, "stop-requested", "exit (not armed)")
-            self._done(now, "stopped")
-        elif phase is Phase.ARMING:
-            self._event(now, "stop-requested", "disarm")
-            self._landing_reason = "stopped"
-            self._enter(Phase.DISARMING, now)
-        elif phase in (Phase.TAKEOFF, Phase.MISSION, Phase.REENGAGE):
-            self._event(now, "stop-requested", "land")
-            self._begin_landing(now, "stopped")
-        elif phase is Phase.HOLD:
-            self._event(now, "stop-requested", "land when the state is back")
-            self._landing_reason, self._resume, self._land = "stopped", Phase.LANDING, None
+    def _on_landing(self, now: float, before: Phase) -> None:
+        self._seed_guide()
+        self._back_from(before)
+
+    def _back_from(self, before: Phase) -> None:
+        """OFFBOARD confirmed again by REENGAGE: the mode watch starts from it."""
+        if before is Phase.REENGAGE:
+            self.watch.believe(VehicleReport(armed=True, offboard=True))
 
     # -- phases before take-off ----------------------------------------------------------------
     def _idle(self) -> Setpoint:
@@ -496,57 +550,48 @@ class Bridge:
 
     def _connecting(self, now: float, st) -> Setpoint | None:
         if self.telemetry.heartbeat is not None:
-            self._enter(Phase.STREAMING, now)
-            return self._idle()
-        if time.monotonic() - self._wall0 > self.config.connect_timeout_s:
-            self._fail(now, f"no HEARTBEAT from system {self.config.autopilot[0]} component "
-                            f"{self.config.autopilot[1]} on {self.config.connect} within "
-                            f"{self.config.connect_timeout_s:.0f} s")
+            sp = self._next(Event.CONNECTED, now, st)
+            return None if sp is _SAME else sp
+        if time.monotonic() - self._wall0 > self.config.connect_timeout_s:  # (lockstep: no time)
+            self._dispatch(Event.TIMEOUT, now,
+                           f"no HEARTBEAT from system {self.config.autopilot[0]} component "
+                           f"{self.config.autopilot[1]} on {self.config.connect} within "
+                           f"{self.config.connect_timeout_s:.0f} s")
         return None
 
     def _streaming(self, now: float, st) -> Setpoint:
         position_rate = 1.0 / self.period if self.config.lockstep else self.config.position_rate_hz
         rates = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate),
                  (mavlink.MAVLINK_MSG_ID_ATTITUDE, self.config.attitude_rate_hz))
-        if self._intervals_done < len(rates):
-            msg_id, rate = rates[self._intervals_done]
+        s = self.scratch
+        if s.intervals_done < len(rates):
+            msg_id, rate = rates[s.intervals_done]
             status = self.commander.run(_CMD_INTERVAL, (msg_id, 1e6 / rate), now)
             if status is Status.FAILED:
-                self._fail(now, self.commander.last_error)
-            self._intervals_done += status is Status.ACCEPTED
+                self._dispatch(Event.REFUSED, now, self.commander.last_error)
+            s.intervals_done += status is Status.ACCEPTED
         elif (self.telemetry.prearm_ok
-              and now - self.phase_t0 >= self.config.stream_before_offboard_s):
-            self._enter(Phase.OFFBOARD, now)
-        if now - self.phase_t0 > self.config.connect_timeout_s:
-            self._fail(now, "the pre-arm checks did not pass (SYS_STATUS PREARM_CHECK)")
+              and now - self.sup.t0 >= self.config.stream_before_offboard_s):
+            self._dispatch(Event.READY, now)
         return self._idle()
 
     def _offboard(self, now: float, st) -> Setpoint:
-        res = self._confirm(now, _CMD_MODE, _OFFBOARD, lambda: self.telemetry.offboard)
-        if res == "confirmed":
-            self._enter(Phase.ARMING, now)
-        elif res == "refused" or now - self.phase_t0 > 10.0:
-            self._fail(now, f"OFFBOARD not entered: {self.commander.last_error or 'timeout'}")
+        event = self._confirm(now, _CMD_MODE, _OFFBOARD, lambda: self.telemetry.offboard)
+        if event is not None:
+            self._dispatch(event, now, self.commander.last_error or "")
         return self._idle()
 
     def _arming(self, now: float, st) -> Setpoint:
-        res = self._confirm(now, _CMD_ARM, (1.0,), lambda: self.telemetry.armed)
-        if res == "confirmed":
-            self._mode_mark = self.telemetry.heartbeat.n
-            if self.telemetry.position is not None:        # still on the ground: altitude 0
-                self.state_map.set_ground(self.telemetry.position.msg.z)
-                self.row["ground_set"] = 1
-            self._enter(Phase.TAKEOFF, now)
-        elif res == "refused" or now - self.phase_t0 > 10.0:
-            self._fail(now, f"not armed: {self.commander.last_error or 'timeout'}")
+        event = self._confirm(now, _CMD_ARM, (1.0,), lambda: self.telemetry.armed)
+        if event is not None:
+            sp = self._next(event, now, st, self.commander.last_error or "")
+            if sp is not _SAME:
+                return sp
         return self._idle()
 
     # -- flight -------------------------------------------------------------------------------
-    def _lost_state(self, now: float) -> Setpoint:
-        self._event(now, self.state_problem, "level hover")
-        self._resume = self.phase
-        self._enter(Phase.HOLD, now)
-        return self._level()
+    def _state_lost(self, now: float, st) -> Setpoint:
+        return self._next(Event.STATE_LOST, now, st, self.state_problem)
 
     def _hold_setpoint(self, ref, st: VehicleState) -> Setpoint:
         """Position hold towards ``ref`` = (p_y, altitude), p_x held at 0."""
@@ -555,10 +600,20 @@ class Bridge:
         self._note_steady(self.guide.y.integral / self.g, 1.0 + self.guide.z.integral / self.g)
         return Setpoint(roll, self._pitch(st), 0.0, self.curve.throttle(ratio))
 
+    def _hold_here(self, st: VehicleState | None) -> Setpoint | None:
+        """Closed-loop position hold where the phase found the vehicle; None without a state
+        (nothing is streamed that an OFFBOARD vehicle would fly open-loop)."""
+        if st is None:
+            return None
+        if self.scratch.hold_at is None:
+            self.scratch.hold_at = (st.p_ned[1], st.altitude)
+            self._seed_guide()
+        return self._hold_setpoint(self.scratch.hold_at, st)
+
     def _note_steady(self, roll: float, ratio: float, d_f=None) -> None:
         """Remember the steady roll and thrust (for a level hover and the landing), kept in
         U_s; frozen while the HEARTBEAT is lost (the vehicle may not be following us)."""
-        if self._hb_lost:
+        if self.watch.heartbeat_lost:
             return
         lo, hi = self._u_s_box
         self.steady_roll = float(np.clip(roll, lo[0], hi[0]))
@@ -598,16 +653,16 @@ class Bridge:
         """The controller's input checked against U once more, and clipped into it (U's box
         for the drone: the roll and the thrust input 1 - T/(m g), before the throttle). A clip
         here means the controller returned an input outside U; the step then counts as
-        saturated with the larger of the two excesses."""
+        saturated with the larger of the two excesses (logged once per flight)."""
         u, clipped, excess = self._u_saturation.apply(step.u)
         u_cmd = np.asarray(step.u if step.u_unsat is None else step.u_unsat, float)
         if not clipped:
             return (step if step.u_unsat is not None
                     else dataclasses.replace(step, u_unsat=u_cmd)), False
-        if not self._clip_warned:
+        self._clips += 1
+        if self._clips == 1:
             log.warning("the %s controller returned u = %s outside U (by %.3g): clipped",
                         self.controller.kind, np.array2string(np.asarray(step.u)), excess)
-            self._clip_warned = True
         return dataclasses.replace(step, u=u, u_unsat=u_cmd, saturated=True,
                                    input_excess=max(float(step.input_excess), excess)), True
 
@@ -625,35 +680,33 @@ class Bridge:
         """Hand over to APC: restart it here and keep it if P_N is solved at once."""
         if not self._inside_x(st):
             return None
-        d0 = self._guide_estimate() if self._resume_d is None else self._resume_d
-        self._resume_d = None
+        h = self.handover
+        d0 = self._guide_estimate() if h.d_hat0 is None else h.d_hat0
+        h.d_hat0 = None
         self.controller.reset(st.x, d0)
         self.row.update(reset=1, d_hat0=d0)
         step = self._step_controller(st, r)
-        self._engaged = step.ok
+        h.engaged, h.gap_steps = step.ok, 0
         return step if step.ok else None
 
     def _disengage(self, now: float, d_hat0=None) -> None:
         """APC must be handed over to again (after a gap); the position hold flies meanwhile."""
-        self._engaged, self._resume_d, self._disengaged_t0 = False, d_hat0, now
+        self.handover.engaged, self.handover.d_hat0 = False, d_hat0
+        self.handover.since = now
         self._seed_guide()
 
     def _takeoff(self, now: float, st: VehicleState | None) -> Setpoint:
         if st is None:
-            return self._lost_state(now)
+            return self._state_lost(now, st)
         first = self.mission.holds[0]
         step = self._try_engage(st, first.reference(self.hover_altitude))
         if step is not None:
-            self._mission_t0 = now
-            self._enter(Phase.MISSION, now)
             self.row["hold"] = 0
-            return self._apc_setpoint(step, st)
-        if now - self.phase_t0 > self.config.takeoff_timeout_s:
-            self._event(now, "takeoff-timeout", "land")
-            return self._begin_landing(now, "landed-after-failsafe", st)
-        if self._takeoff0 is None:
-            self._takeoff0 = (now, st.p_ned[1], st.altitude)
-        t0, y0, alt0 = self._takeoff0
+            return self._next(Event.ENGAGED, now, st, setpoint=self._apc_setpoint(step, st))
+        s = self.scratch
+        if s.takeoff0 is None:
+            s.takeoff0 = (now, st.p_ned[1], st.altitude)
+        t0, y0, alt0 = s.takeoff0
         dt = now - t0
         y_ref = y0 + float(np.clip(first.p_y - y0, -0.5 * dt, 0.5 * dt))
         alt_ref = min(first.altitude, alt0 + self.config.climb_rate * dt)
@@ -661,149 +714,111 @@ class Bridge:
 
     def _mission_phase(self, now: float, st: VehicleState | None) -> Setpoint:
         if st is None:
-            return self._lost_state(now)
-        i = self.mission.hold_at(now - self._mission_t0)
+            return self._state_lost(now, st)
+        h = self.handover
+        i = self.mission.hold_at(now - h.mission_t0)
         if i is None:
-            return self._begin_landing(now, "completed", st)
+            return self._next(Event.MISSION_END, now, st)
         hold = self.mission.holds[i]
         r = hold.reference(self.hover_altitude)
         self.row["hold"] = i
-        if not self._engaged:
+        if not h.engaged:
             step = self._try_engage(st, r)
             if step is None:
-                return self._not_engaged(now, (hold.p_y, hold.altitude), st)
+                if now - h.since > self.config.takeoff_timeout_s:
+                    return self._next(Event.NOT_ENGAGED, now, st)
+                return self._hold_setpoint((hold.p_y, hold.altitude), st)
         else:
             step = self._step_controller(st, r)
         if step.fallback_count > self.config.max_fallback_steps:
-            self._event(now, "controller-fallback",
-                        f"land after {step.fallback_count - 1} consecutive fallback steps")
-            return self._begin_landing(now, "landed-after-failsafe", st)
-        self._gap_n = self._gap_n + 1 if abs(st.model_gap) > self.config.max_model_gap else 0
-        if self._gap_n >= self.config.model_gap_steps:
-            self._event(now, "attitude-model-mismatch",
-                        f"land: the roll left the design's attitude model by more than "
-                        f"{self.config.max_model_gap:g} rad for {self._gap_n} steps")
-            return self._begin_landing(now, "landed-after-failsafe", st)
+            return self._next(Event.FALLBACK_LIMIT, now, st,
+                              f"{step.fallback_count - 1} consecutive fallback steps")
+        h.gap_steps = h.gap_steps + 1 if abs(st.model_gap) > self.config.max_model_gap else 0
+        if h.gap_steps >= self.config.model_gap_steps:
+            return self._next(Event.MODEL_MISMATCH, now, st,
+                              f"the roll left the design's attitude model by more than "
+                              f"{self.config.max_model_gap:g} rad for {h.gap_steps} steps")
         return self._apc_setpoint(step, st)
-
-    def _not_engaged(self, now: float, ref, st: VehicleState) -> Setpoint:
-        """P_N not solvable at a re-hand-over: the position hold flies towards the reference;
-        land if APC cannot take over within the take-off time limit."""
-        if now - self._disengaged_t0 > self.config.takeoff_timeout_s:
-            self._event(now, "controller-unavailable", "land")
-            return self._begin_landing(now, "landed-after-failsafe", st)
-        return self._hold_setpoint(ref, st)
-
-    def _resume_phase(self, now: float) -> None:
-        self._enter(self._resume, now)
-        if self._resume is Phase.MISSION:
-            self._disengage(now, self.last_d_f)
 
     def _hold_phase(self, now: float, st: VehicleState | None) -> Setpoint:
         if st is not None:
-            self._event(now, "state-recovered", f"resume {self._resume.name}")
-            self._resume_phase(now)
-            return _HANDLERS[self.phase](self, now, st)
-        if now - self.phase_t0 >= self.config.state_loss_land_s:
-            self._event(now, "state-lost", "the autopilot lands (AUTO.LAND)")
-            self._enter(Phase.AUTOPILOT_LAND, now)
+            sp = self._next(Event.STATE_BACK, now, st, f"resume {self.sup.resume.name}")
+            if sp is not _SAME:
+                return sp
         return self._level()
 
     # -- landing ------------------------------------------------------------------------------
-    def _begin_landing(self, now: float, reason: str, st: VehicleState | None = None):
-        self._landing_reason = reason
-        self._enter(Phase.LANDING, now)
-        self._land = None
-        self._seed_guide()
-        return self._landing(now, st) if st is not None else self._level()
-
     def _landing(self, now: float, st: VehicleState | None) -> Setpoint:
-        land = self._land
+        land = self.scratch.land
         if land is not None and land["t_touch"] is not None:
-            return self._ramp_down(now, land)                  # on the ground: no state needed
+            return self._ramp_down(now, land, st)              # on the ground: no state needed
         if st is None:
-            return self._lost_state(now)
+            return self._state_lost(now, st)
         if land is None:
-            land = self._land = {"t0": now, "y": st.p_ned[1], "alt0": st.altitude,
-                                 "t_touch": None}
-        if now - land["t0"] > self.config.landing_timeout_s:
-            self._event(now, "landing-timeout", "the autopilot lands (AUTO.LAND)")
-            self._enter(Phase.AUTOPILOT_LAND, now)
-            return self._level()
+            land = self.scratch.land = {"t0": now, "y": st.p_ned[1], "alt0": st.altitude,
+                                        "t_touch": None}
         if st.altitude > 0.05 and not self.telemetry.on_ground:
             alt_ref = max(-0.5, land["alt0"] - self.config.descent_rate * (now - land["t0"]))
             return self._hold_setpoint((land["y"], alt_ref), st)
         land["t_touch"], land["ratio"] = now, min(self.steady_ratio, 1.0)
-        return self._ramp_down(now, land)
+        return self._ramp_down(now, land, st)
 
-    def _ramp_down(self, now: float, land: dict) -> Setpoint:
+    def _ramp_down(self, now: float, land: dict, st) -> Setpoint:
         """After touchdown: level, thrust ramped to zero (PX4's land detector), then disarm."""
         frac = 1.0 - (now - land["t_touch"]) / self.config.landing_ramp_s
         if frac <= 0.0:
-            self._enter(Phase.DISARMING, now)
-            return self._idle()
+            sp = self._next(Event.TOUCHED_DOWN, now, st)
+            return self._idle() if sp is _SAME else sp
         return Setpoint(0.0, 0.0, 0.0, self.curve.throttle(land["ratio"] * frac))
 
-    def _disarmed_since_entry(self) -> bool:
-        tel = self.telemetry
-        return tel.heartbeat_after(self._entered_n) is not None and not tel.armed
-
     def _disarming(self, now: float, st) -> Setpoint:
-        if self._disarmed_since_entry():
-            self._done(now, self._landing_reason)          # (also when PX4 disarmed itself)
-            return self._idle()
-        res = self._confirm(now, _CMD_ARM, (0.0,), lambda: not self.telemetry.armed)
-        if res == "confirmed":
-            self._done(now, self._landing_reason)
-        elif res == "refused":
-            self.commander.cancel()                        # "not landed yet": ask again
-        if now - self.phase_t0 > 20.0:
-            self._fail(now, "the autopilot did not disarm after landing")
+        tel = self.telemetry
+        if tel.heartbeat_after(self.scratch.entered_n) is not None and not tel.armed:
+            event = Event.CONFIRMED                        # (also when PX4 disarmed itself)
+        else:
+            event = self._confirm(now, _CMD_ARM, (0.0,), lambda: not tel.armed)
+        if event is not None:
+            self._dispatch(event, now)
+            if event is Event.REFUSED:
+                self.commander.cancel()                    # "not landed yet": ask again
         return self._idle()
 
     # -- failsafe phases ----------------------------------------------------------------------
-    def _autopilot_land(self, now: float, st) -> Setpoint:
-        tel = self.telemetry
-        if self._disarmed_since_entry():
-            self._done(now, "autopilot-landed")
-            return self._level()
-        if self._ap_landing:
-            return self._level()
-        res = self._confirm(now, _CMD_MODE, _AUTO_LAND, lambda: tel.main_mode == 4)
-        if res == "confirmed":
-            self._ap_landing = True
-        elif res == "refused":
-            self.commander.cancel()
-        return self._level()
+    def _autopilot_land(self, now: float, st) -> Setpoint | None:
+        """AUTO.LAND asked for until confirmed; meanwhile a closed-loop hold with a state,
+        level without one (the autopilot takes over from either)."""
+        s = self.scratch
+        if not s.mode_asked:
+            event = self._confirm(now, _CMD_MODE, _AUTO_LAND,
+                                  lambda: self.telemetry.main_mode == 4)
+            if event is not None:
+                self._dispatch(event, now, self.commander.last_error or "")
+                s.mode_asked = event is Event.CONFIRMED
+                if event is Event.REFUSED:
+                    self.commander.cancel()
+        return self._level() if st is None else self._hold_here(st)
 
-    def _reengage(self, now: float, st: VehicleState | None) -> Setpoint:
-        res = self._confirm(now, _CMD_MODE, _OFFBOARD, lambda: self.telemetry.offboard)
-        if res == "confirmed":
-            self._event(now, "offboard-reengaged", f"resume {self._resume.name}")
-            self._mode_mark = self.telemetry.heartbeat.n
-            self._resume_phase(now)
-        elif res == "refused" or now - self.phase_t0 > 10.0:
-            self._event(now, "reengage-refused", "yield to the autopilot")
-            self._enter(Phase.YIELDED, now)
-        if st is None:
-            return self._level()
-        if self._reengage_at is None:
-            self._reengage_at = (st.p_ned[1], st.altitude)
-            self._seed_guide()
-        return self._hold_setpoint(self._reengage_at, st)      # the switch-over setpoint
+    def _reengage(self, now: float, st: VehicleState | None) -> Setpoint | None:
+        event = self._confirm(now, _CMD_MODE, _OFFBOARD, lambda: self.telemetry.offboard)
+        if event is not None:
+            sp = self._next(event, now, st, self.commander.last_error or "")
+            if sp is not _SAME:
+                return sp
+        return self._level() if st is None else self._hold_here(st)   # the switch-over setpoint
 
-    def _yielded(self, now: float, st) -> Setpoint:
-        if self._disarmed_since_entry():
-            self._done(now, "yielded")
-        return self._level()
+    def _yielded(self, now: float, st) -> Setpoint | None:
+        return self._hold_here(st)
 
     # -- records ------------------------------------------------------------------------------
     def _run_facts(self) -> dict:
-        return {"result": self.result, "overruns": self.clock.overruns,
+        return {"result": self.sup.result, "overruns": self.clock.overruns,
                 "failsafes": self.failsafes, "controller": self.controller.kind,
                 "design": self.art.name, "design_hash": self.art.hash[:16],
                 "lockstep": self.config.lockstep, "period_design_ms": self.period * 1e3,
-                "link": self.port.stats.as_dict(), "received": self.telemetry.counts,
+                "link": self.port.stats.as_dict(),
+                "rejected_datagrams": self.port.stats.rejected(),
+                "log_errors": 0 if self.tlog is None else self.tlog.errors,
+                "received": self.telemetry.counts,
                 "commands": self.commander.log, "u_s_thrust_max": self._u_s_thrust_max()}
 
     def _u_s_thrust_max(self) -> dict:
@@ -834,6 +849,13 @@ _HANDLERS = {
     Phase.REENGAGE: Bridge._reengage, Phase.YIELDED: Bridge._yielded,
     Phase.DONE: lambda self, now, st: self._idle(), Phase.FAILED: lambda self, now, st: None,
 }
+"""The setpoint of each phase (and the events it raises itself)."""
+
+_ON_ENTRY = {
+    Phase.TAKEOFF: Bridge._on_takeoff, Phase.MISSION: Bridge._on_mission,
+    Phase.LANDING: Bridge._on_landing,
+}
+"""What entering a phase does, given the phase it was entered from."""
 
 
 # -- command line -------------------------------------------------------------------------------
@@ -931,7 +953,20 @@ def cmd_bridge(args) -> int:
     print(json.dumps(summary, indent=1) if args.json else "", end="\n" if args.json else "")
     if not args.json:
         _print_summary(summary)
-    return EXIT_CODES.get(summary["result"].split(":")[0], 6)
+    code = EXIT_CODES.get(summary["result"].split(":")[0], 6)
+    if code:
+        print(f"apc bridge: {_why(summary)} (exit {code})", file=sys.stderr)
+    return code
+
+
+def _why(summary: dict) -> str:
+    """One line: the result and the failsafe that decided it."""
+    result, fs = summary["result"], summary["failsafes"]
+    if not fs:
+        return result
+    last = fs[-1]
+    detail = f" ({last['detail']})" if last.get("detail") else ""
+    return f"{result}: {last['kind']} in {last['phase']}{detail}, {last['action']}"
 
 
 def main(argv=None) -> int:

@@ -14,7 +14,11 @@ mavlink/c_uart_interface_example. What it guarantees:
   cannot swallow the next one, and nothing a datagram holds can raise out of :meth:`receive`;
 - with a signing key it signs what it sends and drops (and counts) unsigned or badly signed
   packets;
-- every valid packet received and every packet sent goes to the ``tap`` (the tlog).
+- a cheap framing check (:func:`frame_problem`: start bytes, lengths, known message ids) runs
+  before pymavlink's parser, and each call of :meth:`receive` ends when its time is up;
+- only the autopilot's CRC-valid (and, with signing, signature-valid) packets from the pinned
+  endpoint, and every packet sent, go to the ``tap`` (the tlog); every rejection is counted by
+  reason (:class:`LinkStats`).
 """
 
 from __future__ import annotations
@@ -30,12 +34,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from .mavlink_io import parse_datagram
 
-__all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH"]
+__all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH", "frame_problem"]
 
 SIGNING_EPOCH = 1420070400
 """MAVLink 2 signing timestamps count 10 µs from 2015-01-01 00:00 UTC."""
 
-_MAX_DATAGRAMS = 1024            # per receive() call, so a flood cannot starve the loop
 
 
 @dataclass(frozen=True)
@@ -92,20 +95,37 @@ class Endpoint:
             raise ValueError(f"--connect {text!r}: udpout needs a port")
         return cls(mode, host, int(port))
 
+    @property
+    def loopback(self) -> bool:
+        """The host is a loopback address."""
+        return ipaddress.ip_address(self.host).is_loopback
+
     def __str__(self) -> str:
         return f"{self.mode}:{self.host}:{self.port}"
 
 
 @dataclass
 class LinkStats:
-    """Counters of a port (all monotonically increasing)."""
+    """Counters of a port (all monotonically increasing).
+
+    ``garbage`` is the sum of the datagrams rejected for what they hold: ``framing`` (no
+    MAVLink start byte where a packet must begin), ``truncated`` (a packet longer than the
+    rest of the datagram), ``unknown_id`` (a message id the dialect does not have, whose CRC
+    cannot be checked), ``bad_crc`` (and other parser refusals); ``over_budget`` counts the
+    datagrams dropped unread because the step's receive time was used up.
+    """
 
     datagrams: int = 0
     messages: int = 0
     garbage: int = 0
+    framing: int = 0
+    truncated: int = 0
+    unknown_id: int = 0
+    bad_crc: int = 0
     rejected_signature: int = 0
     foreign: int = 0
     unpinned: int = 0
+    over_budget: int = 0
     sent: int = 0
     unsent: int = 0
     send_errors: int = 0
@@ -113,6 +133,49 @@ class LinkStats:
     def as_dict(self) -> dict:
         """The counters as a plain dict."""
         return dict(self.__dict__)
+
+    def rejected(self) -> dict:
+        """Datagrams and packets rejected, by reason (the summary's ``rejected_datagrams``)."""
+        return {k: getattr(self, k) for k in _REJECTIONS}
+
+    def reject(self, reason: str) -> None:
+        """Count one rejection; the content reasons also count as ``garbage``."""
+        setattr(self, reason, getattr(self, reason) + 1)
+        if reason in _CONTENT:
+            self.garbage += 1
+
+
+_CONTENT = ("framing", "truncated", "unknown_id", "bad_crc")
+_REJECTIONS = _CONTENT + ("rejected_signature", "foreign", "unpinned", "over_budget")
+_V2, _V1 = 0xFD, 0xFE
+_KNOWN_IDS = frozenset(mavlink.mavlink_map)
+_SHED_S = 0.001                  # longest time spent dropping a backlog unread
+_FLOOD = 256                     # datagrams in one receive() call that make a backlog a flood
+
+
+def frame_problem(data: bytes) -> str | None:
+    """The cheap check before pymavlink's parser: every packet of the datagram starts with a
+    MAVLink start byte, fits in it and has a message id of the dialect. Returns the rejection
+    reason, or None when the datagram is worth a full parse (CRC and signature)."""
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] == _V2:
+            if n - i < 12:
+                return "truncated"
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+            msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        elif data[i] == _V1:
+            if n - i < 8:
+                return "truncated"
+            size, msg_id = 8 + data[i + 1], data[i + 5]
+        else:
+            return "framing"
+        if i + size > n:
+            return "truncated"
+        if msg_id not in _KNOWN_IDS:
+            return "unknown_id"
+        i += size
+    return None
 
 
 class MavlinkPort(Protocol):
@@ -218,61 +281,74 @@ class UdpPort:
     def receive(self, timeout: float) -> list:
         """Wait up to ``timeout`` s for data, then return the autopilot's messages pending.
 
-        Datagrams are read until the socket is empty, ``_MAX_DATAGRAMS`` were read, or the
-        ``timeout`` (at least 2 ms) is used up (checked after each datagram, so at least one is
-        read): a flood delays the loop by about that much at most, and what it leaves in the
-        socket waits for the next call.
+        Datagrams are read until the socket is empty or the ``timeout`` (at least 2 ms) is
+        used up, checked after each datagram: a flood delays the caller by one datagram at
+        most. When the time is up after a flood (>= 256 datagrams in this call; telemetry is
+        about 7 per step), what is still pending is dropped unread for at most 1 ms
+        (``over_budget``), so a backlog cannot grow from step to step and delay the state.
         """
         deadline = time.monotonic() + max(0.0, timeout, 0.002)
         try:
             readable, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
         except (OSError, ValueError):
             return []
-        if not readable:
-            return []
         out: list = []
-        for _ in range(_MAX_DATAGRAMS):
+        read = 0
+        while readable:
             try:
                 data, addr = self.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                break
+            except OSError:                              # empty (BlockingIOError) or closed
+                return out
             out += self._datagram(data, addr)
+            read += 1
             if time.monotonic() > deadline:
-                break
+                if read >= _FLOOD:
+                    self._shed()
+                return out
         return out
+
+    def _shed(self) -> None:
+        end = time.monotonic() + _SHED_S
+        while time.monotonic() < end:
+            try:
+                self.sock.recvfrom(65535)
+            except OSError:
+                return
+            self.stats.reject("over_budget")
 
     def _datagram(self, data: bytes, addr) -> list:
         self.stats.datagrams += 1
+        problem = frame_problem(data)
+        if problem is not None:
+            self.stats.reject(problem)
+            return []
         msgs, garbage = parse_datagram(self.mav, data)
-        self.stats.garbage += garbage
+        if garbage:
+            self.stats.reject("truncated")
         return [m for m in msgs if self._accept(m, addr)]
 
     def _accept(self, msg, addr) -> bool:
+        """Autopilot messages from the pinned endpoint with a valid CRC (and signature) only;
+        only those go to the tlog."""
         if isinstance(msg, mavlink.MAVLink_bad_data):
-            if "signature" in str(msg.reason).lower():
-                self.stats.rejected_signature += 1
-            else:
-                self.stats.garbage += 1
+            signature = "signature" in str(msg.reason).lower()
+            self.stats.reject("rejected_signature" if signature else "bad_crc")
             return False
-        if isinstance(msg, mavlink.MAVLink_unknown):
-            # An unknown message id: pymavlink cannot check its CRC (no CRC_EXTRA) or its
-            # signature, so it is garbage to the bridge and does not go to the tlog.
-            self.stats.garbage += 1
+        if isinstance(msg, mavlink.MAVLink_unknown):   # (frame_problem lets none through)
+            self.stats.reject("unknown_id")
             return False
         self.stats.messages += 1
-        if self._id.tap is not None:
-            self._id.tap(bytes(msg.get_msgbuf()))
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._id.autopilot:
-            self.stats.foreign += 1
+            self.stats.reject("foreign")
             return False
         source = (addr[0], addr[1])
         if self.peer is None and self.endpoint.mode == "udpin":
             self.peer = source                      # pinned: the first valid autopilot packet
         if source != self.peer:
-            self.stats.unpinned += 1
+            self.stats.reject("unpinned")
             return False
+        if self._id.tap is not None:
+            self._id.tap(bytes(msg.get_msgbuf()))
         return True
 
     def close(self) -> None:

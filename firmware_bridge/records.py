@@ -75,7 +75,7 @@ class TlogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
         self.flush_s, self._flushed = float(flush_s), time.monotonic()
-        self.packets = self.dropped = 0
+        self.packets = self.dropped = self.errors = 0
         self.error: str | None = None
 
     def __call__(self, packet: bytes) -> None:
@@ -91,6 +91,7 @@ class TlogWriter:
         except OSError as exc:
             self.error = f"{self.path}: {exc.strerror or exc}"
             self.dropped += 1
+            self.errors += 1
             return
         self.packets += 1
 
@@ -102,10 +103,12 @@ class TlogWriter:
             self._f.close()
         except OSError as exc:
             self.error = self.error or f"{self.path}: {exc.strerror or exc}"
+            self.errors += 1
 
     def facts(self) -> dict:
         """What the summary reports about the log."""
-        return {"packets": self.packets, "dropped": self.dropped, "error": self.error}
+        return {"packets": self.packets, "dropped": self.dropped, "errors": self.errors,
+                "error": self.error}
 
 
 class StepLog:

@@ -11,6 +11,7 @@ of arrival, which is exact in real time and in lockstep alike.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -57,6 +58,7 @@ class Telemetry:
         self.attitude: Stamped | None = None
         self.acks: list[Stamped] = []
         self.received = 0
+        self.last_wall = -math.inf          # time.monotonic() of the newest message
         self.counts: dict[str, int] = {}
 
     def update(self, msg, t: float) -> None:
@@ -64,6 +66,7 @@ class Telemetry:
         kind = msg.get_type()
         self.counts[kind] = self.counts.get(kind, 0) + 1
         self.received += 1
+        self.last_wall = time.monotonic()
         if kind in _KEPT:
             setattr(self, _KEPT[kind], Stamped(msg, t, self.received))
         elif kind == "COMMAND_ACK" and msg.target_system in (0, self.own_system):

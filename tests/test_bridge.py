@@ -103,6 +103,7 @@ class Ctx:
     bridge: Bridge
     vehicle: MockVehicle
     mock: Injector
+    kill: threading.Event          # set: the mock stops serving (a vehicle lost)
 
 
 @dataclass
@@ -153,9 +154,9 @@ def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=Fal
     vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=bridge.address, lockstep=True,
                                      wind=wind, bungee=bungee, record_period_s=0.02,
                                      **(mock or {})))
-    ctx = Ctx(bridge, vehicle, Injector().to(vehicle.address))
-    bridge.on_step = in_mission(actions, ctx) if actions else None
     stop = threading.Event()
+    ctx = Ctx(bridge, vehicle, Injector().to(vehicle.address), stop)
+    bridge.on_step = in_mission(actions, ctx) if actions else None
     thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
     thread.start()
     try:
@@ -355,7 +356,8 @@ def _position_stream(rate_hz: float):
 def test_stale_state_levels_then_resumes(generated, tmp_path):
     f = fly(generated, tmp_path, actions={60: _position_stream(0), 70: _position_stream(30)})
     assert f.summary["result"] == "completed"
-    assert f.events() == ["stale-state", "state-recovered"]
+    assert f.events() == ["state-lost", "state-back"]
+    assert f.summary["failsafes"][0]["detail"] == "stale-state"
     hold = f.rows(Phase.HOLD)
     assert 1 <= hold.size <= 8
     level = hold[:-1]                # the last HOLD step saw the state return and resumed
@@ -370,7 +372,7 @@ def test_stale_state_levels_then_resumes(generated, tmp_path):
 def test_stale_state_that_persists_makes_the_autopilot_land(generated, tmp_path):
     f = fly(generated, tmp_path, actions={60: _position_stream(0)})
     assert f.summary["result"] == "autopilot-landed"
-    assert f.events() == ["stale-state", "state-lost"]
+    assert f.events() == ["state-lost", "timeout", "disarmed"]
     t_hold = f.steps["t"][f.rows(Phase.HOLD)[0]]
     t_land = f.steps["t"][f.rows(Phase.AUTOPILOT_LAND)[0]]
     assert 0.45 <= t_land - t_hold < 1.0                     # shorter than COM_OF_LOSS_T
@@ -395,7 +397,8 @@ def _poison_position(c: Ctx, count: int = 6) -> None:
 def test_non_finite_state_levels_then_resumes(generated, tmp_path):
     f = fly(generated, tmp_path, actions={60: _poison_position})
     assert f.summary["result"] == "completed"
-    assert f.events() == ["non-finite-state", "state-recovered"]
+    assert f.events() == ["state-lost", "state-back"]
+    assert f.summary["failsafes"][0]["detail"] == "non-finite-state"
     stepped = f.steps["stepped"] == 1
     assert np.all(np.isfinite(f.steps["x"][stepped]))        # the controller never saw a NaN
     assert landed_and_disarmed(f)
@@ -404,7 +407,7 @@ def test_non_finite_state_levels_then_resumes(generated, tmp_path):
 def test_controller_fallback_is_flown_then_lands(generated, tmp_path):
     f = fly(generated, tmp_path, actions={30: lambda c: c.bridge.controller.set_max_iter("p_n", 1)})
     assert f.summary["result"] == "landed-after-failsafe"
-    assert f.events() == ["controller-fallback"]
+    assert f.events() == ["fallback-limit"]
     fb = (f.steps["fallback"] == 1) & (f.steps["apc"] == 1)
     assert fb.sum() == f.bridge.config.max_fallback_steps    # flown on the shifted solution
     art = f.bridge.art
@@ -493,7 +496,7 @@ def test_a_vehicle_off_the_attitude_model_makes_the_bridge_land(generated, tmp_p
     bridge lands instead of flying a controller certified for another vehicle."""
     f = fly(generated, tmp_path, mission="wind-test", scale=0.2,
             mock={"attitude_omega_n": 2.9, "attitude_zeta": 0.6})
-    assert "attitude-model-mismatch" in f.events()
+    assert "model-mismatch" in f.events()
     assert f.summary["result"] == "landed-after-failsafe"
     gap = np.abs(f.steps["model_gap"][f.steps["apc"] == 1])
     assert np.nanmax(gap) > 0.1
@@ -529,6 +532,8 @@ def test_a_tlog_that_cannot_be_written_never_stops_control(generated, tmp_path):
     assert f.summary["result"] == "completed" and f.events() == []
     tlog = f.summary["tlog"]
     assert "No space left" in tlog["error"] and tlog["dropped"] > 1000
+    assert f.summary["log_errors"] >= 1
+    assert json.loads(f.log.with_suffix(".summary.json").read_text())["log_errors"] >= 1
     assert f.summary["controller_steps"] > 0.9 * 0.2 * 60 * 30
     assert landed_and_disarmed(f)
 
@@ -542,7 +547,7 @@ def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_pa
         c.mock.command(CMD_INTERVAL, HEARTBEAT, 0)
     f = fly(generated, tmp_path, scale=0.3, actions={30: lose, 150: restore})
     assert f.summary["result"] == "completed"
-    assert f.events() == ["heartbeat-lost", "heartbeat-returned", "offboard-reengaged"]
+    assert f.events() == ["heartbeat-lost", "heartbeat-back-elsewhere", "confirmed"]
     modes = f.traj["mode"][f.traj["armed"]]
     changes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
     assert changes == ["OFFBOARD", "AUTO_LOITER", "OFFBOARD"]
@@ -553,12 +558,14 @@ def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_pa
 
 def test_stop_request_lands_then_exits(generated, tmp_path):
     f = fly(generated, tmp_path, actions={30: lambda c: c.bridge.request_stop()})
-    assert f.summary["result"] == "stopped" and f.events() == ["stop-requested"]
+    assert f.summary["result"] == "stopped" and f.events() == ["stop"]
     assert f.rows(Phase.MISSION).size < 0.5 * 0.2 * 60 * 30
     assert landed_and_disarmed(f)
 
 
-def test_sigterm_lands_then_exits(generated, tmp_path):
+def _bridge_process(generated, tmp_path, name: str):
+    """``python -m firmware_bridge.bridge`` against a mock in this process, once airborne:
+    (process, vehicle, the mock's stop event)."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind((LOOPBACK, 0))
     port = probe.getsockname()[1]
@@ -567,16 +574,20 @@ def test_sigterm_lands_then_exits(generated, tmp_path):
                                      lockstep=True))
     stop = threading.Event()
     threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True).start()
-    log = tmp_path / "sigterm.tlog"
     cmd = [sys.executable, "-m", "firmware_bridge.bridge", "--connect", f"udpin:{LOOPBACK}:{port}",
            "--design", str(generated), "--mission", "hover", "--lockstep", "--no-plots",
-           "--log", str(log)]
+           "--log", str(tmp_path / f"{name}.tlog")]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    end = time.monotonic() + 60
+    while time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0 and proc.poll() is None:
+        time.sleep(0.05)
+    return proc, vehicle, stop
+
+
+def test_sigterm_lands_then_exits(generated, tmp_path):
+    proc, vehicle, stop = _bridge_process(generated, tmp_path, "sigterm")
     try:
-        end = time.monotonic() + 60
-        while time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0:
-            time.sleep(0.05)
         assert -vehicle.snapshot()["p"][2] >= 1.0, "the bridge did not take off"
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
@@ -587,9 +598,25 @@ def test_sigterm_lands_then_exits(generated, tmp_path):
     assert proc.returncode == 0
     summary = json.loads((tmp_path / "sigterm.summary.json").read_text())
     assert summary["result"] == "stopped"
-    assert [e["kind"] for e in summary["failsafes"]] == ["stop-requested"]
+    assert [e["kind"] for e in summary["failsafes"]] == ["stop"]
     snap = vehicle.snapshot()
     assert not snap["armed"] and snap["landed"]
+
+
+def test_a_lost_vehicle_is_one_line_and_exit_7_from_the_command(generated, tmp_path):
+    proc, vehicle, stop = _bridge_process(generated, tmp_path, "lost")
+    try:
+        assert -vehicle.snapshot()["p"][2] >= 1.0, "the bridge did not take off"
+        stop.set()                                         # the vehicle goes silent
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        stop.set()
+        vehicle.close()
+    assert proc.returncode == 7, err
+    lines = [line for line in err.splitlines() if line.startswith("apc bridge:")]
+    assert len(lines) == 1 and "vehicle-lost" in lines[0] and "Traceback" not in err, err
+    assert "nothing from system 1/1" in lines[0]
 
 
 # -- security -----------------------------------------------------------------------------------
@@ -638,6 +665,66 @@ def test_a_spoofer_with_the_autopilots_ids_on_another_port_is_ignored(generated,
     assert landed_and_disarmed(f)
 
 
+def _forged_heartbeat(base_mode: int, custom_mode: int) -> bytes:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base_mode, custom_mode,
+        mavlink.MAV_STATE_ACTIVE, 3).pack(mav)
+
+
+@pytest.mark.parametrize("report", ["auto-land-armed", "disarmed"])
+def test_one_forged_heartbeat_from_the_vehicles_own_endpoint_is_outvoted(generated, tmp_path,
+                                                                         report):
+    """Issue 12's spoof, sent from the pinned endpoint itself (where pinning cannot help): a
+    mode or arming change is believed only when consecutive HEARTBEATs say it, and the next
+    real one contradicts it. The mission completes."""
+    custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    frame = (_forged_heartbeat(custom | mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4 << 16 | 6 << 24)
+             if report == "auto-land-armed" else _forged_heartbeat(custom, 6 << 16))
+
+    def forge(c: Ctx) -> None:
+        c.vehicle._link.sock.sendto(frame, c.bridge.address)
+    f = fly(generated, tmp_path, actions={40: forge})
+    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["received"]["HEARTBEAT"] >= 10
+    assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
+    assert landed_and_disarmed(f)
+
+
+def _set_mode(main: int, sub: int = 0):
+    return lambda c: c.mock.command(mavlink.MAV_CMD_DO_SET_MODE,
+                                    mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+
+
+def test_a_takeover_yields_with_a_closed_loop_hold_and_offboard_again_lands(generated, tmp_path):
+    """Someone switches the vehicle to AUTO.LOITER (confirmed by two HEARTBEATs): the bridge
+    yields, streaming a closed-loop hold, never open-loop setpoints. Switched back to OFFBOARD,
+    it lands under its own control and exits with the vehicle disarmed on the ground."""
+    f = fly(generated, tmp_path, scale=0.5, actions={30: _set_mode(4, 3), 150: _set_mode(6)})
+    assert f.summary["result"] == "landed-after-failsafe"
+    assert f.events() == ["mode-left", "offboard-again"]
+    yielded = f.rows(Phase.YIELDED)
+    assert yielded.size > 60
+    sent = yielded[f.steps["sent"][yielded] == 1]
+    assert np.all(np.isfinite(f.steps["x"][sent]))          # a state behind every setpoint
+    assert f.phases()[-3:] == ["YIELDED", "LANDING", "DISARMING"]
+    assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
+    assert landed_and_disarmed(f)
+
+
+def test_a_vehicle_killed_mid_flight_ends_the_bridge_with_exit_7(generated, tmp_path):
+    """The mock stops answering: HOLD, AUTO.LAND asked for (unanswered), and after
+    vehicle_lost_s of silence the bridge exits with ``vehicle-lost`` (code 7)."""
+    f = fly(generated, tmp_path, actions={30: lambda c: c.kill.set()})
+    assert f.summary["result"] == "vehicle-lost"
+    assert bridge_cli.EXIT_CODES["vehicle-lost"] == 7
+    assert f.events()[-1] == "vehicle-lost"
+    assert f.events()[0] == "state-lost"          # (in lockstep HOLD's 0.5 s may not pass)
+    assert "nothing from system 1/1" in f.summary["failsafes"][-1]["detail"]
+    silent = f.steps["wall"][-1] - f.steps["wall"][f.rows(Phase.HOLD)[0]]
+    assert silent < 30.0, silent                 # vehicle_lost_s = 5 s, plus the last steps
+
+
 def test_signing_drops_unsigned_and_badly_signed_packets(generated, tmp_path):
     key = parse_signing_key("apc bridge test key")
     unsigned = Injector(system=1, component=1)
@@ -679,19 +766,35 @@ def test_frames_of_unknown_message_ids_stay_out_of_the_tlog(generated, tmp_path)
 
 
 def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
+    """Issue 12's flood (its timing is measured by firmware_bridge.link_bench): 10⁴ random
+    datagrams, half of them 1400 bytes, half short ones starting like MAVLink frames. No
+    failsafe, every rejection counted by reason, a tlog of CRC-valid records only, and the
+    replay of that tlog reproduces the flight."""
     rng = np.random.default_rng(11)
     noise = Injector()
     prefixes = [b"", b"\xfd", b"\xfe", b"\xfd\x09\x00\x00\x00\x01\x01"]
 
     def flood(c: Ctx) -> None:
         for i in range(200):
-            blob = prefixes[i % 4] + rng.bytes(int(rng.integers(1, 280)))
+            blob = (rng.bytes(1400) if i % 2 else
+                    prefixes[i // 2 % 4] + rng.bytes(int(rng.integers(1, 280))))
             noise.sock.sendto(blob, c.bridge.address)
     f = fly(generated, tmp_path, actions={n: flood for n in range(10, 60)})
     noise.close()
     assert f.summary["result"] == "completed" and f.events() == []
-    link = f.summary["link"]
-    assert link["garbage"] >= 10_000 and link["datagrams"] >= 10_000
+    link, rejected = f.summary["link"], f.summary["rejected_datagrams"]
+    assert link["datagrams"] >= 10_000
+    assert link["garbage"] + rejected["over_budget"] >= 10_000 - 10
+    assert rejected["framing"] > 5_000 and rejected["truncated"] + rejected["unknown_id"] > 0
+    conn = mavutil.mavlink_connection(str(f.log))
+    kinds = []
+    while (msg := conn.recv_match(blocking=False)) is not None:
+        kinds.append(msg.get_type())
+    conn.close()
+    assert len(kinds) > 1000 and "BAD_DATA" not in kinds
+    assert not any(k.startswith("UNKNOWN") for k in kinds)
+    reg = replay(f.log, generated)["regression"]
+    assert reg["reproduced"] and reg["compared_steps"] == int(np.nansum(f.steps["apc"])), reg
     assert landed_and_disarmed(f)
 
 

@@ -13,10 +13,11 @@ rms; the hold ends of two wind tests were 3.6 / 0.1 / 3.7 cm and 8.0 / 0.5 / 3.7
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
-import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.binding import build
 from apc_codegen.codegen import generate
@@ -43,13 +44,13 @@ def generated(drone_design, tmp_path_factory):
     return out
 
 
-def fly(generated, tmp_path: Path, mission: str, scale: float = 1.0) -> dict:
+def fly(generated, tmp_path: Path, mission: str, scale: float = 1.0, on_step=None) -> dict:
     """One mission against a PX4 of its own; the summary."""
     with Px4Sitl(ready_timeout_s=90.0, lock_timeout_s=900.0):
         cfg = BridgeConfig(connect=OFFBOARD_PORT, design=str(generated), mission=mission,
                            duration_scale=scale, log=str(tmp_path / f"{mission}.tlog"),
                            max_wall_s=120.0 * scale + 120.0)
-        summary = Bridge(cfg).run()
+        summary = Bridge(cfg, on_step=on_step).run()
     holds = [round(100 * h["error_m"], 2) for h in summary["tracking_error_end_of_each_hold"]]
     print(f"\n{mission} x {scale} against PX4: {summary['result']}, holds {holds} cm, "
           f"fallbacks {summary['fallback_steps']}, failsafes {summary['failsafes']}, "
@@ -61,7 +62,7 @@ def assert_safe_and_tracking(s: dict) -> None:
     assert s["result"] == "completed", s["failsafes"]
     # A one-step HOLD on a late LOCAL_POSITION_NED that recovers at once is allowed.
     kinds = [f["kind"] for f in s["failsafes"]]
-    assert set(kinds) <= {"stale-state", "state-recovered"}, kinds
+    assert set(kinds) <= {"state-lost", "state-back"}, kinds
     assert s["fallback_steps"] == 0
     assert s["saturated_steps"] == 0 and s["max_input_excess"] == 0.0
     assert s["max_constraint_violation"] == 0.0
@@ -75,8 +76,38 @@ def test_wind_test_mission_against_px4_at_the_papers_durations(generated, tmp_pa
     assert_safe_and_tracking(s)
 
 
-def test_hover_mission_against_px4(generated, tmp_path):
-    assert_safe_and_tracking(fly(generated, tmp_path, "hover"))
+class _Spoofer:
+    """Issue 12's attack on PX4: single HEARTBEATs with PX4's ids (1/1) from another port,
+    AUTO.LAND and armed, then disarmed, sent to the bridge mid-mission."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mission_steps, self.sent = 0, 0
+
+    def __call__(self, bridge) -> None:
+        if bridge.phase.name != "MISSION":
+            return
+        self.mission_steps += 1
+        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        forged = {150: (custom | mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4 << 16 | 6 << 24),
+                  600: (custom, 6 << 16)}.get(self.mission_steps)
+        if forged is not None:
+            msg = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
+                                                    mavlink.MAV_AUTOPILOT_PX4, *forged,
+                                                    mavlink.MAV_STATE_ACTIVE, 3)
+            self.sock.sendto(msg.pack(self.mav), bridge.address)
+            self.sent += 1
+
+
+def test_hover_mission_against_px4_ignores_a_spoofed_heartbeat(generated, tmp_path):
+    spoofer = _Spoofer()
+    s = fly(generated, tmp_path, "hover", on_step=spoofer)
+    spoofer.sock.close()
+    assert spoofer.sent == 2
+    assert s["rejected_datagrams"]["unpinned"] == 2       # dropped: not PX4's endpoint
+    assert_safe_and_tracking(s)
 
 
 def test_px4_roll_step_response_is_the_identified_one(generated, tmp_path):

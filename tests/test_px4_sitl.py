@@ -270,8 +270,8 @@ def test_offboard_sequence_against_px4(hover, px4):
     why = diagnosis(summary, steps)
     assert summary["result"] == "completed", why
     kinds = [f["kind"] for f in summary["failsafes"]]
-    assert set(kinds) <= {"stale-state", "state-recovered"}, why
-    assert kinds.count("stale-state") == kinds.count("state-recovered"), why
+    assert set(kinds) <= {"state-lost", "state-back"}, why
+    assert kinds.count("state-lost") == kinds.count("state-back"), why
     nominal = [p for p in phases(steps) if p != "HOLD"]
     nominal = [p for i, p in enumerate(nominal) if i == 0 or p != nominal[i - 1]]
     assert nominal == ["CONNECTING", "STREAMING", "OFFBOARD", "ARMING", "TAKEOFF", "MISSION",

@@ -1,0 +1,166 @@
+"""The bridge's supervisor: the table's safety properties, and every (phase, event) pair driven
+through a real Bridge (its dispatch, entry actions and the new phase's setpoint).
+
+No vehicle is needed: the bridge's port is bound on loopback and sends to nobody (``unsent``);
+its telemetry is fed with messages packed here.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from firmware_bridge.bridge import EXIT_CODES, Bridge, BridgeConfig
+from firmware_bridge.supervisor import (ARMED_PHASES, RESUME, TABLE, TERMINAL, Event, Phase,
+                                        phase_timeouts, table_markdown)
+from firmware_bridge.watch import VehicleReport
+
+ACTIVE = [p for p in Phase if p not in TERMINAL]
+LANDINGS = {Phase.LANDING, Phase.DISARMING, Phase.AUTOPILOT_LAND}
+
+
+def test_the_table_covers_every_phase_and_event():
+    assert set(TABLE) == set(itertools.product(Phase, Event))
+    for (phase, event), row in TABLE.items():
+        if row.result is not None:
+            assert row.result in EXIT_CODES, (phase, event, row)
+        if phase in TERMINAL:
+            assert row.next is None, (phase, event)
+
+
+def test_every_phase_has_a_time_limit_and_the_limits_end_every_flight():
+    """Following TIMEOUT from any phase reaches DONE or FAILED in a few steps: no wait is
+    unbounded, and the sum of the limits bounds the time to the end."""
+    limits = phase_timeouts(BridgeConfig(), mission_s=60.0)
+    for start in ACTIVE:
+        assert np.isfinite(limits[start]) and limits[start] > 0, start
+        phase, total = start, 0.0
+        for _ in range(6):
+            if phase in TERMINAL:
+                break
+            total += limits[phase]
+            nxt = TABLE[phase, Event.TIMEOUT].next
+            assert nxt not in (None, RESUME), (start, phase)
+            phase = nxt
+        assert phase in TERMINAL, start
+        assert total < 400.0, (start, total)
+
+
+def test_signals_land_first_and_abort_second():
+    for phase in ACTIVE:
+        stop, abort = TABLE[phase, Event.STOP], TABLE[phase, Event.ABORT]
+        assert abort.next is Phase.FAILED and abort.result == "aborted", phase
+        if phase in ARMED_PHASES:          # armed in the air: never leave without landing
+            assert stop.next in LANDINGS or (stop.next is None and phase in LANDINGS), phase
+        elif phase is Phase.ARMING:
+            assert stop.next is Phase.DISARMING
+        else:
+            assert stop.next is Phase.DONE and stop.result == "stopped", phase
+
+
+def test_a_lost_vehicle_ends_every_phase_with_a_documented_code():
+    for phase in ACTIVE:
+        row = TABLE[phase, Event.VEHICLE_LOST]
+        if phase is Phase.CONNECTING:
+            continue                                   # (its own TIMEOUT ends it)
+        assert row.next is Phase.FAILED, phase
+        assert EXIT_CODES[row.result] == (7 if phase in ARMED_PHASES | {Phase.ARMING} else 6)
+
+
+def test_a_takeover_is_never_answered_by_open_loop_flight():
+    """Leaving OFFBOARD yields; OFFBOARD again while yielded lands under closed-loop
+    control; a disarm is believed only on the ground (a contradiction lands)."""
+    for phase in (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING, Phase.HOLD):
+        assert TABLE[phase, Event.MODE_LEFT].next is Phase.YIELDED
+        assert TABLE[phase, Event.CONTRADICTION].next in (Phase.LANDING, None)
+    assert TABLE[Phase.YIELDED, Event.OFFBOARD_AGAIN].next is Phase.LANDING
+
+
+def test_the_documented_table_is_the_table(tmp_path):
+    from pathlib import Path
+    doc = Path(__file__).resolve().parents[1] / "docs" / "supervisor.md"
+    assert doc.read_text() == table_markdown(), "regenerate: python -m firmware_bridge.supervisor"
+
+
+# -- every pair through a real bridge ------------------------------------------------------------
+
+class _Sink:
+    def write(self, buf: bytes) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def bridge(drone_design, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("supervisor") / "drone"
+    drone_design.save(folder)
+    b = Bridge(BridgeConfig(connect="udpin:127.0.0.1:0", design=str(folder),
+                            controller="python", mission="hover"))
+    b.sup.timeouts = phase_timeouts(b.config, b.mission.duration)
+    yield b
+    b.port.close()
+
+
+def _feed(b: Bridge, now: float, altitude: float, armed: bool = True) -> None:
+    """One HEARTBEAT (armed, OFFBOARD), SYS_STATUS, LOCAL_POSITION_NED and ATTITUDE."""
+    mav = mavlink.MAVLink(_Sink(), srcSystem=1, srcComponent=1)
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+        mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    ms = int(now * 1000)
+    msgs = [mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
+                                              mavlink.MAV_AUTOPILOT_PX4, base, 6 << 16,
+                                              mavlink.MAV_STATE_ACTIVE, 3),
+            mav.local_position_ned_encode(ms, 0.0, 0.0, -altitude, 0.0, 0.0, 0.0),
+            mav.attitude_encode(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)]
+    for m in msgs:
+        b.telemetry.update(m, now)
+        if m.get_type() == "LOCAL_POSITION_NED":
+            b.state_map.observe(m, b.telemetry.attitude.msg if b.telemetry.attitude else None)
+
+
+def _start(b: Bridge, phase: Phase, now: float) -> None:
+    b.sup.phase, b.sup.t0, b.sup.resume, b.sup.result = phase, now, Phase.MISSION, None
+    b.scratch = type(b.scratch)(entered_n=b.telemetry.received)
+    b.handover = type(b.handover)(engaged=False, mission_t0=now)
+    b.watch.believe(VehicleReport(armed=True, offboard=True))
+    b.commander.cancel()
+
+
+@pytest.mark.parametrize("phase", list(Phase), ids=lambda p: p.name)
+def test_every_event_in_every_phase_is_handled(bridge, phase):
+    """Dispatch each event in ``phase``: the phase entered is the table's, the result is the
+    table's, and the next setpoint (with and without a state) is finite, in U, and never an
+    open-loop setpoint in YIELDED."""
+    b = bridge
+    roll_max = float(np.max(b.art.U.support(np.array([[1.0, 0.0], [-1.0, 0.0]]))))
+    for i, event in enumerate(Event):
+        now = 100.0 + 10.0 * i
+        _feed(b, now, altitude=b.hover_altitude)
+        _start(b, phase, now)
+        row = TABLE[phase, event]
+        b._dispatch(event, now + 0.01, "test")
+        expected = phase if row.next is None else Phase.MISSION if row.next == RESUME \
+            else row.next
+        assert b.phase is expected, (phase, event)
+        if row.result is not None:
+            assert b.result == row.result, (phase, event)
+        if b.phase in TERMINAL:
+            continue
+        for with_state in (True, False):
+            b.row = {}
+            st = b._state(now + 0.02) if with_state else None
+            assert (st is not None) == with_state
+            before = b.phase
+            sp = b._handle(now + 0.02, st)
+            if before is Phase.YIELDED and not with_state:
+                assert sp is None, (phase, event)
+            if sp is None:
+                continue
+            values = np.array([sp.roll, sp.pitch, sp.yaw, sp.throttle])
+            assert np.all(np.isfinite(values)), (phase, event, sp)
+            limit = roll_max if b.row.get("apc") else b.guide.max_tilt    # APC's U, or the hold's
+            assert abs(sp.roll) <= limit + 1e-9, (phase, event, sp)
+            assert 0.0 <= sp.throttle <= 1.0, (phase, event, sp)
+            _start(b, expected, now)                       # again from the entered phase
