@@ -281,13 +281,13 @@ class UdpPort:
     def receive(self, timeout: float) -> list:
         """Wait up to ``timeout`` s for data, then return the autopilot's messages pending.
 
-        Datagrams are read until the socket is empty or the ``timeout`` (at least 2 ms) is
-        used up, checked after each datagram: a flood delays the caller by one datagram at
-        most. When the time is up after a flood (>= 256 datagrams in this call; telemetry is
+        Datagrams are read until the socket is empty or the ``timeout`` is used up, checked
+        after each datagram (so at least one is read): a flood delays the caller by one
+        datagram at most. When the time is up after a flood (>= 256 datagrams in this call; telemetry is
         about 7 per step), what is still pending is dropped unread for at most 1 ms
         (``over_budget``), so a backlog cannot grow from step to step and delay the state.
         """
-        deadline = time.monotonic() + max(0.0, timeout, 0.002)
+        deadline = time.monotonic() + max(0.0, timeout)
         try:
             readable, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
         except (OSError, ValueError):

@@ -42,8 +42,8 @@ blobs = [os.urandom(1400) if kind == "random-1400" else
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 t0 = time.perf_counter()
 for i in range(count):
-    while time.perf_counter() - t0 < i / rate:
-        pass
+    if i % 64 == 0:                     # paced in bursts of 64: the flooder sleeps between
+        time.sleep(max(0.0, t0 + i / rate - time.perf_counter()))
     try:
         s.sendto(blobs[i % 512], ("127.0.0.1", port))
     except OSError:
