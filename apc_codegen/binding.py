@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ApcError
+from .errors import ApcError, UsageError, describe
 
 __all__ = ["build", "GeneratedController", "BuildError", "write_trajectory"]
 
@@ -90,13 +90,18 @@ class GeneratedController:
         self.design = json.loads((folder / "design.json").read_text())
         lib_path = folder / "libapc.so"
         if not lib_path.exists():
+            if not (folder / "Makefile").is_file():
+                raise UsageError(describe(str(folder), "not a generated controller folder",
+                                          "no libapc.so and no Makefile", "the --out folder "
+                                          "of apc codegen (or --controller python)"))
             build(folder)
         self._copy = Path(tempfile.mkdtemp(prefix="apc_lib_")) / "libapc.so"
         shutil.copy(lib_path, self._copy)
         self.lib = ctypes.CDLL(str(self._copy))
         self.lib.apc_design_hash.restype = ctypes.c_char_p
         if self.lib.apc_design_hash().decode() != self.design["hash"]:
-            raise ApcError(f"{lib_path} was built from another design than {folder}/design.json")
+            raise UsageError(f"{lib_path} was built from another design than "
+                             f"{folder}/design.json (run apc codegen again)")
         dims = self.design["dims"]
         self.nx, self.nu, self.nd, self.ny = dims["n"], dims["m"], dims["nd"], dims["p"]
         self.real = ctypes.c_double if self.lib.apc_float_size() == 8 else ctypes.c_float

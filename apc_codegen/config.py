@@ -203,8 +203,7 @@ class _Reader:
             i = int(np.flatnonzero(b < 0)[0])
             self.fail(key, f"does not contain the origin: row {i} has b = {b[i]:g} < 0")
         P = Polytope.from_halfspaces(A, b)
-        h = P.support_lp(np.vstack([np.eye(dim), -np.eye(dim)]))
-        if not np.all(np.isfinite(h)):
+        if not _positively_spanning(P.A):
             self.fail(key, "is unbounded (a C-set must be a bounded polytope)")
         return P
 
@@ -215,6 +214,21 @@ class _Reader:
             return check_number(val, kind, lo, hi, open_interval)
         except ValueError as exc:
             self.fail(key, str(exc))
+
+
+def _positively_spanning(A: np.ndarray) -> bool:
+    """The rows of ``A`` positively span R^n, i.e. ``{x | A x <= b}`` is bounded for every b.
+
+    They do iff they span R^n and some strictly positive combination of them is zero: one LP
+    (λ >= 1, Aᵀλ = 0) and a rank, instead of 2n support LPs.
+    """
+    from scipy.optimize import linprog
+    m, n = A.shape
+    if m <= n or np.linalg.matrix_rank(A) < n:
+        return False
+    res = linprog(np.zeros(m), A_eq=A.T, b_eq=np.zeros(n), bounds=(1.0, None),
+                  method="highs")
+    return res.status == 0
 
 
 def check_number(val, kind=float, lo=None, hi=None, open_interval: bool = False):

@@ -139,6 +139,10 @@ def check_flags(args, parser) -> None:
         if dest not in spelled or callable(value):
             continue
         flag = spelled[dest]
+        for text in (value if isinstance(value, (list, tuple)) else [value]):
+            if isinstance(text, str) and "\x00" in text:
+                raise UsageError(describe(flag, "contains a NUL byte", text,
+                                          "a path or value without NUL"))
         for v in _values(value):
             if isinstance(v, float) and not math.isfinite(v):
                 raise UsageError(describe(flag, "not a finite number", v,

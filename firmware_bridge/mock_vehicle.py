@@ -1106,6 +1106,7 @@ def cmd_mock_vehicle(args) -> int:
         vehicle.close()
         if record is not None:
             try:
+                record.parent.mkdir(parents=True, exist_ok=True)
                 vehicle.save_record(record)
             except OSError as exc:
                 print(f"mock vehicle: error: --record: cannot write {record} "
