@@ -108,7 +108,7 @@ class GeneratedController:
         self.dtype = np.float64 if self.real is ctypes.c_double else np.float32
         self.Info = _info_struct(self.real, self.nx, self.nu, self.nd, self.ny)
         if ctypes.sizeof(self.Info) != self.lib.apc_info_size():
-            raise ApcError(f"{lib_path} is a stale build (its apc_info_t differs from this "
+            raise UsageError(f"{lib_path} is a stale build (its apc_info_t differs from this "
                            "apc's): regenerate it with `apc codegen`")
         self.state = ctypes.create_string_buffer(self.lib.apc_state_size())
         self.reset(z0)

@@ -24,12 +24,14 @@ from .validate import check_flags, check_out_dir
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
 
 #: Exit codes of every command (the README's table).
-EXIT_CODES = {0: "success", 1: "apc replay: the regression did not reproduce the setpoints",
+EXIT_CODES = {0: "success",
+              1: "replay did not reproduce the setpoints / a campaign run left X or U",
               2: "bad input: design file, artifact, flag, path, mission file or log",
               3: "the design does not certify", 4: "numerical failure or internal error",
-              5: "apc bridge: landed after a failsafe, autopilot landed, or yielded",
-              6: "apc bridge: failed or aborted",
-              7: "apc bridge: vehicle lost (telemetry timed out)",
+              5: "bridge: landed after a failsafe, autopilot landed, or yielded",
+              6: "bridge: failed or aborted",
+              7: "bridge: vehicle lost (telemetry timed out)",
+              8: "campaign, sweep: the Dask cluster cannot be reached",
               130: "interrupted (Ctrl-C)"}
 
 

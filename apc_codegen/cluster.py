@@ -25,9 +25,9 @@ CONNECT_TIMEOUT = 30
 
 
 class ClusterError(ApcError):
-    """The Dask cluster cannot be reached or has no workers."""
+    """The Dask cluster cannot be reached or has no workers (exit 8: README, "Exit codes")."""
 
-    exit_code = 5
+    exit_code = 8
 
 
 @contextmanager
