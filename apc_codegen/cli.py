@@ -19,7 +19,7 @@ from pathlib import Path
 from .config import load_design_file
 from .design import Design, build_design
 from .errors import ApcError, CertificationError, UsageError, describe
-from .validate import check_flags, check_out_dir
+from .validate import OneLineArgumentParser, check_flags, check_out_dir
 
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
 
@@ -35,11 +35,7 @@ EXIT_CODES = {0: "success",
               130: "interrupted (Ctrl-C)"}
 
 
-class ApcArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line errors (``apc design: error: ... (see apc design --help)``)."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+ApcArgumentParser = OneLineArgumentParser
 
 
 def _fmt_status(ok: bool | None) -> str:

@@ -6,6 +6,7 @@ Every failure is a :class:`~apc_codegen.errors.UsageError` (exit 2) with the one
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import tempfile
@@ -13,7 +14,15 @@ from pathlib import Path
 
 from .errors import UsageError, describe
 
-__all__ = ["check_out_dir", "check_out_file", "check_flags", "FLAG_RANGES"]
+__all__ = ["check_out_dir", "check_out_file", "check_flags", "FLAG_RANGES",
+           "OneLineArgumentParser"]
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors (``apc design: error: ... (see apc design --help)``)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _first_existing(path: Path) -> Path:

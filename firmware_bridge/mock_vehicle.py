@@ -74,6 +74,8 @@ FORCE_DISARM_MAGIC = 21196
 _EPS = 1e-9
 #: Most simulated time [s] integrated in one pass of the real-time loop.
 _MAX_SIM_STEP = 0.25
+#: Wall-clock lag [s] beyond which the real-time clock stops catching up.
+_MAX_LAG_S = 1.0
 _SIGNING_EPOCH = 1420070400          # MAVLink signing timestamps count 10 us from 2015-01-01
 
 _ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -552,10 +554,11 @@ class MockVehicle:
                 self.poll(0.05)
             else:
                 with self._lock:
-                    # Behind by more than _MAX_SIM_STEP (a speed factor beyond what the
-                    # machine integrates): catch up in chunks for at most 50 ms of wall time,
-                    # then let the clock fall behind, so the socket is still polled and
-                    # --duration and the stop event are honoured.
+                    # Behind by more than _MAX_SIM_STEP: catch up in chunks for at most
+                    # 50 ms of wall time per pass, so the socket is still polled and
+                    # --duration and the stop event are honoured. More than _MAX_LAG_S of
+                    # wall time behind (a speed factor beyond what the machine integrates),
+                    # the clock gives up catching up and goes on from the present state.
                     target = self._sim_now()
                     if target - self.t <= _MAX_SIM_STEP:
                         self._advance_to(target)
@@ -564,7 +567,7 @@ class MockVehicle:
                         budget = time.monotonic() + 0.05
                         while self.t < target - _EPS and time.monotonic() < budget:
                             self._advance_to(min(target, self.t + _MAX_SIM_STEP))
-                        if self.t < target - _EPS:
+                        if (target - self.t) / self.config.speed_factor > _MAX_LAG_S:
                             self._sim0, self._wall0 = self.t, time.monotonic()
                         wait = 0.0
                 self.poll(min(max(wait, 0.0), 0.02))
@@ -980,8 +983,9 @@ _DESCRIPTION = "Mocked PX4 quadrotor speaking MAVLink 2 over UDP (loopback only)
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m firmware_bridge.mock_vehicle",
-                                description=_DESCRIPTION)
+    from apc_codegen.validate import OneLineArgumentParser
+    p = OneLineArgumentParser(prog="python -m firmware_bridge.mock_vehicle",
+                              description=_DESCRIPTION)
     _add_arguments(p)
     return p
 

@@ -479,8 +479,9 @@ def cmd_replay(args) -> int:
 
 def main(argv=None) -> int:
     """``python -m firmware_bridge.replay``: the ``apc replay`` command on its own."""
-    p = argparse.ArgumentParser(prog="python -m firmware_bridge.replay",
-                                description=__doc__.splitlines()[0])
+    from apc_codegen.validate import OneLineArgumentParser
+    p = OneLineArgumentParser(prog="python -m firmware_bridge.replay",
+                              description=__doc__.splitlines()[0])
     _add_arguments(p)
     return cmd_replay(p.parse_args(argv))
 
