@@ -124,7 +124,7 @@ class _Reader:
         for want, got, what in zip(shape, M.shape, ("rows", "columns")):
             if want is not None and want != got:
                 self.fail(key, f"has {got} {what}, expected {want} "
-                          f"(shape {M.shape[0]}x{M.shape[1]}, expected "
+                          f"(got shape {M.shape[0]}x{M.shape[1]}, want "
                           f"{shape[0] or '?'}x{shape[1] or '?'})")
         return M
 
@@ -172,7 +172,7 @@ class _Reader:
             unknown = sorted(set(table) - allowed)
             if unknown:
                 self.fail(key or "(top level)", f"unknown key {unknown[0]!r} "
-                          f"(expected one of {sorted(allowed)})")
+                          f"(got {unknown[0]!r}, want one of {sorted(allowed)})")
 
     def polytope(self, key: str, dim: int) -> Polytope:
         """A C-set given as a box (``lower``, ``upper``) or as ``A x <= b``."""
@@ -185,26 +185,31 @@ class _Reader:
             hi = self._numbers(key + ".upper", self.get(key + ".upper"), 1)
             for k, v in ((".lower", lo), (".upper", hi)):
                 if v.size != dim:
-                    self.fail(key + k, f"has {v.size} entries, expected {dim}")
+                    self.fail(key + k, f"has {v.size} entries, expected {dim} (got {v.size}, "
+                              f"want {dim})")
             bad = np.flatnonzero((lo > 0) | (hi < 0))
             if bad.size:
                 i = int(bad[0])
-                self.fail(key, f"does not contain the origin: coordinate {i} ranges over "
-                          f"[{lo[i]:g}, {hi[i]:g}] (express it relative to an operating point)")
+                self.fail(key, f"does not contain the origin: coordinate {i} (got "
+                          f"[{lo[i]:g}, {hi[i]:g}], want lower <= 0 <= upper: express it "
+                          "relative to an operating point)")
             if np.any(hi <= lo):
                 i = int(np.flatnonzero(hi <= lo)[0])
-                self.fail(key, f"coordinate {i} has upper {hi[i]:g} <= lower {lo[i]:g}")
+                self.fail(key, f"coordinate {i} is empty (got upper {hi[i]:g} <= lower "
+                          f"{lo[i]:g}, want upper > lower)")
             return Polytope.box(lo, hi)
         A = self.matrix(key + ".A", (None, dim))
         b = self._numbers(key + ".b", self.get(key + ".b"), 1)
         if b.size != A.shape[0]:
-            self.fail(key + ".b", f"has {b.size} entries, expected {A.shape[0]} (rows of A)")
+            self.fail(key + ".b", f"has {b.size} entries, expected {A.shape[0]} (got {b.size}, "
+                      f"want one per row of A: {A.shape[0]})")
         if np.any(b < 0):
             i = int(np.flatnonzero(b < 0)[0])
-            self.fail(key, f"does not contain the origin: row {i} has b = {b[i]:g} < 0")
+            self.fail(key, f"does not contain the origin: row {i} (got b = {b[i]:g}, want "
+                      "b >= 0)")
         P = Polytope.from_halfspaces(A, b)
         if not _positively_spanning(P.A):
-            self.fail(key, "is unbounded (a C-set must be a bounded polytope)")
+            self.fail(key, "is unbounded (want a bounded polytope: a C-set)")
         return P
 
     def number(self, key: str, default: Any = ..., kind=float, lo=None, hi=None,
@@ -310,13 +315,14 @@ def check_vehicle_table(table, where: str) -> dict:
 
 def _positive_definite(r: _Reader, key: str, M: np.ndarray, semi: bool = False):
     if not np.allclose(M, M.T, atol=1e-12 * max(1.0, np.abs(M).max())):
-        r.fail(key, "is not symmetric")
+        r.fail(key, "is not symmetric (want M = Mᵀ)")
     try:
         lo = float(np.min(np.linalg.eigvalsh(M)))
     except np.linalg.LinAlgError:
         raise NumericalError(f"{r.source}: {key}: the eigenvalues did not converge") from None
     if lo < 0 or (lo == 0 and not semi):
-        r.fail(key, f"is not positive definite (smallest eigenvalue {lo:.3g})")
+        r.fail(key, f"is not positive {'semi' if semi else ''}definite (got smallest "
+               f"eigenvalue {lo:.3g}, want {'>=' if semi else '>'} 0)")
 
 
 #: Known keys per table; [vehicle], [codegen] and other tables pass through to later stages.
@@ -347,7 +353,7 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
     A = r.matrix("model.A", (None, None))
     n = A.shape[0]
     if A.shape[1] != n:
-        r.fail("model.A", f"must be square, got {A.shape[0]}x{A.shape[1]}")
+        r.fail("model.A", f"must be square (got {A.shape[0]}x{A.shape[1]}, want n x n)")
     B = r.matrix("model.B", (n, None))
     m = B.shape[1]
     Bd = r.matrix("model.Bd", (n, None))
@@ -380,12 +386,14 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
         val = r.get("gains." + key, "dare")
         if isinstance(val, str):
             if val != "dare":
-                r.fail("gains." + key, f'expected a matrix or "dare", got {short_repr(val)}')
+                r.fail("gains." + key, f'expected a matrix or "dare" (got {short_repr(val)}, '
+                       'want a matrix or "dare")')
             spec[key] = None
         else:
             spec[key] = r.matrix("gains." + key, (n, n) if key == "P" else (m, n))
     if (spec["P"] is None) != (spec["K_bar"] is None):
-        r.fail("gains", 'give both P and K_bar, or let both be "dare"')
+        r.fail("gains", 'give both P and K_bar, or let both be "dare" (got one of them, want '
+               'both or neither)')
     if spec["P"] is not None:
         _positive_definite(r, "gains.P", spec["P"])
     spec["extra"] = {k: v for k, v in data.items()

@@ -38,7 +38,7 @@ def edit(old, new):
           "D2 = { A = [[1.0, 0.0], [-1.0, 0.0]], b = [0.1, 0.1] }"),
      r"constraints\.D2: is unbounded"),
     (edit("Q  = { diag = [1.0, 1.0] }", "Q  = { diag = [1.0, -1.0] }"),
-     r"weights\.Q: is not positive definite"),
+     r"weights\.Q: is not positive semidefinite \(got smallest eigenvalue -1, want >= 0\)"),
     (edit("lambda = 0.99", "lambda = 1.0"), r"horizon\.lambda: out of range \(got 1, want a number in \(0, 1\)\)"),
     (edit('P = "dare"', 'P = "riccati"'), r'gains\.P: expected a matrix or "dare"'),
     (edit("\nN = 3\n", "\nN = 3\nlamda = 0.9\n"), r"horizon: unknown key 'lamda'"),
