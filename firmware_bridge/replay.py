@@ -345,6 +345,9 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     ctrl.art.require_ts("apc replay")
     try:
         StateConfig.from_artifact(ctrl.art)
+        if ctrl.art.p != 2:
+            raise ValueError(f"its output has {ctrl.art.p} entries, the references of a flight "
+                             "are (p_y, altitude)")
     except ValueError as exc:
         ctrl.close()
         raise UsageError(describe(f"--design {design}", "not a vehicle design the log can be "
