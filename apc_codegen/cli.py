@@ -153,8 +153,14 @@ def cmd_codegen(args) -> int:
         raise CertificationError(f"design {art.name!r} does not certify; no code is generated "
                                  "for it (run `apc design` for the failing condition)")
     out = out_of(art.name)
-    files = generate(art, out, float_type="float" if args.float else None, backend=args.backend)
+    files = generate(art, out, target=args.target, float_type="float" if args.float else None,
+                     backend=args.backend)
     print(f"apc codegen {art.name}: {len(files)} files in {out} (hash {art.hash[:12]})")
+    if args.target != "host":
+        if not args.no_build:
+            from .targets import build_target
+            print(f"  built {build_target(out)} and {out / 'minimal.elf'} for {args.target}")
+        return 0
     if not args.no_build:
         lib = build(out)
         print(f"  built {lib}, {out / 'libapc.a'} and {out / 'bench'}")
@@ -165,7 +171,11 @@ def cmd_bench(args) -> int:
     from .bench import bench
     if args.out:
         check_out_dir(args.out)
-    result = bench(args.generated, steps=args.steps, with_peers=args.peers, out_dir=args.out,
+    from .targets import is_target_folder
+    if is_target_folder(args.generated):
+        return _bench_target(args)
+    steps = 10000 if args.steps is None else args.steps
+    result = bench(args.generated, steps=steps, with_peers=args.peers, out_dir=args.out,
                    repeats=args.repeats)
     if args.json:
         print(json.dumps(result, indent=1))
@@ -186,6 +196,30 @@ def cmd_bench(args) -> int:
             print(f"  step / DAQP's own solve time: {ratio['median']:.2f}x (median of "
                   + ", ".join(f"{r:.2f}" for r in ratio["rounds"]) + ")")
         print(f"  figures: {', '.join(result['figures'])}")
+    return 0
+
+
+def _bench_target(args) -> int:
+    from .targets import bench_target
+    steps = 2000 if args.steps is None else args.steps
+    result = bench_target(args.generated, steps=steps, out_dir=args.out)
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    print(f"apc bench {result['design']} on {result['target']} ({result['float_type']}, QEMU "
+          f"{result['qemu']['machine']}), {result['steps']} steps")
+    for module, st in result["modules"].items():
+        print(f"  {module:<11} instructions p50 {st['instructions_p50']:>9,}  p99 "
+              f"{st['instructions_p99']:>9,}  max {st['instructions_max']:>10,}")
+    print(f"  flash {result['flash_bytes']:,} B, RAM {result['ram_bytes']:,} B (data + bss + "
+          f"peak stack), heap {result['heap_bytes']} B")
+    print(f"  capped steps {result['capped_steps']} (caps {result['iteration_caps']}); worst step "
+          f"{result['worst_step_instructions']['with_cap']:,} instructions with the caps, "
+          f"{result['worst_step_instructions']['without_cap']:,} without")
+    print(f"  host_identical {result['host_identical']}, max |du| vs double "
+          f"{result['max_abs_du_vs_double']:.3g}, violations {result['violations']}, "
+          f"fallbacks {result['fallback_steps']}")
+    print(f"  figures: {', '.join(result['figures'])}")
     return 0
 
 
@@ -220,13 +254,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--float", action="store_true", help="single precision (default double)")
     c.add_argument("--backend", choices=("osqp", "daqp"), default=None,
                    help="QP solver of the C code (default: the design's [codegen] backend)")
+    c.add_argument("--target", choices=("host", "cortex-m4f", "cortex-m7"), default="host",
+                   help="where the C runs: this machine (default), or an MCU (freestanding, "
+                        "static, float on cortex-m4f, double on cortex-m7; docs/embedded.md)")
     c.add_argument("--no-build", action="store_true", help="emit only, do not run make")
     c.add_argument("--force", action="store_true", help="emit code for an uncertified design")
     c.set_defaults(func=cmd_codegen)
 
     b = sub.add_parser("bench", help="time each module of the generated C (paper Fig. 15)")
     b.add_argument("generated", help="a generated controller folder, e.g. generated/drone")
-    b.add_argument("--steps", type=int, default=10000, help="length of the replayed trajectory")
+    b.add_argument("--steps", type=int, default=None, help="length of the replayed trajectory "
+                   "(default 10000; a --target folder: 2000, run under QEMU)")
     b.add_argument("--repeats", type=int, default=3, help="replays (the first one warms up)")
     b.add_argument("--peers", action="store_true", help="also solve the QPs with other solvers")
     b.add_argument("--out", help="folder for bench.json and histogram.png")

@@ -115,9 +115,20 @@ def template_dir() -> Path:
     raise FileNotFoundError("templates/ not found next to apc_codegen")
 
 
-def generate(art: Artifact, out_dir: str | Path, **override) -> list[Path]:
-    """Emit the C controller of ``art`` into ``out_dir``; returns the files written."""
+def generate(art: Artifact, out_dir: str | Path, target: str = "host",
+             **override) -> list[Path]:
+    """Emit the C controller of ``art`` into ``out_dir``; returns the files written.
+
+    ``target``: ``"host"`` (this machine, the default) or an MCU of
+    :data:`apc_codegen.targets.TARGETS` (freestanding, static, for arm-none-eabi-gcc).
+    """
     check_name(art.name, "design name")              # before anything is written
+    if target != "host":
+        from .targets import TARGETS, generate_target
+        if target not in TARGETS:
+            raise DesignFileError(f"--target {target!r}: expected one of "
+                                  f"{['host', *TARGETS]}")
+        return generate_target(art, out_dir, target, **override)
     opts = CodegenOptions.from_artifact(art, **override)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -268,7 +279,7 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
         raise DesignFileError(f"design {art.name}: hash: not a SHA-256 digest")
     return {
         "name": art.name, "hash": art.hash, "osqp_version": osqp.__version__,
-        "daqp_version": DAQP_VERSION, "backend": opts.backend,
+        "daqp_version": DAQP_VERSION, "backend": opts.backend, "target": "host",
         "float_type": opts.float_type, "backoff": repr(float(opts.backoff)),
         "accept_tol": repr(float(opts.accept_tol)),
         "nx": art.n, "nu": art.m, "nd": art.nd, "ny": art.p, "N": art.N,
