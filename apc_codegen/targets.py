@@ -97,9 +97,12 @@ TARGETS = {
 #: design's three QPs, without caps): a QP of n variables and m rows costs about
 #: a0 + b0 n m (the update of the LDP's vectors and the check) plus a + b n m per iteration
 #: (the feasibility scan over the rows dominates); the rest of a step (observer, control law)
-#: costs about `rest`.
+#: costs about `rest`. These are averages; an iteration that removes constraints or refines
+#: costs more, so the caps count each iteration `margin` times (the worst capped steps under
+#: QEMU then stay within the budget).
 COST = {"cortex-m4f": {"solve": (2200.0, 18.1), "iter": (480.0, 5.1), "rest": 4000.0},
-        "cortex-m7": {"solve": (1600.0, 16.0), "iter": (510.0, 3.9), "rest": 4000.0}}
+        "cortex-m7": {"solve": (1600.0, 16.0), "iter": (510.0, 3.9), "rest": 4000.0},
+        "margin": 1.25}
 
 
 def iteration_caps(qps, target: Target) -> list[int]:
@@ -118,7 +121,8 @@ def iteration_caps(qps, target: Target) -> list[int]:
         nm = q.n_var * q.n_con
         left -= a0 + b0 * nm + (small[k] * (a + b * nm) if k < 2 else 0.0)
     pn = qps[2]
-    return small + [max(1, int(left // (a + b * pn.n_var * pn.n_con)))]
+    per_iter = COST["margin"] * (a + b * pn.n_var * pn.n_con)
+    return small + [max(1, int(left // per_iter))]
 
 
 def generate_target(art, out_dir, target: str, **override) -> list[Path]:
@@ -350,6 +354,7 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
     x_ref, x_tgt = sc.x0.astype(float).copy(), sc.x0.astype(float).copy()
     rec = {"x": [], "r": []}
     du, viol, worst, fallbacks = 0.0, 0, 0.0, 0
+    du_before, first_fallback = 0.0, None
     for k in range(steps):
         u_ref, _ = ref.step(x_ref, sc.r[k])
         u_tgt, info = tgt.step(x_tgt, sc.r[k])
@@ -361,13 +366,18 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
         worst = max(worst, v)
         viol += v > 1e-6
         fallbacks += info["fallback"]
+        if info["fallback"] and first_fallback is None:
+            first_fallback = k
+        if first_fallback is None:
+            du_before = du
         x_ref = art.A @ x_ref + art.B @ u_ref + art.Bd @ sc.d[k]
         x_tgt = art.A @ x_tgt + art.B @ u_tgt + art.Bd @ sc.d[k]
     ref.close()
     tgt.close()
     return {"z0": sc.z0, "x": np.array(rec["x"]), "r": np.array(rec["r"]),
             "max_abs_du_vs_double": du, "violations": int(viol),
-            "max_constraint_violation": worst, "fallback_steps": int(fallbacks)}
+            "max_constraint_violation": worst, "fallback_steps": int(fallbacks),
+            "max_abs_du_vs_double_before_fallback": du_before, "first_fallback_step": first_fallback}
 
 
 def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | None = None,
@@ -434,6 +444,10 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
         "budget_instructions": round(tgt.budget_us * tgt.clock_mhz),
         "host_identical": bool(identical),
         "max_abs_du_vs_double": loop["max_abs_du_vs_double"],
+        # Until the first fallback (A.1) of the target's loop: afterwards the two closed loops
+        # follow different, both certified, trajectories.
+        "max_abs_du_vs_double_before_fallback": loop["max_abs_du_vs_double_before_fallback"],
+        "first_fallback_step": loop["first_fallback_step"],
         "violations": loop["violations"],
         "max_constraint_violation": loop["max_constraint_violation"],
         "fallback_steps": loop["fallback_steps"],
