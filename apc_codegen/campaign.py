@@ -51,7 +51,7 @@ __all__ = ["KINDS", "CONTROLLERS", "VIOLATION_TOL", "ESTIMATE_ERROR", "CampaignQ
 
 #: Disturbance kinds, in the order of the ``kind`` codes of ``runs.npz``.
 KINDS = ("adversarial", "drift", "constant")
-CONTROLLERS = ("apc", "conventional")
+CONTROLLERS = ("apc", "conventional", "tracking-offset-free")
 #: A state or input counts as a violation when it leaves X or U by more than this.
 VIOLATION_TOL = 1e-9
 #: ``d̂(0) - d(0)`` reaches this many times D_1's extent in each coordinate.
@@ -207,7 +207,7 @@ class _CStepper:
 
 
 class _PyStepper:
-    """A Python controller (``apc`` reference or ``conventional``), new for every run."""
+    """A Python controller (``apc`` reference or a baseline), new for every run."""
 
     def __init__(self, art: Artifact, name: str):
         self.art, self.name, self.ctrl = art, name, None
@@ -217,7 +217,8 @@ class _PyStepper:
 
     def step(self, x: np.ndarray, r: np.ndarray):
         info = self.ctrl.step(x, r)
-        return info.u, info.status.get("p_n", info.status.get("mpc")) != "solved", info.fallback
+        status = str(info.status.get("p_n", info.status.get("mpc")))
+        return info.u, not status.startswith("solved"), info.fallback
 
 
 def _closed_loop(art: Artifact, sc: Scenario, stepper) -> tuple:
@@ -387,8 +388,10 @@ def campaign(design, runs: int = 1000, steps: int = 300, seed: int = 0,
         Number of runs and steps per run.
     seed : int
         Run ``i`` draws from ``np.random.default_rng([seed, i])``.
-    controller : {"apc", "conventional"}
-        APC (Algorithm 1) or the conventional offset-free MPC (Python only).
+    controller : {"apc", "conventional", "tracking-offset-free"}
+        APC (Algorithm 1), the conventional offset-free MPC with the strict target, or its
+        tracking variant (the baselines in Python only; see
+        :class:`apc_codegen.controller.ConventionalController`).
     backend : {"daqp", "osqp"}
         QP backend of the generated C (APC without ``use_python_reference``).
     use_python_reference : bool
@@ -482,7 +485,8 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0,
                    help="run i draws from default_rng([seed, i]) (0)")
     p.add_argument("--controller", choices=CONTROLLERS, default="apc",
-                   help="APC or the conventional offset-free MPC (Python) (apc)")
+                   help="APC, or a baseline in Python: conventional (strict target) or "
+                        "tracking-offset-free (apc)")
     p.add_argument("--backend", choices=("daqp", "osqp"), default="daqp",
                    help="QP backend of the generated C controller")
     p.add_argument("--python", action="store_true",

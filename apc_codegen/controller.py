@@ -48,6 +48,7 @@ class OsqpSolver:
 
     def __init__(self, qp: Q.ParametricQP, **settings):
         self.qp = qp
+        self._empty_rows = np.asarray(abs(qp.A).sum(axis=1)).ravel() == 0
         q, l, u = qp.vectors(np.zeros(qp.n_theta))
         self.solver = osqp.OSQP()
         self.solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u,
@@ -55,6 +56,10 @@ class OsqpSolver:
 
     def solve(self, theta: np.ndarray, warm: np.ndarray | None = None) -> QpResult:
         q, l, u = self.qp.vectors(theta)
+        if self._bounds_contradict(l, u):
+            # OSQP refuses such an update and would solve the previous data instead.
+            return QpResult(None, "primal infeasible (bounds)", False, 0)
+        l = np.minimum(l, u)                 # (rounding on a row whose l and u meet)
         self.solver.update(q=q, l=l, u=u)
         if warm is not None:
             self.solver.warm_start(x=warm)
@@ -68,6 +73,13 @@ class OsqpSolver:
                                 int(res.info.iter), float(res.info.run_time))
         return QpResult(res.x.copy() if solved else None, res.info.status, bool(solved),
                         int(res.info.iter), float(res.info.run_time))
+
+
+    def _bounds_contradict(self, l: np.ndarray, u: np.ndarray) -> bool:
+        """l > u on a row, or a row without decision variables (a baseline's target rows
+        depend on θ only) that θ violates: infeasible before any iteration."""
+        tol, empty = 1e-9, self._empty_rows
+        return bool(np.any(l > u + tol) or np.any(l[empty] > tol) or np.any(u[empty] < -tol))
 
 
 def solve_with_qpsolvers(qp: Q.ParametricQP, theta: np.ndarray, solver: str = "daqp",
@@ -180,16 +192,22 @@ class ApcController:
 
 
 class ConventionalController:
-    """Conventional offset-free tube MPC (Fig. 2b): d̂ in the model and the steady equality.
+    """Offset-free tube MPC with d̂ in the model (Fig. 2b): the paper's baseline and its peer.
 
-    It shares P_N's tube, sets and control law (12); see :func:`apc_codegen.qp.conventional_mpc`.
-    An infeasible step applies the shifted previous solution (or u = 0 before any solution);
-    the input is saturated to U like APC's (a real actuator's input cannot leave U either).
+    ``strict=True`` (``conventional``): the classical steady target with y_s = r as an
+    equality (:func:`apc_codegen.qp.conventional_mpc`); ``strict=False``
+    (``tracking-offset-free``): y_s free at a cost (:func:`~apc_codegen.qp.tracking_offset_free_mpc`).
+    Both share P_N's tube, sets and control law (12).
+
+    What an infeasible step does: the shifted previous solution (A.1) at the previous θ, so
+    the plan of the last feasible step goes on, or u = 0 before any feasible step; the input
+    is saturated to U like APC's (a real actuator's input cannot leave U either). Violations
+    that follow are this controller's, reported as its own.
     """
 
-    def __init__(self, art: Artifact, z0=None, **settings):
+    def __init__(self, art: Artifact, z0=None, strict: bool = True, **settings):
         self.art = art
-        self.qps = {"mpc": Q.conventional_mpc(art)}
+        self.qps = {"mpc": Q.conventional_mpc(art) if strict else Q.tracking_offset_free_mpc(art)}
         self.solver = OsqpSolver(self.qps["mpc"], **settings)
         self.saturation = InputSaturation(art.U)
         self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
@@ -222,15 +240,16 @@ class ConventionalController:
                         saturated=saturated, input_excess=excess)
 
 
-CONTROLLERS = ("apc", "conventional", "zero-estimate")
+CONTROLLERS = ("apc", "conventional", "tracking-offset-free", "zero-estimate")
 
 
 def make_controller(name: str, art: Artifact, z0=None, **settings):
-    """Controller by name: ``apc``, ``conventional`` or ``zero-estimate``."""
+    """Controller by name: ``apc``, ``conventional`` (strict target),
+    ``tracking-offset-free`` or ``zero-estimate``."""
     if name == "apc":
         return ApcController(art, z0, **settings)
     if name == "zero-estimate":
         return ApcController(art, z0, zero_estimate=True, **settings)
-    if name == "conventional":
-        return ConventionalController(art, z0, **settings)
+    if name in ("conventional", "tracking-offset-free"):
+        return ConventionalController(art, z0, strict=name == "conventional", **settings)
     raise ValueError(name)

@@ -23,7 +23,7 @@ from . import sets as S
 from .config import DesignSpec, Dimensions, _Reader, check_name, parse_design, read_text_file
 from .errors import DesignFileError, NumericalError, describe, short_repr
 from .gains import Gains, compute_gains
-from .invariance import invariance_margin
+from .invariance import excess_max, invariance_margin
 from .polytope import LP_TOL, Polytope
 
 __all__ = ["Channel", "SetCheck", "Design", "Artifact", "build_design", "find_channels",
@@ -178,10 +178,19 @@ class Design:
             "assumption7": {"holds": a7.holds, "margin": a7.margin, "scale": a7.scale,
                             "worst_vertex": a7.worst_vertex},
             "assumption17": g.assumption17,
-            "sets": self.set_status(),
+            "sets": self._sets_summary(),
             "verified": self.verified,
             "failures": self.failures,
         }
+
+    def _sets_summary(self) -> dict:
+        """:meth:`set_status`, with S_K's largest excess over Raković's outer approximation
+        in any direction (a fraction; per channel and the largest)."""
+        out = self.set_status()
+        per = self.info.get("excess_max", {}).get("S_K")
+        if per:
+            out["S_K"].update(excess_max=max(per), excess_max_per_channel=per)
+        return out
 
     # ---------------------------------------------------------------- serialisation
     def to_dict(self) -> dict:
@@ -415,10 +424,12 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
     D_s = S.steady_disturbance_set(D1, D_L.set)
     W_L = S.tube_disturbance_set(Bd, D1, D_L.set)
     S_K = S.tube_set(A, B, K, W_L, f)
+    S_K_excess = excess_max(A + B @ K, W_L, S_K.set)
     X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
     Theta, steps = S.invariant_set_for_tracking(A, B, Kb, X_bar, U_bar, spec.lam,
                                                 desc=f"Θ {tag}")
-    return {"D_L": D_L, "D_s": D_s, "W_L": W_L, "S_K": S_K, "X_bar": X_bar,
+    return {"D_L": D_L, "D_s": D_s, "W_L": W_L, "S_K": S_K, "S_K_excess_max": S_K_excess,
+            "X_bar": X_bar,
             "U_bar": U_bar, "Theta": Theta, "gt_steps": steps,
             "K_S_K": S_K.set.linear_map(K) if len(u) else None}
 
@@ -491,6 +502,7 @@ def _build_design(spec: DesignSpec) -> Design:
                           "S_K": [p["S_K"].rakovic_terms for p in per]},
         "excess_over_rakovic": {"D_L": [p["D_L"].excess_over_rakovic for p in per],
                                 "S_K": [p["S_K"].excess_over_rakovic for p in per]},
+        "excess_max": {"S_K": [p["S_K_excess_max"] for p in per]},
         "gilbert_tan_steps": [p["gt_steps"] for p in per],
     }
     return Design(spec, gains, channels, sets, checks, a7, info, seconds)

@@ -23,6 +23,7 @@ from .errors import CertificationError, NumericalError
 from .polytope import LP_TOL, Polytope, lp_max
 
 __all__ = ["template_directions", "modal_directions", "rakovic_support", "rpi_set", "RpiResult",
+           "excess_max",
            "maximal_admissible_set", "spectral_radius"]
 
 
@@ -109,6 +110,25 @@ def rakovic_support(A: np.ndarray, W: Polytope, directions: np.ndarray,
         h += W.support(C)
         C = C @ A
     return h / (1.0 - alpha), s
+
+
+def excess_max(A: np.ndarray, W: Polytope, S: Polytope, count: int = 2000, seed: int = 0,
+               alpha: float = 1e-3) -> float:
+    """Largest relative excess ``max_c h_S(c) / h_R(c) - 1`` of ``S`` over Raković's outer
+    approximation R of the mRPI set, over ``count`` unit directions drawn uniformly on the
+    sphere (a fixed seed: reproducible) plus S's own facet normals, the axes and the
+    diagonals ±e_i ± e_j. Measured in every direction, not only along the template's rows,
+    so a template that misses a direction shows it (a sample: the true maximum can lie a
+    little higher between the directions)."""
+    n = A.shape[0]
+    rng = np.random.default_rng(seed)
+    E = np.eye(n)
+    diagonals = [E[i] + sign * E[j] for i in range(n) for j in range(i + 1, n)
+                 for sign in (1.0, -1.0)]
+    D = np.vstack([rng.standard_normal((count, n)), S.A, E, *diagonals])
+    D = _unit_rows(np.vstack([D, -D]))
+    h_R, _ = rakovic_support(A, W, D, alpha)
+    return float(np.max(S.support(D) / h_R) - 1.0)
 
 
 @dataclass(frozen=True)

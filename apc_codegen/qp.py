@@ -27,7 +27,7 @@ from .polytope import LP_TOL, Polytope, lp_max
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "backed_off",
            "backoff_vector", "steady_map",
-           "conventional_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF",
+           "conventional_mpc", "tracking_offset_free_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF",
            "EMBEDDED_OSQP_SETTINGS"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).
@@ -180,27 +180,32 @@ def p_r(art: Artifact, X_s: Polytope | None = None, U_s: Polytope | None = None)
 class _Condensed:
     """Linear maps from z to predictions and steady values.
 
-    For APC, z = (ū(0..N-1), x̄(0), d_s, y_s). For the conventional baseline the disturbance is
-    not a decision but the estimate d̂, a parameter: z = (ū(0..N-1), x̄(0), y_s), and every map
-    gets a θ part (``*_t``) that multiplies θ = (x, d̂, r).
+    For APC, z = (ū(0..N-1), x̄(0), x_s, u_s). For the offset-free baselines the disturbance
+    is not a decision but the estimate d̂, a parameter, and every map gets a θ part (``*_t``)
+    that multiplies θ = (x, d̂, r): with a free steady output z = (ū(0..N-1), x̄(0), y_s)
+    (tracking), with the strict target y_s = r and z = (ū(0..N-1), x̄(0)).
     """
 
-    def __init__(self, art: Artifact, estimate_in_model: bool = False):
+    def __init__(self, art: Artifact, estimate_in_model: bool = False,
+                 strict_target: bool = False):
         n, m, nd, p, N = art.n, art.m, art.nd, art.p, art.N
         self.nth = n + nd + p
         self.su = slice(0, m * N)
         self.sx0 = slice(m * N, m * N + n)
         zero_t = lambda rows: np.zeros((rows, self.nth))  # noqa: E731
         th = np.eye(self.nth)
+        self.y_s_t = zero_t(p)
         if estimate_in_model:
-            # z = (ū, x̄(0), y_s); d_s = d̂ is a parameter, (x_s, u_s) = F d̂ + G y_s.
-            self.nz = m * N + n + p
+            # d_s = d̂ is a parameter, (x_s, u_s) = F d̂ + G y_s; y_s = r (strict) or in z.
+            self.nz = m * N + n + (0 if strict_target else p)
             eye = np.eye(self.nz)
             self.sd, self.ss = None, slice(m * N + n, self.nz)
             self.d_s, self.d_s_t = np.zeros((nd, self.nz)), th[n:n + nd]
-            self.y_s = eye[self.ss]
+            self.y_s = eye[self.ss] if not strict_target else np.zeros((p, self.nz))
+            if strict_target:
+                self.y_s_t = th[n + nd:]
             F, G = steady_map(art)
-            xu, xu_t = G @ self.y_s, F @ self.d_s_t
+            xu, xu_t = G @ self.y_s, F @ self.d_s_t + G @ self.y_s_t
         else:
             # z = (ū, x̄(0), x_s, u_s); d_s = -B_d⁻¹((A - I) x_s + B u_s), y_s = C x_s.
             self.nz = m * N + 2 * n + m
@@ -225,10 +230,12 @@ class _Condensed:
             self.x_t.append(art.A @ self.x_t[-1] + art.B @ self.u_t[i] + art.Bd @ self.d_s_t)
 
 
-def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
-    """P_N (APC) or its conventional counterpart; see :func:`p_n`, :func:`conventional_mpc`."""
+def _tube_mpc(art: Artifact, estimate_in_model: bool, strict_target: bool = False,
+              name: str = "p_n") -> ParametricQP:
+    """P_N (APC) or an offset-free counterpart; see :func:`p_n`, :func:`conventional_mpc`,
+    :func:`tracking_offset_free_mpc`."""
     n, nd, p, N = art.n, art.nd, art.p, art.N
-    c, S = _Condensed(art, estimate_in_model), art.sets
+    c, S = _Condensed(art, estimate_in_model, strict_target), art.sets
     th = np.eye(c.nth)
     H, Gq = np.zeros((c.nz, c.nz)), np.zeros((c.nz, c.nth))
 
@@ -243,7 +250,8 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
         add(c.u[i] - c.u_s, c.u_t[i] - c.u_s_t, art.R)
     add(c.x[N] - c.x_s, c.x_t[N] - c.x_s_t, art.P)
     # V_y = |r_f - y_s|²_Py (θ's last block), V_d = |d_f - d_s|²_Pd when d_s is a decision.
-    add(c.y_s, -th[n + nd:], art.Py)
+    if not strict_target:
+        add(c.y_s, -th[n + nd:], art.Py)
     if not estimate_in_model:
         add(c.d_s, -th[n:n + nd], art.Pd)
 
@@ -269,9 +277,8 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool) -> ParametricQP:
     maps = {f"x[{i}]": (c.x[i], c.x_t[i]) for i in range(N + 1)}
     maps.update({f"u[{i}]": (c.u[i], c.u_t[i]) for i in range(N)})
     maps.update({"x_s": (c.x_s, c.x_s_t), "u_s": (c.u_s, c.u_s_t), "d_s": (c.d_s, c.d_s_t),
-                 "y_s": (c.y_s, np.zeros((p, c.nth)))})
-    return _qp("conventional_mpc" if estimate_in_model else "p_n", 2 * H, np.zeros(c.nz),
-               2 * Gq, rows, c.nth, z_parts, theta_parts, maps)
+                 "y_s": (c.y_s, c.y_s_t)})
+    return _qp(name, 2 * H, np.zeros(c.nz), 2 * Gq, rows, c.nth, z_parts, theta_parts, maps)
 
 
 def p_n(art: Artifact) -> ParametricQP:
@@ -336,12 +343,22 @@ def select_rows(qp: ParametricQP, idx: np.ndarray) -> ParametricQP:
 def conventional_mpc(art: Artifact) -> ParametricQP:
     """The conventional offset-free tube MPC (Fig. 2b, Remark 14); θ = (x, d̂, r).
 
-    The same tube, sets, cost and control law as P_N, but the disturbance *estimate* d̂ sits in
-    the prediction model (14b) and in the steady equality (14e) instead of the decision d_s,
-    and the raw reference r replaces r_f⁰ (Maeder et al. 2009). Nothing keeps a fast-moving
+    The classical design the paper compares with (Muske and Badgwell 2002, Pannocchia and
+    Rawlings 2003, Maeder et al. 2009): the steady target follows from the disturbance
+    *estimate* with the output equal to the reference, ``(x_s, u_s) = F d̂ + G r`` (eq. 14e
+    with d_s = d̂ and y_s = r as equalities), and d̂ sits in the prediction model (14b). The
+    same tube, sets, cost and control law as P_N. When the estimate moves, or r is not
+    reachable under it, the target can leave Θ and the QP becomes infeasible: nothing keeps
     d̂ consistent with the previous plan, so recursive feasibility can be lost.
     """
-    return _tube_mpc(art, estimate_in_model=True)
+    return _tube_mpc(art, estimate_in_model=True, strict_target=True, name="conventional_mpc")
+
+
+def tracking_offset_free_mpc(art: Artifact) -> ParametricQP:
+    """The stronger peer of :func:`conventional_mpc`: the same, but y_s is a decision with
+    cost |r - y_s|²_Py (MPC for tracking, Limon et al. 2008), so an unreachable r alone never
+    makes it infeasible; a moving d̂ still can."""
+    return _tube_mpc(art, estimate_in_model=True, name="tracking_offset_free_mpc")
 
 
 def decode(qp: ParametricQP, z: np.ndarray, theta: np.ndarray | None = None) -> dict:

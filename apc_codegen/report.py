@@ -280,13 +280,18 @@ def _checks_table(d: Design) -> list[str]:
 def _rpi_facts(d: Design) -> list[str]:
     info = d.info
     lines = ["## RPI sets", "",
-             "Excess: largest ratio of the set's support to Raković's outer approximation, "
-             "minus one.", "",
-             "| Channel | Set | Raković terms | Excess over Raković |", "|---|---|---|---|"]
+             "Excess: the set's support over that of Raković's outer approximation of the "
+             "minimal RPI set, minus one; along the template's own rows, and the largest "
+             "over 2000 random unit directions plus the facet normals and axes (S_K).", "",
+             "| Channel | Set | Raković terms | Excess along the template | Largest excess |",
+             "|---|---|---|---|---|"]
+    largest = info.get("excess_max", {})
     for name in ("D_L", "S_K"):
         for i, (terms, ratio) in enumerate(zip(info["rakovic_terms"][name],
                                                info["excess_over_rakovic"][name])):
-            lines.append(f"| {i + 1} | {name} | {terms} | {100 * (ratio - 1):+.3g} % |")
+            worst = largest.get(name)
+            cell = f"{100 * worst[i]:+.3g} %" if worst else "—"
+            lines.append(f"| {i + 1} | {name} | {terms} | {100 * (ratio - 1):+.3g} % | {cell} |")
     steps = ", ".join(str(s) for s in info["gilbert_tan_steps"])
     return lines + ["", f"Gilbert–Tan steps for Θ, per channel: {steps}"]
 

@@ -16,7 +16,7 @@ from .controller import OsqpSolver, make_controller
 from .design import Artifact
 from .errors import DesignFileError, describe
 
-__all__ = ["Scenario", "SimResult", "SCENARIOS", "scenario", "check_scenario", "simulate",
+__all__ = ["Scenario", "SimResult", "SCENARIOS", "GENERIC_SCENARIOS", "scenario", "check_scenario", "simulate",
            "random_scenario", "reachable_reference"]
 
 
@@ -78,14 +78,128 @@ def _drone_ref(p_y: float, altitude: float, art: Artifact) -> list:
     return [p_y, -(altitude - hover)]
 
 
-def _drone_steps(art: Artifact) -> Scenario:
-    """Wind-test references A -> B -> C (10 s each) under constant pulls inside D_1."""
+#: The wind-test mission's hold times (s): A 30, B 50, C 40 (firmware_bridge.missions).
+WIND_TEST_HOLDS_S = (30.0, 50.0, 40.0)
+
+
+def _drone_steps(art: Artifact, holds_s=WIND_TEST_HOLDS_S, name: str = "drone-steps") -> Scenario:
+    """Wind-test references A -> B -> C, each for the mission's hold time (long enough for
+    K̄'s slow mode, ρ = 0.9895: the final errors are converged offsets, not transients),
+    under constant pulls inside D_1."""
     ref = lambda y, h: _drone_ref(y, h, art)  # noqa: E731
-    r = _piecewise([(300, ref(-1, 2)), (300, ref(-1, 1)), (300, ref(1, 1))])
     pull = lambda a_y, a_z: acceleration_disturbance(art, a_y, a_z)  # noqa: E731
-    d = _piecewise([(300, pull(0.2, 0.5)), (300, pull(0.35, 1.0)), (300, pull(0.45, 1.2))])
-    return Scenario("drone-steps", "drone", "wind-test references on the linear model",
+    n = [int(round(t / art.ts)) for t in holds_s]
+    r = _piecewise([(n[0], ref(-1, 2)), (n[1], ref(-1, 1)), (n[2], ref(1, 1))])
+    d = _piecewise([(n[0], pull(0.2, 0.5)), (n[1], pull(0.35, 1.0)), (n[2], pull(0.45, 1.2))])
+    return Scenario(name, "drone", f"wind-test references on the linear model, holds "
+                    f"{'/'.join(f'{t:g}' for t in holds_s)} s",
                     np.zeros(art.n), np.zeros(art.nd), d, r)
+
+
+def _drone_steps_short(art: Artifact) -> Scenario:
+    """:func:`_drone_steps` with 10 s holds (mid-transient: for quick tests)."""
+    return _drone_steps(art, (10.0, 10.0, 10.0), "drone-steps-short")
+
+
+# -- scenarios where the estimate moves (any design) --------------------------------------------
+
+def _vertex_pairs(art: Artifact, count: int = 6) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The ``count`` pairs of D_1's vertices farthest apart, both ways round."""
+    V = art.D1.vertices
+    dist = np.linalg.norm(V[:, None, :] - V[None, :, :], axis=2)
+    order = np.dstack(np.unravel_index(np.argsort(-dist, axis=None), dist.shape))[0]
+    return [(V[i], V[j]) for i, j in order[:2 * count] if i != j]
+
+
+def _far_vertices(art: Artifact, scale: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """Two far vertices (a, b) of D_1, scaled towards the origin, chosen so that Y_s(a)
+    reaches farthest beyond Y_s(b): the pair where a moving estimate matters most."""
+    best, best_gap = None, -np.inf
+    for a, b in _vertex_pairs(art):
+        a, b = scale * a, scale * b
+        edge = _edge_reference(art, a, away_from=b, beyond=0.0)
+        gap = float(np.linalg.norm(reachable_reference(art, b, edge) - edge))
+        if gap > best_gap:
+            best, best_gap = (a, b), gap
+    return best
+
+
+def _ramp(a: np.ndarray, b: np.ndarray, rate: np.ndarray, hold: int) -> np.ndarray:
+    """a (held), then towards b at most ``rate`` per step and component, b (held), back."""
+    n = int(np.ceil(np.max(np.abs(b - a) / np.maximum(rate, 1e-12))))
+    there = a + np.outer(np.arange(1, n + 1) / n, b - a)
+    return np.vstack([np.tile(a, (hold, 1)), there, np.tile(b, (hold, 1)), there[::-1],
+                      np.tile(a, (hold, 1))])
+
+
+def _edge_reference(art: Artifact, d: np.ndarray, away_from: np.ndarray | None = None,
+                    beyond: float = -1e-3) -> np.ndarray:
+    """A point on the edge of Y_s(d) (eq. 9): the one of the 4p axis and diagonal directions
+    that lies farthest outside Y_s(``away_from``) (reachable under d, not under the other
+    disturbance), or the first output's upper edge without ``away_from``; moved ``beyond`` (a
+    fraction of its size) further out (default 0.1 % inside, so that "at the edge" is not
+    decided by rounding)."""
+    size = 10.0 * np.max(np.abs(art.sets["X_s"].support(np.vstack([art.C, -art.C]))))
+    E = np.eye(art.p)
+    dirs = np.vstack([E, -E, E + np.roll(E, 1, axis=0), E - np.roll(E, 1, axis=0)])
+    best, best_gap = None, -np.inf
+    for w in dirs[: 1 if away_from is None else len(dirs)]:
+        edge = reachable_reference(art, d, size * w / np.linalg.norm(w))
+        gap = 0.0 if away_from is None else \
+            float(np.linalg.norm(reachable_reference(art, away_from, edge) - edge))
+        if gap > best_gap:
+            best, best_gap = edge, gap
+    return best * (1.0 + beyond)
+
+
+def _exact_start(art: Artifact, d0: np.ndarray, r0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """At rest at the steady state of (d(0), r(0)), x(0) = x_s = F d + G r (eq. 14e), with
+    z(0) such that d̂(0) = z(0) + L x(0) is the true d(0): every controller starts feasible
+    and on target, so what follows is the estimate's doing, not the start's."""
+    F, G = Q.steady_map(art)
+    x0 = (F @ d0 + G @ r0)[:art.n]
+    return x0, np.asarray(d0, float) - art.L @ x0
+
+
+def _d2_rate(art: Artifact) -> np.ndarray:
+    return art.D2.support(np.vstack([np.eye(art.nd)]))
+
+
+def _estimate_ramp(art: Artifact) -> Scenario:
+    """d ramps across D_1 at the D_2 rate while r stays at the edge of Y_s(d(0)) where it is
+    not reachable under the far end of the ramp (exact d̂(0))."""
+    a, b = _far_vertices(art)
+    d = _ramp(a, b, _d2_rate(art), hold=30)
+    r = np.tile(_edge_reference(art, a, away_from=b), (len(d), 1))
+    x0, z0 = _exact_start(art, d[0], r[0])
+    return Scenario("estimate-ramp", art.name, "d across D_1 at the D_2 rate, r at the edge of "
+                    "Y_s(d(0)), exact d̂(0)", x0, z0, d, r)
+
+
+def _estimate_steps(art: Artifact, every: int = 40) -> Scenario:
+    """Reference steps while d̂ moves: every ``every`` steps r jumps to a point on the edge of
+    Y_s(d(k)) for the *true* d(k) that is not reachable under d(k - 3) (where a lagging
+    estimate still is), while d ramps at the D_2 rate."""
+    a, b = _far_vertices(art)
+    d = _ramp(a, b, _d2_rate(art), hold=every)
+    r = np.zeros((len(d), art.p))
+    for k0 in range(0, len(d), every):
+        r[k0:k0 + every] = _edge_reference(art, d[k0], away_from=d[max(k0 - 3, 0)])
+    x0, z0 = _exact_start(art, d[0], r[0])
+    return Scenario("estimate-steps", art.name, "reference steps to the edge of Y_s(d) while d "
+                    "ramps at the D_2 rate, exact d̂(0)", x0, z0, d, r)
+
+
+def _edge_of_reach(art: Artifact, steps: int = 150) -> Scenario:
+    """A constant d at 0.95 of D_1's vertex, exact d̂, references alternating every 30 steps
+    between the edge of Y_s(d) and 2 % beyond it."""
+    a, _ = _far_vertices(art, 0.95)
+    d = np.tile(a, (steps, 1))
+    edge, beyond = _edge_reference(art, a), _edge_reference(art, a, beyond=0.02)
+    r = np.array([edge if (k // 30) % 2 == 0 else beyond for k in range(steps)])
+    x0, z0 = _exact_start(art, a, r[0])
+    return Scenario("edge-of-reach", art.name, "constant d near D_1's edge, r at and 2 % "
+                    "beyond the edge of Y_s(d), exact d̂", x0, z0, d, r)
 
 
 def random_scenario(art: Artifact, steps: int, seed: int, hold: int = 150) -> Scenario:
@@ -120,8 +234,14 @@ SCENARIOS = {
     "paper-fig7": _paper_fig7,
     "feasibility-stress": _feasibility_stress,
     "drone-steps": _drone_steps,
+    "drone-steps-short": _drone_steps_short,
     "drone-random": _drone_random,
+    "estimate-ramp": _estimate_ramp,
+    "estimate-steps": _estimate_steps,
+    "edge-of-reach": _edge_of_reach,
 }
+#: Scenarios written for any design (the others name theirs).
+GENERIC_SCENARIOS = ("estimate-ramp", "estimate-steps", "edge-of-reach")
 
 
 def check_scenario(name: str, spec) -> None:
@@ -138,12 +258,12 @@ def check_scenario(name: str, spec) -> None:
         raise DesignFileError(describe("--scenario", f"{name!r} is written for the "
                                        f"paper_example design, not for {spec.name!r}", dims,
                                        "n=2, n_d=2, p=2"))
-    if name == "drone-steps":
+    if name in ("drone-steps", "drone-steps-short"):
         names = (spec.extra.get("vehicle", {}).get("states")
                  or ["p_y", "p_z", "v_y", "v_z"])
         if spec.ts is None or spec.p != 2 or not (len(names) == spec.n == spec.nd):
             raise DesignFileError(describe(
-                "--scenario", f"'drone-steps' is written for the drone design, not for "
+                "--scenario", f"{name!r} is written for the drone design, not for "
                 f"{spec.name!r}", f"{dims}, ts={spec.ts}",
                 "a model.ts, p=2 and n = n_d = the [vehicle] states"))
 

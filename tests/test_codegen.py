@@ -93,7 +93,7 @@ def test_step_never_allocates(generated, arts, design, backend, tmp_path):
                     str(GUARD), str(folder / "libapc.a"), f"-Wl,{wraps}", "-lm", "-o", str(exe)],
                    check=True)
     traj = trajectory_file(arts[design], "paper-fig7" if design == "paper_example"
-                           else "drone-steps", tmp_path / "traj.txt")
+                           else "drone-steps-short", tmp_path / "traj.txt")
     res = subprocess.run([str(exe), str(traj)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("steps ")
@@ -229,7 +229,7 @@ def test_forced_qp_failure_in_c_falls_back_safely(generated, arts, backend):
 
 #: A state far from the model: the drone 3 m off to the side (outside X, so P_N is infeasible
 #: and the shifted solution (A.1) is flown), the paper example 15 off in both states.
-JUMPS = {"drone": ("drone-steps", {0: 3.0}, 40), "paper_example": ("paper-fig7", {0: 15.0, 1: 15.0}, 20)}
+JUMPS = {"drone": ("drone-steps-short", {0: 3.0}, 40), "paper_example": ("paper-fig7", {0: 15.0, 1: 15.0}, 20)}
 JUMP_AT = 10
 
 

@@ -104,6 +104,29 @@ def test_conventional_loses_feasibility_where_apc_does_not(art):
     assert apc["max_constraint_violation"] <= 1e-6
 
 
+@pytest.mark.parametrize("design,name", [
+    ("paper_design", "estimate-ramp"), ("paper_design", "estimate-steps"),
+    ("paper_design", "edge-of-reach"), ("drone_design", "edge-of-reach")])
+def test_with_the_strict_target_a_moving_estimate_costs_feasibility(design, name, request):
+    """Issue 15's scenarios (exact d̂(0), the vehicle at rest on target): the classical
+    strict-target MPC becomes infeasible where APC never does; the tracking peer is reported
+    beside them. Assumption 3 holds for the true d in every scenario. (On the drone, Y_s(d)
+    is the whole position box for every d that U_s can hold, so only the edge of X_s makes
+    the strict target fail; its ramps at the D_2 rate stay feasible.)"""
+    a = request.getfixturevalue(design).artifact()
+    sc = scenario(name, a)
+    assert all(a.D1.contains(d, 1e-9) for d in sc.d)
+    assert all(a.D2.contains(dd, 1e-9) for dd in np.diff(sc.d, axis=0))
+    apc = simulate(a, sc, "apc").metrics(a)
+    conv = simulate(a, sc, "conventional").metrics(a)
+    assert apc["infeasible_steps"] == 0 and apc["fallback_steps"] == 0
+    assert apc["max_constraint_violation"] <= 1e-6
+    assert conv["infeasible_steps"] > 0, conv
+    peer = simulate(a, sc, "tracking-offset-free").metrics(a)
+    print(f"\n{a.name} {name}: infeasible steps APC {apc['infeasible_steps']}, conventional "
+          f"{conv['infeasible_steps']}, tracking-offset-free {peer['infeasible_steps']}")
+
+
 def test_zero_estimate_keeps_an_offset_where_apc_has_none(art, fig7):
     zero = simulate(art, scenario("paper-fig7", art), "zero-estimate")
     y39 = art.C @ np.asarray(zero.trajectory["x"])[39]

@@ -144,3 +144,18 @@ def test_cli_json_summary(name, capsys):
 
 def test_find_channels_keeps_a_coupled_system_whole(paper_spec, paper_design):
     assert len(find_channels(paper_spec, paper_design.gains.K_bar)) == 1
+
+
+def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(paper_design):
+    """Issue 15: S_K's excess over Raković's outer approximation, the largest over 2000+
+    directions, is reported; along (1, -1), which the template misses, it is larger than any
+    template row shows (support by HiGHS LPs, independent of the vertices used inside)."""
+    from apc_codegen.invariance import rakovic_support
+    d, spec = paper_design, paper_design.spec
+    s_k = d.summary()["sets"]["S_K"]
+    along_rows = d.info["excess_over_rakovic"]["S_K"][0] - 1.0
+    assert s_k["excess_max"] >= along_rows - 1e-9
+    c = np.array([[1.0, -1.0]]) / np.sqrt(2.0)
+    h_r, _ = rakovic_support(spec.A + spec.B @ spec.K, d.sets["W_L"], c)
+    gap = float(d.sets["S_K"].support_lp(c)[0] / h_r[0] - 1.0)
+    assert along_rows + 0.05 < gap <= s_k["excess_max"] + 1e-6   # (the diagonal is sampled)
