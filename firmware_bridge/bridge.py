@@ -286,7 +286,7 @@ class Bridge:
         vehicle = self.art.extra.get("vehicle", {})
         self.hover_altitude = float(vehicle.get("hover_altitude", 0.0))
         self.g = float(vehicle.get("g", 9.8))
-        self.period = float(self.art.ts)
+        self.period = self.art.require_ts("apc bridge")
         self.tlog = TlogWriter(config.log) if config.log else None
         endpoint = Endpoint.parse(config.connect, config.allow_remote)
         if config.signing_key is None and not endpoint.loopback:
@@ -970,11 +970,10 @@ def _why(summary: dict) -> str:
 
 
 def main(argv=None) -> int:
-    """``python -m firmware_bridge.bridge``: the ``apc bridge`` command on its own."""
-    p = argparse.ArgumentParser(prog="python -m firmware_bridge.bridge",
-                                description=__doc__.splitlines()[0])
-    _add_arguments(p)
-    return cmd_bridge(p.parse_args(argv))
+    """``python -m firmware_bridge.bridge``: exactly ``apc bridge`` (its checks, one-line
+    errors and exit codes)."""
+    from apc_codegen.cli import main as apc_main
+    return apc_main(["bridge", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
