@@ -582,11 +582,11 @@ class Bridge:
         return self._idle()
 
     def _arming(self, now: float, st) -> Setpoint:
+        # TAKEOFF's first setpoint waits for the next step: its entry sets the ground, and
+        # this step's state was built before that (PX4 SIH's origin is 0.5 m below ground).
         event = self._confirm(now, _CMD_ARM, (1.0,), lambda: self.telemetry.armed)
         if event is not None:
-            sp = self._next(event, now, st, self.commander.last_error or "")
-            if sp is not _SAME:
-                return sp
+            self._dispatch(event, now, self.commander.last_error or "")
         return self._idle()
 
     # -- flight -------------------------------------------------------------------------------

@@ -453,7 +453,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 def cmd_replay(args) -> int:
     """``apc replay``: 0 when the replay ran (and the regression, if any, reproduced)."""
     if not Path(args.log).is_file():
-        print(f"apc replay: error: {args.log}: no such log (want a tlog or .ulg file)",
+        shown = args.log if str(args.log).isprintable() else repr(str(args.log))
+        print(f"apc replay: error: {shown}: no such log (want a tlog or .ulg file)",
               file=sys.stderr)
         return 2
     if not (1 <= args.target_system <= 255 and 0 <= args.target_component <= 255):

@@ -29,3 +29,15 @@ def paper_design(paper_spec):
 @pytest.fixture(scope="session")
 def drone_design(drone_spec):
     return build_design(drone_spec)
+
+
+@pytest.fixture(scope="session")
+def drone_daqp(drone_design, tmp_path_factory):
+    """The drone's generated C controller (DAQP backend), generated and built once per session
+    for every module that flies it (the bridge, PX4 SITL)."""
+    from apc_codegen.binding import build
+    from apc_codegen.codegen import generate
+    out = tmp_path_factory.mktemp("drone-daqp") / "drone"
+    generate(drone_design.artifact(), out, backend="daqp")
+    build(out)
+    return out

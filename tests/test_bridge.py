@@ -27,8 +27,6 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from apc_codegen.binding import build
-from apc_codegen.codegen import generate
 from firmware_bridge import bridge as bridge_cli
 from firmware_bridge import mock_vehicle as mock_cli
 from firmware_bridge import replay as replay_cli
@@ -55,12 +53,9 @@ WEAK_HOVER = 0.51                                # a mock 4 % weaker than the th
 
 
 @pytest.fixture(scope="module")
-def generated(drone_design, tmp_path_factory):
-    """The drone's C controller (DAQP), built once for this module."""
-    out = tmp_path_factory.mktemp("bridge") / "drone"
-    generate(drone_design.artifact(), out, backend="daqp")
-    build(out)
-    return out
+def generated(drone_daqp):
+    """The drone's C controller (DAQP), built once per session (conftest)."""
+    return drone_daqp
 
 
 # -- harness ------------------------------------------------------------------------------------
@@ -229,6 +224,16 @@ def test_full_sequence_arms_enters_offboard_flies_and_lands(middle):
     assert set(s["modules_us"]) == {"observer", "reference", "controller", "step"}
     assert s["max_constraint_violation"] == 0.0
     assert s["saturated_steps"] == 0 and s["max_input_excess"] == 0.0   # never left U
+
+
+def test_apc_takes_over_only_after_the_ground_is_set(middle):
+    """The hand-over waits for TAKEOFF's own step: the state of the step that confirmed the
+    arming was built before the ground was set (on PX4 SIH the origin is 0.5 m below it)."""
+    a = middle.steps
+    armed_at = np.flatnonzero(a["ground_set"] == 1)
+    first_apc = np.flatnonzero(a["apc"] == 1)[0]
+    assert armed_at.size == 1 and first_apc > armed_at[0]
+    assert not np.any((a["apc"] == 1) & (a["phase"] == int(Phase.ARMING)))
 
 
 def test_one_setpoint_per_step_with_body_rates_ignored(middle):
@@ -617,6 +622,10 @@ def test_a_lost_vehicle_is_one_line_and_exit_7_from_the_command(generated, tmp_p
     lines = [line for line in err.splitlines() if line.startswith("apc bridge:")]
     assert len(lines) == 1 and "vehicle-lost" in lines[0] and "Traceback" not in err, err
     assert "nothing from system 1/1" in lines[0]
+    summary = json.loads((tmp_path / "lost.summary.json").read_text())
+    kinds = [e["kind"] for e in summary["failsafes"]]
+    assert summary["result"] == "vehicle-lost" and kinds[0] == "state-lost", kinds
+    assert kinds[-1] == "vehicle-lost"
 
 
 # -- security -----------------------------------------------------------------------------------
@@ -672,19 +681,19 @@ def _forged_heartbeat(base_mode: int, custom_mode: int) -> bytes:
         mavlink.MAV_STATE_ACTIVE, 3).pack(mav)
 
 
-@pytest.mark.parametrize("report", ["auto-land-armed", "disarmed"])
-def test_one_forged_heartbeat_from_the_vehicles_own_endpoint_is_outvoted(generated, tmp_path,
-                                                                         report):
+def test_one_forged_heartbeat_from_the_vehicles_own_endpoint_is_outvoted(generated, tmp_path):
     """Issue 12's spoof, sent from the pinned endpoint itself (where pinning cannot help): a
-    mode or arming change is believed only when consecutive HEARTBEATs say it, and the next
-    real one contradicts it. The mission completes."""
+    forged AUTO.LAND-and-armed HEARTBEAT, later a forged disarmed one. A mode or arming change
+    is believed only when consecutive HEARTBEATs say it, and the next real one contradicts
+    each. The mission completes."""
     custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    frame = (_forged_heartbeat(custom | mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4 << 16 | 6 << 24)
-             if report == "auto-land-armed" else _forged_heartbeat(custom, 6 << 16))
+    frames = {40: _forged_heartbeat(custom | mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+                                    4 << 16 | 6 << 24),
+              120: _forged_heartbeat(custom, 6 << 16)}
 
-    def forge(c: Ctx) -> None:
-        c.vehicle._link.sock.sendto(frame, c.bridge.address)
-    f = fly(generated, tmp_path, actions={40: forge})
+    def forge(frame: bytes):
+        return lambda c: c.vehicle._link.sock.sendto(frame, c.bridge.address)
+    f = fly(generated, tmp_path, actions={k: forge(v) for k, v in frames.items()})
     assert f.summary["result"] == "completed" and f.events() == []
     assert f.summary["received"]["HEARTBEAT"] >= 10
     assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
@@ -700,7 +709,7 @@ def test_a_takeover_yields_with_a_closed_loop_hold_and_offboard_again_lands(gene
     """Someone switches the vehicle to AUTO.LOITER (confirmed by two HEARTBEATs): the bridge
     yields, streaming a closed-loop hold, never open-loop setpoints. Switched back to OFFBOARD,
     it lands under its own control and exits with the vehicle disarmed on the ground."""
-    f = fly(generated, tmp_path, scale=0.5, actions={30: _set_mode(4, 3), 150: _set_mode(6)})
+    f = fly(generated, tmp_path, scale=0.35, actions={30: _set_mode(4, 3), 150: _set_mode(6)})
     assert f.summary["result"] == "landed-after-failsafe"
     assert f.events() == ["mode-left", "offboard-again"]
     yielded = f.rows(Phase.YIELDED)
@@ -710,19 +719,6 @@ def test_a_takeover_yields_with_a_closed_loop_hold_and_offboard_again_lands(gene
     assert f.phases()[-3:] == ["YIELDED", "LANDING", "DISARMING"]
     assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
     assert landed_and_disarmed(f)
-
-
-def test_a_vehicle_killed_mid_flight_ends_the_bridge_with_exit_7(generated, tmp_path):
-    """The mock stops answering: HOLD, AUTO.LAND asked for (unanswered), and after
-    vehicle_lost_s of silence the bridge exits with ``vehicle-lost`` (code 7)."""
-    f = fly(generated, tmp_path, actions={30: lambda c: c.kill.set()})
-    assert f.summary["result"] == "vehicle-lost"
-    assert bridge_cli.EXIT_CODES["vehicle-lost"] == 7
-    assert f.events()[-1] == "vehicle-lost"
-    assert f.events()[0] == "state-lost"          # (in lockstep HOLD's 0.5 s may not pass)
-    assert "nothing from system 1/1" in f.summary["failsafes"][-1]["detail"]
-    silent = f.steps["wall"][-1] - f.steps["wall"][f.rows(Phase.HOLD)[0]]
-    assert silent < 30.0, silent                 # vehicle_lost_s = 5 s, plus the last steps
 
 
 def test_signing_drops_unsigned_and_badly_signed_packets(generated, tmp_path):

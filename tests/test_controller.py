@@ -109,8 +109,8 @@ def test_conventional_loses_feasibility_where_apc_does_not(art):
     ("paper_design", "edge-of-reach"), ("drone_design", "edge-of-reach")])
 def test_with_the_strict_target_a_moving_estimate_costs_feasibility(design, name, request):
     """Issue 15's scenarios (exact d̂(0), the vehicle at rest on target): the classical
-    strict-target MPC becomes infeasible where APC never does; the tracking peer is reported
-    beside them. Assumption 3 holds for the true d in every scenario. (On the drone, Y_s(d)
+    strict-target MPC becomes infeasible where APC never does (the README table has the
+    tracking peer's figures). Assumption 3 holds for the true d in every scenario. (On the drone, Y_s(d)
     is the whole position box for every d that U_s can hold, so only the edge of X_s makes
     the strict target fail; its ramps at the D_2 rate stay feasible.)"""
     a = request.getfixturevalue(design).artifact()
@@ -122,9 +122,6 @@ def test_with_the_strict_target_a_moving_estimate_costs_feasibility(design, name
     assert apc["infeasible_steps"] == 0 and apc["fallback_steps"] == 0
     assert apc["max_constraint_violation"] <= 1e-6
     assert conv["infeasible_steps"] > 0, conv
-    peer = simulate(a, sc, "tracking-offset-free").metrics(a)
-    print(f"\n{a.name} {name}: infeasible steps APC {apc['infeasible_steps']}, conventional "
-          f"{conv['infeasible_steps']}, tracking-offset-free {peer['infeasible_steps']}")
 
 
 def test_zero_estimate_keeps_an_offset_where_apc_has_none(art, fig7):

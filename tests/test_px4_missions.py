@@ -19,8 +19,6 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from apc_codegen.binding import build
-from apc_codegen.codegen import generate
 from firmware_bridge.bridge import Bridge, BridgeConfig
 from firmware_bridge.identify import (Excitation, fit_attitude, fly_excitation, load_identified,
                                       read_flight)
@@ -37,11 +35,9 @@ pytestmark = pytest.mark.skipif(not PX4_OK, reason=PX4_REASON)
 
 
 @pytest.fixture(scope="module")
-def generated(drone_design, tmp_path_factory):
-    out = tmp_path_factory.mktemp("px4-missions") / "drone"
-    generate(drone_design.artifact(), out, backend="daqp")
-    build(out)
-    return out
+def generated(drone_daqp):
+    """The drone's C controller (DAQP), built once per session (conftest)."""
+    return drone_daqp
 
 
 def fly(generated, tmp_path: Path, mission: str, scale: float = 1.0, on_step=None) -> dict:
@@ -103,7 +99,7 @@ class _Spoofer:
 
 def test_hover_mission_against_px4_ignores_a_spoofed_heartbeat(generated, tmp_path):
     spoofer = _Spoofer()
-    s = fly(generated, tmp_path, "hover", on_step=spoofer)
+    s = fly(generated, tmp_path, "hover", scale=0.5, on_step=spoofer)
     spoofer.sock.close()
     assert spoofer.sent == 2
     assert s["rejected_datagrams"]["unpinned"] == 2       # dropped: not PX4's endpoint

@@ -25,8 +25,6 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from apc_codegen.binding import build
-from apc_codegen.codegen import generate
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
 from firmware_bridge.px4_sitl import ENV_VAR, Px4Sitl, Px4SitlError, available
 from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, px4_main_mode
@@ -51,12 +49,9 @@ def sitl_build():
 
 
 @pytest.fixture(scope="module")
-def generated(sitl_build, drone_design, tmp_path_factory):
-    """The drone's C controller (DAQP), built once for this module."""
-    out = tmp_path_factory.mktemp("px4") / "drone"
-    generate(drone_design.artifact(), out, backend="daqp")
-    build(out)
-    return out
+def generated(sitl_build, drone_daqp):
+    """The drone's C controller (DAQP), built once per session (conftest)."""
+    return drone_daqp
 
 
 @pytest.fixture(scope="module")
