@@ -84,8 +84,8 @@ from .mock_vehicle import parse_signing_key
 from .records import StepLog, TlogWriter, companion_paths, summarize
 from .state import StateConfig, StateMap, VehicleState
 from .supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
-from .telemetry import OFFBOARD_MAIN_MODE, Telemetry
-from .watch import LinkWatch, VehicleReport
+from .telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
+from .watch import LinkWatch
 
 __all__ = ["Phase", "BridgeConfig", "Bridge", "EXIT_CODES", "add_parsers", "cmd_bridge",
            "main"]
@@ -98,6 +98,7 @@ _CMD_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _OFFBOARD = (_CUSTOM, OFFBOARD_MAIN_MODE, 0)
 _AUTO_LAND = (_CUSTOM, 4, 6)
+_FLYING_OFFBOARD = VehicleReport(armed=True, offboard=True)   # what ARMING/REENGAGE confirmed
 
 
 #: Process exit status per result (README: exit codes).
@@ -519,7 +520,7 @@ class Bridge:
     # -- entry actions --------------------------------------------------------------------------
     def _on_takeoff(self, now: float, before: Phase) -> None:
         if before is Phase.ARMING:
-            self.watch.believe(VehicleReport(armed=True, offboard=True))
+            self.watch.believe(_FLYING_OFFBOARD)
             if self.telemetry.position is not None:        # still on the ground: altitude 0
                 self.state_map.set_ground(self.telemetry.position.msg.z)
                 self.row["ground_set"] = 1
@@ -539,7 +540,7 @@ class Bridge:
     def _back_from(self, before: Phase) -> None:
         """OFFBOARD confirmed again by REENGAGE: the mode watch starts from it."""
         if before is Phase.REENGAGE:
-            self.watch.believe(VehicleReport(armed=True, offboard=True))
+            self.watch.believe(_FLYING_OFFBOARD)
 
     # -- phases before take-off ----------------------------------------------------------------
     def _idle(self) -> Setpoint:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FLOODS", "fly_flooded", "main"]
+__all__ = ["FLOODS", "fly_flooded", "tlog_bad_records", "main"]
 
 #: name -> (datagrams, target rate [1/s], kind)
 FLOODS = {"random-1400": (10_000, 20_000, "random-1400"),
@@ -58,13 +58,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _tlog_bad_records(path: Path) -> tuple[int, int]:
+def tlog_bad_records(path: Path) -> tuple[int, int]:
     """(records, records that fail pymavlink's CRC/parse) of a tlog."""
     from pymavlink import mavutil
     conn = mavutil.mavlink_connection(str(path))
     good = bad = 0
     while (msg := conn.recv_match(blocking=False)) is not None:
-        if msg.get_type() in ("BAD_DATA",) or msg.get_type().startswith("UNKNOWN"):
+        if msg.get_type() == "BAD_DATA" or msg.get_type().startswith("UNKNOWN"):
             bad += 1
         else:
             good += 1
@@ -117,7 +117,7 @@ def fly_flooded(design: str, flood: str, out: Path, scale: float = 0.5) -> dict:
         if "proc" in flooder:
             flooder["proc"].wait(timeout=30)
     achieved = float(flooder["proc"].stdout.read() or "nan") if "proc" in flooder else None
-    records, bad = _tlog_bad_records(log)
+    records, bad = tlog_bad_records(log)
     reg = replay(log, design)["regression"]
     steps = bridge.steps.arrays()
     t1 = flooder.get("t1", flooder.get("t0", 0.0) + count / rate)

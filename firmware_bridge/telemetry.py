@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-__all__ = ["Stamped", "Telemetry", "OFFBOARD_MAIN_MODE", "px4_main_mode"]
+__all__ = ["Stamped", "Telemetry", "VehicleReport", "OFFBOARD_MAIN_MODE", "px4_main_mode"]
 
 OFFBOARD_MAIN_MODE = 6
 """PX4's custom main mode of OFFBOARD (``custom_mode = 6 << 16``)."""
@@ -29,6 +29,20 @@ _KEPT = {"HEARTBEAT": "heartbeat", "SYS_STATUS": "sys_status",
 def px4_main_mode(custom_mode: int) -> int:
     """PX4's main mode from HEARTBEAT.custom_mode (bits 16..23)."""
     return (int(custom_mode) >> 16) & 0xFF
+
+
+@dataclass(frozen=True)
+class VehicleReport:
+    """What one HEARTBEAT says: armed, and in OFFBOARD."""
+
+    armed: bool
+    offboard: bool
+
+    @classmethod
+    def of(cls, hb) -> "VehicleReport":
+        """The report of a HEARTBEAT message."""
+        return cls(bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                   px4_main_mode(hb.custom_mode) == OFFBOARD_MAIN_MODE)
 
 
 @dataclass(frozen=True)
@@ -81,8 +95,7 @@ class Telemetry:
     @property
     def armed(self) -> bool:
         """SAFETY_ARMED in the newest HEARTBEAT."""
-        hb = self.heartbeat
-        return bool(hb and hb.msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        return self.heartbeat is not None and VehicleReport.of(self.heartbeat.msg).armed
 
     @property
     def main_mode(self) -> int | None:
@@ -92,7 +105,7 @@ class Telemetry:
     @property
     def offboard(self) -> bool:
         """The newest HEARTBEAT reports OFFBOARD."""
-        return self.main_mode == OFFBOARD_MAIN_MODE
+        return self.heartbeat is not None and VehicleReport.of(self.heartbeat.msg).offboard
 
     @property
     def prearm_ok(self) -> bool:

@@ -18,28 +18,13 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from .supervisor import Event
-from .telemetry import Telemetry, px4_main_mode, OFFBOARD_MAIN_MODE
+from .telemetry import Telemetry, VehicleReport
 
-__all__ = ["VehicleReport", "LinkWatch"]
-
-
-@dataclass(frozen=True)
-class VehicleReport:
-    """What one HEARTBEAT says: armed, and in OFFBOARD."""
-
-    armed: bool
-    offboard: bool
-
-    @classmethod
-    def of(cls, hb) -> "VehicleReport":
-        """The report of a HEARTBEAT message."""
-        return cls(bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-                   px4_main_mode(hb.custom_mode) == OFFBOARD_MAIN_MODE)
+__all__ = ["LinkWatch"]
 
 
 class LinkWatch:

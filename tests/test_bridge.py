@@ -35,6 +35,7 @@ from firmware_bridge.controllers import make_controller
 from firmware_bridge.demo import run_demo
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
+from firmware_bridge.link_bench import tlog_bad_records
 from firmware_bridge.missions import BUILTIN_MISSIONS, MissionError, load_mission
 from firmware_bridge.mock_vehicle import MockConfig, MockVehicle, parse_signing_key
 from firmware_bridge.physics import quaternion_from_euler
@@ -782,13 +783,8 @@ def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
     assert link["datagrams"] >= 10_000
     assert link["garbage"] + rejected["over_budget"] >= 10_000 - 10
     assert rejected["framing"] > 5_000 and rejected["truncated"] + rejected["unknown_id"] > 0
-    conn = mavutil.mavlink_connection(str(f.log))
-    kinds = []
-    while (msg := conn.recv_match(blocking=False)) is not None:
-        kinds.append(msg.get_type())
-    conn.close()
-    assert len(kinds) > 1000 and "BAD_DATA" not in kinds
-    assert not any(k.startswith("UNKNOWN") for k in kinds)
+    records, bad = tlog_bad_records(f.log)
+    assert records > 1000 and bad == 0
     reg = replay(f.log, generated)["regression"]
     assert reg["reproduced"] and reg["compared_steps"] == int(np.nansum(f.steps["apc"])), reg
     assert landed_and_disarmed(f)

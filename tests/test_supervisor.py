@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from firmware_bridge.bridge import EXIT_CODES, Bridge, BridgeConfig
 from firmware_bridge.supervisor import (ARMED_PHASES, RESUME, TABLE, TERMINAL, Event, Phase,
                                         phase_timeouts, table_markdown)
-from firmware_bridge.watch import VehicleReport
+from firmware_bridge.telemetry import VehicleReport
 
 ACTIVE = [p for p in Phase if p not in TERMINAL]
 LANDINGS = {Phase.LANDING, Phase.DISARMING, Phase.AUTOPILOT_LAND}
