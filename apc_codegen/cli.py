@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .config import load_design_file
 from .design import Design, build_design
-from .errors import ApcError, CertificationError, UsageError, describe
+from .errors import ApcError, CertificationError, describe
 from .validate import OneLineArgumentParser, check_flags, check_out_dir
 
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]

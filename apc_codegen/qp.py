@@ -234,7 +234,7 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool, strict_target: bool = Fals
               name: str = "p_n") -> ParametricQP:
     """P_N (APC) or an offset-free counterpart; see :func:`p_n`, :func:`conventional_mpc`,
     :func:`tracking_offset_free_mpc`."""
-    n, nd, p, N = art.n, art.nd, art.p, art.N
+    n, nd, N = art.n, art.nd, art.N
     c, S = _Condensed(art, estimate_in_model, strict_target), art.sets
     th = np.eye(c.nth)
     H, Gq = np.zeros((c.nz, c.nz)), np.zeros((c.nz, c.nth))
