@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/apc design designs/drone.toml --out build/drone
 	$(BIN)/apc codegen designs/drone.toml --out generated/drone
-	$(BIN)/python -m firmware_bridge.demo
+	$(BIN)/python -m firmware_bridge.mock.demo
 	@echo "design report: build/drone/report.md"
 
 # Fly the drone controller against a PX4 SITL that is already running (docs/sitl.md says how to
@@ -38,7 +38,7 @@ sitl: $(DRONE_LIB)
 	$(BIN)/apc bridge --connect udpin:127.0.0.1:14540 --design generated/drone \
 	    --mission $(MISSION) --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
 
-$(DRONE_LIB): designs/drone.toml $(wildcard apc_codegen/*.py templates/*) $(STAMP)
+$(DRONE_LIB): designs/drone.toml $(wildcard apc_codegen/*.py apc_codegen/*/*.py templates/*.j2 templates/*/*.j2) $(STAMP)
 	$(BIN)/apc codegen designs/drone.toml --out generated/drone
 	touch $@
 

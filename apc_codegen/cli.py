@@ -16,10 +16,11 @@ import traceback
 import warnings
 from pathlib import Path
 
-from .config import load_design_file
-from .design import Design, build_design
-from .errors import ApcError, CertificationError, describe
-from .validate import OneLineArgumentParser, check_flags, check_out_dir
+from apc_codegen.design.config import load_design_file
+from apc_codegen.design.build import Design, build_design
+from apc_codegen.design.loader import load_any_design
+from apc_codegen.errors import ApcError, CertificationError, describe
+from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
 
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
 
@@ -74,7 +75,7 @@ def cmd_design(args) -> int:
     if args.out:
         out = Path(args.out)
         design.save(out)
-        from .report import write_report
+        from apc_codegen.plots.report import write_report
         write_report(design, out)
     if args.json:
         print(json.dumps(design.summary(), indent=1))
@@ -87,28 +88,9 @@ def cmd_design(args) -> int:
     return 0
 
 
-def load_any_design(path: str, before_build=None):
-    """A design file (TOML, computed now) or a design artifact (design.json or its folder).
-
-    ``before_build(spec)`` runs once the file is read and validated (``spec`` has the name and
-    the dimensions), before the (slow) sets are computed: the commands check their output
-    paths and flags against the design there.
-    """
-    from .design import load_artifact
-    p = Path(path)
-    if p.is_dir() or p.suffix == ".json":
-        art = load_artifact(p)
-        if before_build is not None:
-            before_build(art)
-        return art
-    spec = load_design_file(p)
-    if before_build is not None:
-        before_build(spec)
-    return build_design(spec).artifact()
-
-
 def cmd_sim(args) -> int:
-    from .sim import check_scenario, scenario, simulate
+    from apc_codegen.sim.closed_loop import simulate
+    from apc_codegen.sim.scenarios import check_scenario, scenario
     if args.out:
         check_out_dir(args.out)
     art = load_any_design(args.design, before_build=lambda spec: check_scenario(args.scenario,
@@ -123,7 +105,7 @@ def cmd_sim(args) -> int:
     result = simulate(art, sc, args.controller)
     summary = result.to_json(art)
     if args.out:
-        from .sim_plots import write_sim_plots
+        from apc_codegen.plots.sim import write_sim_plots
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "sim.json").write_text(json.dumps(summary) + "\n")
@@ -141,8 +123,8 @@ def cmd_sim(args) -> int:
 
 
 def cmd_codegen(args) -> int:
-    from .binding import build
-    from .codegen import generate
+    from apc_codegen.emit.binding import build
+    from apc_codegen.emit import generate
 
     def out_of(name: str) -> Path:
         return Path(args.out) if args.out else Path("generated") / name
@@ -158,7 +140,7 @@ def cmd_codegen(args) -> int:
     print(f"apc codegen {art.name}: {len(files)} files in {out} (hash {art.hash[:12]})")
     if args.target != "host":
         if not args.no_build:
-            from .targets import build_target
+            from apc_codegen.emit.targets import build_target
             print(f"  built {build_target(out)} and {out / 'minimal.elf'} for {args.target}")
         return 0
     if not args.no_build:
@@ -168,10 +150,10 @@ def cmd_codegen(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import bench
+    from apc_codegen.bench.host import bench
     if args.out:
         check_out_dir(args.out)
-    from .targets import is_target_folder
+    from apc_codegen.emit.targets import is_target_folder
     if is_target_folder(args.generated):
         return _bench_target(args)
     steps = 10000 if args.steps is None else args.steps
@@ -200,7 +182,7 @@ def cmd_bench(args) -> int:
 
 
 def _bench_target(args) -> int:
-    from .targets import bench_target
+    from apc_codegen.bench.target import bench_target
     steps = 2000 if args.steps is None else args.steps
     result = bench_target(args.generated, steps=steps, out_dir=args.out)
     if args.json:
@@ -237,8 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print the machine-readable summary")
     d.set_defaults(func=cmd_design)
 
-    from .controller import CONTROLLERS
-    from .sim import SCENARIOS
+    from apc_codegen.qp.controller import CONTROLLERS
+    from apc_codegen.sim.scenarios import SCENARIOS
     s = sub.add_parser("sim", help="closed-loop simulation of a scenario on the linear model")
     s.add_argument("design", help="design file (TOML) or design artifact (design.json / folder)")
     s.add_argument("--scenario", required=True, choices=sorted(SCENARIOS))
@@ -271,10 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="print the result as JSON")
     b.set_defaults(func=cmd_bench)
 
-    from . import campaign, sweep
+    from apc_codegen.scale import campaign, sweep
     campaign.add_parsers(sub)
     sweep.add_parsers(sub)
-    from firmware_bridge import bridge, identify, mock_vehicle, replay
+    from firmware_bridge import bridge, identify, replay
+    from firmware_bridge.mock import vehicle as mock_vehicle
     bridge.add_parsers(sub)
     replay.add_parsers(sub)
     identify.add_parsers(sub)
@@ -286,8 +269,8 @@ def _precheck(args) -> None:
     """What the flight commands would find out only after connecting: checked first here."""
     if args.command == "bridge":
         from firmware_bridge.missions import load_mission
-        from .design import load_artifact
-        from .validate import check_out_file
+        from apc_codegen.design.artifact import load_artifact
+        from apc_codegen.validate import check_out_file
         load_artifact(args.design).require_ts("apc bridge")
         load_mission(args.mission, args.duration_scale)
         if args.log:

@@ -12,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from .errors import UsageError, describe
+from apc_codegen.errors import UsageError, describe
 
 __all__ = ["check_out_dir", "check_out_file", "check_flags", "FLAG_RANGES",
            "OneLineArgumentParser"]

@@ -71,24 +71,23 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.errors import ApcError
-from apc_codegen.saturation import InputSaturation
-from apc_codegen.sim import acceleration_disturbance
+from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.sim.scenarios import acceleration_disturbance
 
-from .clock import LockstepClock, RealTimeClock
-from .commands import Commander, Status
-from .controllers import CONTROLLER_KINDS, ControlStep, make_controller
-from .guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
-from .link import Endpoint, UdpPort
-from .missions import load_mission
-from .mock_vehicle import parse_signing_key
-from .records import StepLog, TlogWriter, companion_paths, summarize
-from .state import StateConfig, StateMap, VehicleState
-from .supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
-from .telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
-from .watch import LinkWatch
+from firmware_bridge.clock import LockstepClock, RealTimeClock
+from firmware_bridge.commands import Commander, Status
+from firmware_bridge.controllers import CONTROLLER_KINDS, ControlStep, make_controller
+from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
+from firmware_bridge.link import Endpoint, UdpPort
+from firmware_bridge.missions import load_mission
+from firmware_bridge.shared import parse_signing_key
+from firmware_bridge.records import StepLog, TlogWriter, companion_paths, summarize
+from firmware_bridge.state import StateConfig, StateMap, VehicleState
+from firmware_bridge.supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
+from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
+from firmware_bridge.watch import LinkWatch
 
-__all__ = ["Phase", "BridgeConfig", "Bridge", "EXIT_CODES", "add_parsers", "cmd_bridge",
-           "main"]
+__all__ = ["Phase", "BridgeConfig", "Bridge", "EXIT_CODES", "add_parsers", "cmd_bridge"]
 
 log = logging.getLogger(__name__)
 
@@ -949,7 +948,7 @@ def cmd_bridge(args) -> int:
         for sig, old in handlers.items():
             signal.signal(sig, old)
     if args.log and not args.no_plots:
-        from .plots import write_flight_plots
+        from firmware_bridge.plots import write_flight_plots
         summary["figures"] = [str(p) for p in write_flight_plots(args.log)]
     print(json.dumps(summary, indent=1) if args.json else "", end="\n" if args.json else "")
     if not args.json:
@@ -968,14 +967,3 @@ def _why(summary: dict) -> str:
     last = fs[-1]
     detail = f" ({last['detail']})" if last.get("detail") else ""
     return f"{result}: {last['kind']} in {last['phase']}{detail}, {last['action']}"
-
-
-def main(argv=None) -> int:
-    """``python -m firmware_bridge.bridge``: exactly ``apc bridge`` (its checks, one-line
-    errors and exit codes)."""
-    from apc_codegen.cli import main as apc_main
-    return apc_main(["bridge", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

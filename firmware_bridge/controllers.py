@@ -1,8 +1,8 @@
 """The controllers the bridge can fly, behind one small interface.
 
-- ``c``: the generated C controller (:class:`apc_codegen.binding.GeneratedController`), the
+- ``c``: the generated C controller (:class:`apc_codegen.emit.binding.GeneratedController`), the
   default and the one the paper's timing refers to;
-- ``python``: the Python reference of Algorithm 1 (:class:`apc_codegen.controller.ApcController`);
+- ``python``: the Python reference of Algorithm 1 (:class:`apc_codegen.qp.controller.ApcController`);
 - ``zero-estimate``: the reference with the disturbance estimate forced to zero (d̂ ≡ 0), the
   paper's comparison of Section 4.2.1.
 
@@ -19,16 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.binding import GeneratedController
-from apc_codegen.controller import ApcController
-from apc_codegen.design import Artifact, load_artifact
+from apc_codegen.emit.binding import GeneratedController
+from apc_codegen.qp.controller import MODULES, ApcController
+from apc_codegen.design.artifact import Artifact, load_artifact
 
 __all__ = ["ControlStep", "CController", "PythonController", "CONTROLLER_KINDS",
            "make_controller", "MODULES"]
 
 CONTROLLER_KINDS = ("c", "python", "zero-estimate")
-#: Timed modules (paper Fig. 15): observer = DOB + P_d, reference = P_r, controller = P_N + (12).
-MODULES = ("observer", "reference", "controller", "step")
 
 
 @dataclass(frozen=True)
@@ -57,7 +55,7 @@ class ControlStep:
         The control law (12) left U and ``u`` is its saturation to U.
     input_excess : float
         How far the unsaturated input lay outside U (0 inside; see
-        :mod:`apc_codegen.saturation`).
+        :mod:`apc_codegen.design.saturation`).
     u_unsat : numpy.ndarray, optional
         The control law (12) before the saturation.
     """

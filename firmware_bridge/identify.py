@@ -34,7 +34,7 @@ from scipy.optimize import least_squares
 
 from apc_codegen.errors import ApcError
 
-from .state import StateConfig
+from firmware_bridge.state import StateConfig
 
 __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",
            "fit_hover_throttle", "attitude_model", "lateral_model", "drone_model",
@@ -234,7 +234,7 @@ class ExcitationController:
 
     def step(self, x, r):
         """(φ_c, 1 - T/(m g)): PD towards ``r`` plus the schedule's offsets."""
-        from .controllers import ControlStep
+        from firmware_bridge.controllers import ControlStep
         p_y, p_z, v_y, v_z = (float(x[i]) for i in self._idx)
         t = self._k * float(self.art.ts)
         self._k += 1
@@ -256,8 +256,8 @@ def fly_excitation(connect: str, design: str, log: str, excitation: Excitation,
     """Take off, fly the excitation at the design's hover point, land; returns the summary.
 
     ``on_bridge(bridge)`` is called once the bridge is bound (to start a mock at its port)."""
-    from .bridge import Bridge, BridgeConfig
-    from .missions import Hold, Mission
+    from firmware_bridge.bridge import Bridge, BridgeConfig
+    from firmware_bridge.missions import Hold, Mission
     config = BridgeConfig(connect=connect, design=design, controller="python", log=log,
                           hover_thrust=hover_thrust, lockstep=lockstep,
                           max_wall_s=excitation.duration + 120.0)
@@ -449,9 +449,7 @@ def load_identified(path: str | Path) -> tuple[AttitudeLoop, float]:
 
 def plot_fit(f: Flight, loop: AttitudeLoop, facts: dict, out: Path) -> Path:
     """The measured roll and roll rate against the fitted loop, whole window and one doublet."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from apc_codegen.plots import pyplot as plt
     t_a, t_b = facts["window_s"]
     grid = np.arange(t_a, t_b, 1e-3)
     x0 = (float(np.interp(t_a, f.t_att, f.roll)), float(np.interp(t_a, f.t_att, f.roll_rate)))

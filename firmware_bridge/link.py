@@ -32,7 +32,7 @@ from typing import Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .mavlink_io import parse_datagram
+from firmware_bridge.mavlink_io import parse_datagram
 
 __all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH", "frame_problem"]
 

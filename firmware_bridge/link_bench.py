@@ -84,12 +84,12 @@ def _window(steps: dict, t0: float, t1: float) -> dict:
 
 def fly_flooded(design: str, flood: str, out: Path, scale: float = 0.5) -> dict:
     """One real-time hover flight against the mock, flooded mid-mission; the figures."""
-    from .bridge import Bridge, BridgeConfig
-    from .replay import replay
+    from firmware_bridge.bridge import Bridge, BridgeConfig
+    from firmware_bridge.replay import replay
     count, rate, kind = FLOODS[flood]
     bridge_port, mock_port = _free_port(), _free_port()
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    mock = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock_vehicle",
+    mock = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock.vehicle",
                              "--listen", f"127.0.0.1:{mock_port}",
                              "--target", f"127.0.0.1:{bridge_port}", "--duration", "120"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

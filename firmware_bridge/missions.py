@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.config import read_text_file
+from apc_codegen.design.config import read_text_file
 from apc_codegen.errors import ApcError, describe, short_repr
 
 __all__ = ["Hold", "Mission", "MissionError", "BUILTIN_MISSIONS", "load_mission"]

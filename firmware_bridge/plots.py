@@ -15,13 +15,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import matplotlib
+from apc_codegen.plots import pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .records import companion_paths, load_steps  # noqa: E402
+from firmware_bridge.records import companion_paths, load_steps
 
 __all__ = ["write_flight_plots", "write_comparison"]
 

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .controllers import MODULES
+from firmware_bridge.controllers import MODULES
 
 __all__ = ["TlogWriter", "StepLog", "columns", "summarize", "companion_paths", "load_steps"]
 
 #: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
 #: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
-#: 0 inside; see :mod:`apc_codegen.saturation`) and ``clipped`` (the bridge's own check of U
+#: 0 inside; see :mod:`apc_codegen.design.saturation`) and ``clipped`` (the bridge's own check of U
 #: had to clip what the controller returned) on every controller step.
 def columns(n: int, nd: int) -> dict[str, int]:
     """The per-step columns and their widths for a design with n states and n_d disturbances.

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .estimator import FilterConfig, KinematicFilter
+from firmware_bridge.estimator import FilterConfig, KinematicFilter
 
 __all__ = ["StateConfig", "VehicleState", "StateMap", "MEASURED", "DEFAULT_STATES"]
 

@@ -21,8 +21,8 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .supervisor import Event
-from .telemetry import Telemetry, VehicleReport
+from firmware_bridge.supervisor import Event
+from firmware_bridge.telemetry import Telemetry, VehicleReport
 
 __all__ = ["LinkWatch"]
 

@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from apc_codegen.config import load_design_file
-from apc_codegen.design import build_design
+from apc_codegen.design.config import load_design_file
+from apc_codegen.design.build import build_design
 
 ROOT = Path(__file__).resolve().parents[1]
 DESIGNS = ROOT / "designs"
@@ -35,8 +35,8 @@ def drone_design(drone_spec):
 def drone_daqp(drone_design, tmp_path_factory):
     """The drone's generated C controller (DAQP backend), generated and built once per session
     for every module that flies it (the bridge, PX4 SITL)."""
-    from apc_codegen.binding import build
-    from apc_codegen.codegen import generate
+    from apc_codegen.emit.binding import build
+    from apc_codegen.emit import generate
     out = tmp_path_factory.mktemp("drone-daqp") / "drone"
     generate(drone_design.artifact(), out, backend="daqp")
     build(out)

@@ -6,7 +6,7 @@ import pytest
 
 from apc_codegen.cli import main
 
-from .conftest import DESIGNS
+from tests.conftest import DESIGNS
 
 PAPER = (DESIGNS / "paper_example.toml").read_text()
 
@@ -111,11 +111,11 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.config import NAME_PATTERN, load_design_file
-from apc_codegen.design import content_hash
+from apc_codegen.design.config import NAME_PATTERN, load_design_file
+from apc_codegen.design.artifact import content_hash
 from apc_codegen.errors import DesignFileError
 
-from .conftest import ROOT
+from tests.conftest import ROOT
 
 READ_ONLY = Path("/proc/apc-test-out")       # a read-only file system, whoever runs the test
 
@@ -212,7 +212,7 @@ def test_codegen_of_a_crafted_artifact_name_writes_nothing(tmp_path, capsys, pap
 
 
 def test_generate_refuses_a_bad_name_before_writing(tmp_path, paper_design):
-    from apc_codegen.codegen import generate
+    from apc_codegen.emit import generate
     art = replace(paper_design.artifact(), name="a*/x/*")
     with pytest.raises(DesignFileError, match="not a C identifier"):
         generate(art, tmp_path / "out")
@@ -480,7 +480,7 @@ def test_flags_exit_2_on_one_line(tmp_path, capsys, monkeypatch, argv, words):
 
 
 def test_mock_vehicle_module_checks_its_flags(capsys):
-    from firmware_bridge.mock_vehicle import main as mock_main
+    from firmware_bridge.mock.vehicle import main as mock_main
     assert mock_main(["--position", "nan", "0", "0"]) == 2
     assert "--position: out of range (got nan" in capsys.readouterr().err
 
@@ -574,7 +574,7 @@ def test_mock_huge_speed_factor_honours_duration(tmp_path, capsys):
 
 def test_mock_huge_speed_factor_stops_on_sigint(tmp_path):
     record = tmp_path / "sig.npz"
-    proc = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock_vehicle",
+    proc = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock.vehicle",
                              "--listen", "127.0.0.1:0", "--speed-factor", "1e9",
                              "--record", str(record)], cwd=ROOT, stderr=subprocess.PIPE,
                             text=True)
@@ -609,7 +609,7 @@ def test_internal_error_exits_4_with_a_hint(monkeypatch, capsys):
 
 
 def test_numerical_failure_exits_4(monkeypatch, capsys):
-    import apc_codegen.design as design_module
+    import apc_codegen.design.build as design_module
 
     def singular(*args, **kwargs):
         raise np.linalg.LinAlgError("Singular matrix")
@@ -620,7 +620,7 @@ def test_numerical_failure_exits_4(monkeypatch, capsys):
 
 
 def test_build_failure_is_one_line(tmp_path, capsys, paper_art):
-    from apc_codegen.binding import BuildError, build
+    from apc_codegen.emit.binding import BuildError, build
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "Makefile").write_text("all:\n\t@echo 'x.c:1: error: nope' >&2; false\n")
     with pytest.raises(BuildError) as info:

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import qpsolvers
 
-from apc_codegen.bench import MODULES, bench
-from apc_codegen.binding import build
-from apc_codegen.codegen import generate
+from apc_codegen.bench.host import MODULES, bench
+from apc_codegen.emit.binding import build
+from apc_codegen.emit import generate
 
 
 @pytest.fixture(scope="module")

@@ -28,21 +28,22 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge import bridge as bridge_cli
-from firmware_bridge import mock_vehicle as mock_cli
+from firmware_bridge.mock import vehicle as mock_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
 from firmware_bridge.controllers import make_controller
-from firmware_bridge.demo import run_demo
+from firmware_bridge.mock.demo import run_demo
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
 from firmware_bridge.link_bench import tlog_bad_records
 from firmware_bridge.missions import BUILTIN_MISSIONS, MissionError, load_mission
-from firmware_bridge.mock_vehicle import MockConfig, MockVehicle, parse_signing_key
-from firmware_bridge.physics import quaternion_from_euler
+from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
+from firmware_bridge.shared import parse_signing_key
+from firmware_bridge.shared import quaternion_from_euler
 from firmware_bridge.replay import open_loop, read_tlog, read_ulog, replay
 from firmware_bridge.state import StateConfig, StateMap
 
-from .ulog_writer import write_ulog
+from tests.ulog_writer import write_ulog
 
 LOOPBACK = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -460,7 +461,7 @@ def test_inputs_flown_stay_in_u_when_the_controller_asks_for_more(generated, tmp
     throttle): every input flown lies in U and the summary counts and sizes the saturation."""
     f = fly(generated, tmp_path, actions={30: _far_from_the_model,
                                           120: _unsaturated_controller})
-    s, a, art = f.summary, f.steps, f.bridge.art
+    s, a = f.summary, f.steps
     lo, hi = np.array([-0.35, -0.4]), np.array([0.35, 0.7])          # designs/drone.toml's U
     stepped = a["stepped"] == 1
     u = a["u"][stepped]
@@ -570,7 +571,7 @@ def test_stop_request_lands_then_exits(generated, tmp_path):
 
 
 def _bridge_process(generated, tmp_path, name: str):
-    """``python -m firmware_bridge.bridge`` against a mock in this process, once airborne:
+    """``python -m apc_codegen.cli bridge`` against a mock in this process, once airborne:
     (process, vehicle, the mock's stop event)."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind((LOOPBACK, 0))
@@ -580,7 +581,7 @@ def _bridge_process(generated, tmp_path, name: str):
                                      lockstep=True))
     stop = threading.Event()
     threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True).start()
-    cmd = [sys.executable, "-m", "firmware_bridge.bridge", "--connect", f"udpin:{LOOPBACK}:{port}",
+    cmd = [sys.executable, "-m", "apc_codegen.cli", "bridge", "--connect", f"udpin:{LOOPBACK}:{port}",
            "--design", str(generated), "--mission", "hover", "--lockstep", "--no-plots",
            "--log", str(tmp_path / f"{name}.tlog")]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -9,14 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apc_codegen import qp as Q
-from apc_codegen.binding import GeneratedController, build, write_trajectory
-from apc_codegen.codegen import TEMPLATES, CodegenOptions, generate
-from apc_codegen.controller import ApcController, solve_with_qpsolvers
-from apc_codegen.design import build_design
-from apc_codegen.polytope import Polytope
-from apc_codegen.saturation import InputSaturation
-from apc_codegen.sim import scenario, simulate
+from apc_codegen.qp import problems
+from apc_codegen.emit.binding import GeneratedController, build, write_trajectory
+from apc_codegen.emit.codegen import TEMPLATES, CodegenOptions
+from apc_codegen.emit import generate
+from apc_codegen.qp.controller import ApcController, solve_with_qpsolvers
+from apc_codegen.design.build import build_design
+from apc_codegen.design.polytope import Polytope
+from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.sim.closed_loop import simulate
+from apc_codegen.sim.scenarios import scenario
 
 GUARD = Path(__file__).parent / "c" / "alloc_guard.c"
 
@@ -175,7 +177,7 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     code checks."""
     art = arts["drone"]
     sc = scenario("drone-random", art)
-    qp = Q.backed_off(Q.p_n(art), CodegenOptions.from_artifact(art, backend=backend).backoff)
+    qp = problems.backed_off(problems.p_n(art), CodegenOptions.from_artifact(art, backend=backend).backoff)
     c = GeneratedController(generated("drone", backend), sc.z0)
     x = sc.x0.astype(float).copy()
     errors, polished, unsolved, fallbacks = [], [], 0, 0
@@ -184,7 +186,7 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
         unsolved += not info["p_n"]["solved"]
         fallbacks += info["fallback"]
         theta = np.r_[x, info["d_f"], info["r_f"]]
-        exact = Q.decode(qp, solve_with_qpsolvers(qp, theta, "daqp", primal_tol=1e-11))
+        exact = problems.decode(qp, solve_with_qpsolvers(qp, theta, "daqp", primal_tol=1e-11))
         u_exact = art.K @ (x - exact["x"][0]) + exact["u"][0]
         errors.append(float(np.max(np.abs(u - u_exact))) if info["p_n"]["solved"] else 0.0)
         polished.append(info["p_n"]["polished"])

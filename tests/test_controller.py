@@ -5,14 +5,15 @@ import json
 import numpy as np
 import pytest
 
-from apc_codegen import qp as Q
+from apc_codegen.qp import problems
 from apc_codegen.cli import main
-from apc_codegen.controller import ApcController, _observer_step, solve_with_qpsolvers
-from apc_codegen.polytope import Polytope
-from apc_codegen.saturation import InputSaturation
-from apc_codegen.sim import scenario, simulate
+from apc_codegen.qp.controller import ApcController, _observer_step, solve_with_qpsolvers
+from apc_codegen.design.polytope import Polytope
+from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.sim.closed_loop import simulate
+from apc_codegen.sim.scenarios import scenario
 
-from .conftest import DESIGNS
+from tests.conftest import DESIGNS
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def test_fig7_offset_free_in_the_second_phase(art, fig7):
     x, u = np.asarray(fig7.trajectory["x"]), np.asarray(fig7.trajectory["u"])
     r = np.array([-1.0, 1.0])
     assert np.linalg.norm(art.C @ x[39] - r) <= 1e-3
-    F, G = Q.steady_map(art)
+    F, G = problems.steady_map(art)
     u_steady = (F @ np.array([-0.4, -0.4]) + G @ r)[art.n:]
     np.testing.assert_allclose(u[39], u_steady, atol=1e-3)
 

@@ -5,12 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from apc_codegen import sets as S
+from apc_codegen.design import sets as S
 from apc_codegen.cli import main
-from apc_codegen.design import build_design, find_channels, load_design
-from apc_codegen.gains import dare_gain, riccati_residual
+from apc_codegen.design.build import build_design, find_channels
+from apc_codegen.design.artifact import load_design
+from apc_codegen.design.gains import dare_gain, riccati_residual
 
-from .conftest import DESIGNS
+from tests.conftest import DESIGNS
 
 PAPER_P = np.array([[1.96, 1.17], [1.17, 2.54]])
 PAPER_KBAR = np.array([[-0.74, -0.80], [-0.43, -0.74]])
@@ -150,7 +151,7 @@ def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(p
     """Issue 15: S_K's excess over Raković's outer approximation, the largest over 2000+
     directions, is reported; along (1, -1), which the template misses, it is larger than any
     template row shows (support by HiGHS LPs, independent of the vertices used inside)."""
-    from apc_codegen.invariance import rakovic_support
+    from apc_codegen.design.invariance import rakovic_support
     d, spec = paper_design, paper_design.spec
     s_k = d.summary()["sets"]["S_K"]
     along_rows = d.info["excess_over_rakovic"]["S_K"][0] - 1.0

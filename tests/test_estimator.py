@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge.estimator import FilterConfig, KinematicFilter
-from firmware_bridge.physics import Quadrotor, VehicleParams
+from firmware_bridge.mock.physics import Quadrotor, VehicleParams
 
 
 def _flight(seed: int = 2, seconds: float = 20.0):

@@ -32,10 +32,10 @@ from hypothesis import given
 
 import apc_codegen.cli as cli_module
 from apc_codegen.cli import main
-from apc_codegen.design import build_design as real_build_design
+from apc_codegen.design.build import build_design as real_build_design
 from apc_codegen.errors import ApcError
 
-from .conftest import DESIGNS
+from tests.conftest import DESIGNS
 
 EXAMPLES = 300
 settings.register_profile("apc-ci", max_examples=EXAMPLES, deadline=None, derandomize=True,
@@ -306,7 +306,7 @@ RECORD = len(TLOG) // 12                  # 12 records of the same length (6 x 2
 @pytest.fixture(scope="module")
 def paper_ts_artifact(paper_design, tmp_path_factory):
     """The paper's design with a sample time: the replay gets past the log to the design."""
-    from apc_codegen.design import content_hash
+    from apc_codegen.design.artifact import content_hash
     body = paper_design.to_dict()
     body["model"]["ts"] = 1 / 30
     body["hash"] = content_hash(body)
@@ -386,14 +386,14 @@ def flag_values(data, action, root: Path, paths: dict) -> list[str]:
 @pytest.fixture
 def stub_commands(monkeypatch, stub_builds):
     """The long-running or networked work of every command stops after its checks."""
-    import apc_codegen.bench
-    import apc_codegen.campaign
-    import apc_codegen.codegen
-    import apc_codegen.sim
-    import apc_codegen.sweep
+    import apc_codegen.bench.host
+    import apc_codegen.scale.campaign
+    import apc_codegen.emit.codegen
+    import apc_codegen.sim.closed_loop
+    import apc_codegen.scale.sweep
     import firmware_bridge.bridge
     import firmware_bridge.identify
-    import firmware_bridge.mock_vehicle
+    import firmware_bridge.mock.vehicle
     import firmware_bridge.replay
 
     def stop(*args, **kwargs):
@@ -401,13 +401,13 @@ def stub_commands(monkeypatch, stub_builds):
 
     def stop_cmd(args):
         return 0
-    for module, name in ((apc_codegen.bench, "bench"), (apc_codegen.campaign, "campaign"),
-                         (apc_codegen.codegen, "generate"), (apc_codegen.sim, "simulate"),
-                         (apc_codegen.sweep, "sweep"), (firmware_bridge.replay, "replay")):
+    for module, name in ((apc_codegen.bench.host, "bench"), (apc_codegen.scale.campaign, "campaign"),
+                         (apc_codegen.emit.codegen, "generate"), (apc_codegen.sim.closed_loop, "simulate"),
+                         (apc_codegen.scale.sweep, "sweep"), (firmware_bridge.replay, "replay")):
         monkeypatch.setattr(module, name, stop)
     monkeypatch.setattr(firmware_bridge.bridge, "cmd_bridge", stop_cmd)
     monkeypatch.setattr(firmware_bridge.identify, "cmd_identify", stop_cmd)
-    monkeypatch.setattr(firmware_bridge.mock_vehicle.MockVehicle, "serve_forever",
+    monkeypatch.setattr(firmware_bridge.mock.vehicle.MockVehicle, "serve_forever",
                         lambda self, *a, **k: None)
 
 

@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apc_codegen.gains import dare_gain
+from apc_codegen.design.gains import dare_gain
 from firmware_bridge.identify import (AttitudeLoop, Excitation, Flight, IdentifyError,
                                       attitude_model, drone_model, fit_attitude,
                                       fit_hover_throttle, lateral_model, load_identified,
                                       read_flight)
-from firmware_bridge.physics import (ATTITUDE_DELAY, ATTITUDE_OMEGA_N, ATTITUDE_ZETA, Quadrotor,
+from firmware_bridge.mock.physics import (ATTITUDE_DELAY, ATTITUDE_OMEGA_N, ATTITUDE_ZETA, Quadrotor,
                                      VehicleParams)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +140,7 @@ def test_identify_flight_against_the_mock_finds_its_loop(drone_design, tmp_path)
     import threading
 
     from firmware_bridge.identify import fly_excitation
-    from firmware_bridge.mock_vehicle import MockConfig, MockVehicle
+    from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
     art_dir = tmp_path / "drone"
     drone_design.save(art_dir)
     started = {}

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from apc_codegen.invariance import maximal_admissible_set, rakovic_support, rpi_set
-from apc_codegen.polytope import Polytope
+from apc_codegen.design.invariance import maximal_admissible_set, rakovic_support, rpi_set
+from apc_codegen.design.polytope import Polytope
 
 I2 = np.vstack([np.eye(2), -np.eye(2)])
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from apc_codegen import qp as Q
-from apc_codegen import sets as S
-from apc_codegen.controller import OsqpSolver, solve_with_qpsolvers
+from apc_codegen.qp import problems
+from apc_codegen.design import sets as S
+from apc_codegen.qp.controller import OsqpSolver, solve_with_qpsolvers
 
 
 @pytest.fixture(scope="module")
@@ -16,8 +16,8 @@ def art(paper_design):
 
 @pytest.fixture(scope="module")
 def qps(art):
-    return {"p_d": Q.p_d(art), "p_r": Q.p_r(art), "p_n": Q.p_n(art),
-            "conventional": Q.conventional_mpc(art)}
+    return {"p_d": problems.p_d(art), "p_r": problems.p_r(art), "p_n": problems.p_n(art),
+            "conventional": problems.conventional_mpc(art)}
 
 
 @pytest.mark.parametrize("name", ["p_d", "p_r", "p_n", "conventional"])
@@ -71,11 +71,11 @@ def test_p_r_returns_r_inside_the_deoa_set_and_its_projection_outside(qps, art):
 def test_p_n_at_a_steady_state_returns_it(qps, art):
     """Lemmas 13/20: at x = x_s(d_f, r_f), the optimum is that steady IOSD, cost-free."""
     d_f, r_f = np.array([-0.4, -0.4]), np.array([-1.0, 1.0])
-    F, G = Q.steady_map(art)
+    F, G = problems.steady_map(art)
     xu = F @ d_f + G @ r_f
     theta = np.r_[xu[:art.n], d_f, r_f]
     z = OsqpSolver(qps["p_n"]).solve(theta).z
-    pr = Q.decode(qps["p_n"], z)
+    pr = problems.decode(qps["p_n"], z)
     np.testing.assert_allclose(pr["d_s"], d_f, atol=1e-7)
     np.testing.assert_allclose(pr["y_s"], r_f, atol=1e-7)
     np.testing.assert_allclose(pr["x"][0], xu[:art.n], atol=1e-7)
@@ -87,8 +87,8 @@ def test_shifted_candidate_is_feasible(qps, art):
     qp = qps["p_n"]
     theta = np.r_[[-2.0, 1.0], [0.9, -0.5], [0.0, 0.5]]
     z = OsqpSolver(qp).solve(theta).z
-    pr = Q.decode(qp, z)
-    z_next = Q.shift(qp, z, art.K_bar)
+    pr = problems.decode(qp, z)
+    z_next = problems.shift(qp, z, art.K_bar)
     u = art.K @ (theta[:2] - pr["x"][0]) + pr["u"][0]
     for d in art.D1.vertices:
         x_next = art.A @ theta[:2] + art.B @ u + art.Bd @ d
@@ -101,7 +101,7 @@ def test_dropped_rows_of_the_drone_p_n_are_implied(drone_design):
     points of the reduced feasible set (vertices found by DAQP for random costs) satisfy
     every dropped row, and the reduced and the full QP have the same solutions."""
     art = drone_design.artifact()
-    full, reduced = Q._tube_mpc(art, estimate_in_model=False), Q.p_n(art)
+    full, reduced = problems._tube_mpc(art, estimate_in_model=False), problems.p_n(art)
     assert (full.n_con, reduced.n_con) == (310, 147)
     assert reduced.row_parts["tube"] == full.row_parts["tube"]      # θ-dependent: all kept
     rng = np.random.default_rng(3)
@@ -109,7 +109,7 @@ def test_dropped_rows_of_the_drone_p_n_are_implied(drone_design):
     for _ in range(30):
         theta = hover + np.r_[rng.uniform(-0.3, 0.3, art.n), np.zeros(art.nd + art.p)]
         q = rng.normal(size=full.n_var) * 1e3        # a vertex far out in a random direction
-        lin = Q.ParametricQP("lin", 1e-6 * sp.eye(full.n_var, format="csc"), reduced.A,
+        lin = problems.ParametricQP("lin", 1e-6 * sp.eye(full.n_var, format="csc"), reduced.A,
                              q, np.zeros((full.n_var, full.n_theta)), reduced.l0, reduced.Gl,
                              reduced.u0, reduced.Gu)
         z = solve_with_qpsolvers(lin, theta, "daqp")

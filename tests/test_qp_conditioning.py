@@ -1,7 +1,7 @@
 """P_N under OSQP as the generated C runs it: embedded mode 2, adaptive rho on a fixed
 interval, set up at a typical parameter, warm start from the last iterate.
 
-One OSQP workspace with :data:`apc_codegen.qp.EMBEDDED_OSQP_SETTINGS` replays the parameters
+One OSQP workspace with :data:`apc_codegen.qp.problems.EMBEDDED_OSQP_SETTINGS` replays the parameters
 θ = (x, d_f⁰, r_f⁰) of a reference closed loop in order, as the generated C would. Every
 solved step is compared with DAQP on the same P_N through the applied input
 u = K(x - x̄(0)) + ū(0). No timing is asserted. (The generated C, with its polishing, is
@@ -12,13 +12,14 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from apc_codegen import qp as Q
-from apc_codegen.controller import solve_with_qpsolvers
-from apc_codegen.sim import scenario, simulate
+from apc_codegen.qp import problems
+from apc_codegen.qp.controller import solve_with_qpsolvers
+from apc_codegen.sim.closed_loop import simulate
+from apc_codegen.sim.scenarios import scenario
 
 
 def _applied_input(art, qp, z, theta):
-    pr = Q.decode(qp, z)
+    pr = problems.decode(qp, z)
     return art.K @ (theta[:art.n] - pr["x"][0]) + pr["u"][0]
 
 
@@ -27,10 +28,10 @@ def _replay(art, sc):
     res = simulate(art, sc, "apc")
     thetas = [np.r_[x, d, r] for x, d, r in
               zip(res.trajectory["x"], res.trajectory["d_f"], res.trajectory["r_f"])]
-    qp = Q.p_n(art)
-    q, l, u = qp.vectors(Q.typical_theta(art, qp))
+    qp = problems.p_n(art)
+    q, l, u = qp.vectors(problems.typical_theta(art, qp))
     solver = osqp.OSQP()
-    solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u, **Q.EMBEDDED_OSQP_SETTINGS)
+    solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u, **problems.EMBEDDED_OSQP_SETTINGS)
     solved, du = [], []
     for theta in thetas:
         solver.update(**dict(zip("qlu", qp.vectors(theta))))
@@ -45,7 +46,7 @@ def _replay(art, sc):
 
 def test_embedded_settings_are_embeddable():
     """Mode 2 adapts rho only on a fixed iteration interval (it has no timer), never polishes."""
-    s = Q.EMBEDDED_OSQP_SETTINGS
+    s = problems.EMBEDDED_OSQP_SETTINGS
     assert s["adaptive_rho"] == 1 and s["adaptive_rho_interval"] > 0
     assert s["polishing"] is False and s["warm_starting"]
 
@@ -53,8 +54,8 @@ def test_embedded_settings_are_embeddable():
 def test_typical_theta_is_a_quarter_of_each_half_range(paper_design, drone_design):
     for design in (paper_design, drone_design):
         art = design.artifact()
-        qp = Q.p_n(art)
-        theta = Q.typical_theta(art, qp)
+        qp = problems.p_n(art)
+        theta = problems.typical_theta(art, qp)
         E = np.eye(art.n)
         half = 0.5 * (art.X.support_lp(E) + art.X.support_lp(-E))
         np.testing.assert_allclose(theta[qp.theta_parts["x"]], 0.25 * half, rtol=1e-9)

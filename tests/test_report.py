@@ -1,6 +1,6 @@
 """The design report of the paper example: every set named, every figure written."""
 
-from apc_codegen.report import FIGURES, write_report
+from apc_codegen.plots.report import FIGURES, write_report
 
 
 def test_report_names_every_set_and_writes_every_figure(paper_design, tmp_path):

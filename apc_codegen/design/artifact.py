@@ -1,0 +1,190 @@
+"""The design artifact: ``design.json`` with its content hash, read back as an :class:`Artifact`.
+
+:func:`load_artifact` is the one loader: it checks the hash, then every field later stages
+read, as a design file is checked (a crafted or damaged artifact is a
+:class:`DesignFileError`, never a traceback).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from apc_codegen.design.config import Dimensions, _Reader, check_name, parse_design, read_text_file
+from apc_codegen.design.polytope import Polytope
+from apc_codegen.errors import DesignFileError, describe, short_repr
+
+__all__ = ["FORMAT", "Artifact", "content_hash", "load_design", "load_artifact",
+           "artifact_from_dict"]
+
+FORMAT = "apc-design/1"
+
+
+def content_hash(body: dict) -> str:
+    """SHA-256 of the canonical JSON of everything but the hash itself."""
+    canon = json.dumps({k: v for k, v in body.items() if k != "hash"}, sort_keys=True,
+                       separators=(",", ":"))
+    return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def load_design(path: str | Path) -> dict:
+    """Read a ``design.json`` (or the folder holding one), check its hash and its content.
+
+    Every field later stages read is validated as a design file is (a crafted or damaged
+    artifact is a :class:`DesignFileError`, exit 2, never a traceback).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "design.json"
+    text = read_text_file(path, "design artifact", limit=256 << 20)
+    try:
+        body = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DesignFileError(f"{path}: cannot read the design artifact (malformed JSON: "
+                              f"{exc})") from None
+    except RecursionError:
+        raise DesignFileError(describe(str(path), "malformed design artifact: JSON nested too "
+                                       "deeply")) from None
+    if not isinstance(body, dict):
+        raise DesignFileError(describe(str(path), "not a design artifact", type(body).__name__,
+                                       f"a JSON object of format {FORMAT!r}"))
+    if body.get("format") != FORMAT:
+        raise DesignFileError(describe(str(path), f"not an {FORMAT} artifact",
+                                       body.get("format"), repr(FORMAT)))
+    try:
+        digest = content_hash(body)
+    except (TypeError, ValueError, RecursionError):
+        raise DesignFileError(f"{path}: malformed design artifact") from None
+    if digest != body.get("hash"):
+        raise DesignFileError(f"{path}: content hash mismatch: the artifact was edited by hand")
+    validate_artifact(body, str(path))
+    return body
+
+
+#: The sets of an artifact later stages read, with their dimension as a function of (n, m, n_d).
+ARTIFACT_SETS = {
+    "D_L": lambda n, m, nd: nd, "D_s": lambda n, m, nd: nd, "W_L": lambda n, m, nd: n,
+    "S_K": lambda n, m, nd: n, "K_S_K": lambda n, m, nd: m, "X_bar": lambda n, m, nd: n,
+    "U_bar": lambda n, m, nd: m, "Theta": lambda n, m, nd: 2 * n + m,
+    "X_s": lambda n, m, nd: n, "U_s": lambda n, m, nd: m, "X_f0": lambda n, m, nd: n,
+}
+_RESERVED = ("name", "description", "model", "constraints", "weights", "gains", "horizon", "sets")
+
+
+def validate_artifact(body: dict, source: str) -> None:
+    """Check an artifact's JSON body field by field (the spec part as a design file is)."""
+    r = _Reader(source, body)
+    for key in ("name", "dims", "model", "constraints", "weights", "gains", "lambda",
+                "template_facets", "sets", "verified"):
+        r.get(key)
+    check_name(body["name"], f"{source}: name")
+    for key in ("dims", "model", "constraints", "weights", "gains", "sets"):
+        if not isinstance(body[key], dict):
+            r.fail(key, f"expected an object (got {short_repr(body[key])})")
+    if "ts" not in body["model"]:
+        r.fail("model.ts", "missing key (want the sample time in s, or null for a design "
+               "without one)")
+    if not isinstance(body["verified"], bool):
+        r.fail("verified", f"expected true or false (got {short_repr(body['verified'])})")
+    extra = body.get("extra", {})
+    if not isinstance(extra, dict) or any(k in extra for k in _RESERVED):
+        r.fail("extra", f"expected an object of pass-through tables (got {short_repr(extra)})")
+    mdl, g = body["model"], body["gains"]
+    tree = {
+        "name": body["name"],
+        "model": {k: mdl.get(k) for k in ("A", "B", "Bd", "C") if k in mdl},
+        "constraints": body["constraints"], "weights": body["weights"],
+        "gains": {k: g[k] for k in ("K", "L", "P", "K_bar") if k in g},
+        "horizon": {"N": body["dims"].get("N"), "lambda": body["lambda"]},
+        "sets": {"template_facets": body["template_facets"]},
+        **extra,
+    }
+    if mdl["ts"] is not None:
+        tree["model"]["ts"] = mdl["ts"]
+    spec = parse_design(tree, source)
+    dims = {"n": spec.n, "m": spec.m, "nd": spec.nd, "p": spec.p, "N": spec.N}
+    for key, want in dims.items():
+        got = body["dims"].get(key)
+        if isinstance(got, bool) or got != want:
+            r.fail(f"dims.{key}", f"does not match the matrices (got {short_repr(got)}, "
+                   f"want {want})")
+    for name, dim_of in ARTIFACT_SETS.items():
+        dim = dim_of(spec.n, spec.m, spec.nd)
+        val = r.get(f"sets.{name}")
+        if not isinstance(val, dict) or set(val) != {"A", "b"}:
+            r.fail(f"sets.{name}", f"expected an object {{A, b}} (got {short_repr(val)})")
+        A = r._numbers(f"sets.{name}.A", val["A"], 2)
+        b = r._numbers(f"sets.{name}.b", val["b"], 1)
+        if A.shape[1] != dim or b.size != A.shape[0]:
+            r.fail(f"sets.{name}", f"wrong shape (got A {A.shape[0]}x{A.shape[1]} and "
+                   f"{b.size} offsets, want {dim} columns and one offset per row)")
+
+
+@dataclass(frozen=True, eq=False)
+class Artifact(Dimensions):
+    """What the QPs, the code generator and the bridge read: matrices and sets, no checks."""
+
+    name: str
+    hash: str
+    verified: bool
+    A: np.ndarray
+    B: np.ndarray
+    Bd: np.ndarray
+    C: np.ndarray
+    ts: float | None
+    Q: np.ndarray
+    R: np.ndarray
+    Py: np.ndarray
+    Pd: np.ndarray
+    K: np.ndarray
+    L: np.ndarray
+    P: np.ndarray
+    K_bar: np.ndarray
+    N: int
+    lam: float
+    X: Polytope
+    U: Polytope
+    D1: Polytope
+    D2: Polytope
+    sets: dict
+    extra: dict
+    #: The JSON body it was read from (written out again unchanged by code generation).
+    body: dict
+
+    def require_ts(self, what: str) -> float:
+        """The sample time, or a :class:`DesignFileError` saying ``what`` needs one."""
+        if self.ts is None:
+            raise DesignFileError(describe(f"design {self.name}: model.ts", f"missing: {what} "
+                                           "needs the sample time", None,
+                                           "a number of seconds > 0 in [model] ts"))
+        return float(self.ts)
+
+
+def artifact_from_dict(body: dict) -> Artifact:
+    """Rebuild the :class:`Artifact` from the JSON body of ``design.json``."""
+    arr = lambda v: np.asarray(v, float)  # noqa: E731
+    mdl, w, g, c = body["model"], body["weights"], body["gains"], body["constraints"]
+    return Artifact(
+        name=body["name"], hash=body["hash"], verified=body["verified"],
+        A=arr(mdl["A"]), B=arr(mdl["B"]), Bd=arr(mdl["Bd"]), C=arr(mdl["C"]), ts=mdl["ts"],
+        Q=arr(w["Q"]), R=arr(w["R"]), Py=arr(w["Py"]), Pd=arr(w["Pd"]),
+        K=arr(g["K"]), L=arr(g["L"]), P=arr(g["P"]), K_bar=arr(g["K_bar"]),
+        N=int(body["dims"]["N"]), lam=float(body["lambda"]),
+        **{k: Polytope.from_dict(c[k]) for k in ("X", "U", "D1", "D2")},
+        sets={k: Polytope.from_dict(v) for k, v in body["sets"].items()},
+        extra=body.get("extra", {}), body=body,
+    )
+
+
+def load_artifact(path: str | Path) -> Artifact:
+    """Read ``design.json`` (hash and content checked) as an :class:`Artifact`."""
+    body = load_design(path)
+    try:
+        return artifact_from_dict(body)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        raise DesignFileError(f"{path}: malformed design artifact ({type(exc).__name__}: "
+                              f"{short_repr(str(exc))})") from None

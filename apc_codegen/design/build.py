@@ -1,0 +1,404 @@
+"""The offline stage: :class:`DesignSpec` -> :class:`Design` (gains, verified sets, checks).
+
+``build_design`` reads top to bottom as Sections 2.2, 3.2 and 3.3 of the paper. When the model,
+the gains and the constraint sets decouple into independent channels (the drone's y and z
+axes), every set is computed per channel, in low dimension, and assembled as a product; every
+check then runs on the assembled sets, so the assembly is verified too.
+
+The :class:`Design` serialises to one ``design.json`` with a content hash; later stages (QPs,
+code generation, the bridge) read only that file.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from apc_codegen.design import sets as S
+from apc_codegen.design.artifact import FORMAT, Artifact, artifact_from_dict, content_hash
+from apc_codegen.design.config import DesignSpec
+from apc_codegen.errors import DesignFileError, NumericalError, short_repr
+from apc_codegen.design.gains import Gains, compute_gains
+from apc_codegen.design.invariance import excess_max, invariance_margin
+from apc_codegen.design.polytope import LP_TOL, Polytope
+
+__all__ = ["Channel", "SetCheck", "Design", "build_design", "find_channels", "restrict"]
+
+
+@dataclass(frozen=True)
+class Channel:
+    """Indices of one decoupled channel: its states, inputs and disturbances."""
+
+    states: tuple
+    inputs: tuple
+    dists: tuple
+
+
+@dataclass(frozen=True)
+class SetCheck:
+    """The LP check of one set's defining property; ``margin >= 0`` means it holds."""
+
+    set: str
+    property: str
+    margin: float
+    passed: bool
+
+
+def _rows_touching(M: np.ndarray) -> list[np.ndarray]:
+    return [np.flatnonzero(np.abs(row) > 1e-12 * max(1.0, np.abs(M).max())) for row in M]
+
+
+def find_channels(spec: DesignSpec, K_bar: np.ndarray) -> list[Channel]:
+    """Split (states, inputs, disturbances) into independent channels by union-find.
+
+    Two variables share a channel when a nonzero entry of A, B, B_d, K, K̄ or L couples them, or
+    when one row of X, U, D_1 or D_2 constrains both.
+    """
+    n, m, nd = spec.n, spec.m, spec.nd
+    parent = list(range(n + m + nd))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def join(group):
+        group = list(group)
+        for j in group[1:]:
+            parent[root(j)] = root(group[0])
+
+    blocks = [  # (matrix, row offset, column offset) in the joint index space
+        (spec.A, 0, 0), (spec.B, 0, n), (spec.Bd, 0, n + m),
+        (spec.K, n, 0), (K_bar, n, 0), (spec.L, n + m, 0),
+    ]
+    for M, ro, co in blocks:
+        for i, cols in enumerate(_rows_touching(M)):
+            join([ro + i] + [co + j for j in cols])
+    for P, off in ((spec.X, 0), (spec.U, n), (spec.D1, n + m), (spec.D2, n + m)):
+        for cols in _rows_touching(P.A):
+            if len(cols):
+                join([off + j for j in cols])
+    groups: dict[int, list[int]] = {}
+    for i in range(n + m + nd):
+        groups.setdefault(root(i), []).append(i)
+    channels = []
+    for members in groups.values():
+        ch = Channel(tuple(i for i in members if i < n),
+                     tuple(i - n for i in members if n <= i < n + m),
+                     tuple(i - n - m for i in members if i >= n + m))
+        if not ch.states:
+            raise DesignFileError(f"inputs {list(ch.inputs)} / disturbances {list(ch.dists)} "
+                                  "act on no state: check model.B and model.Bd")
+        channels.append(ch)
+    return sorted(channels, key=lambda c: c.states)
+
+
+def restrict(P: Polytope, index: tuple) -> Polytope:
+    """The rows of ``P`` that touch only ``index``, in those coordinates."""
+    others = np.setdiff1d(np.arange(P.dim), index)
+    rows = np.all(np.abs(P.A[:, others]) < 1e-12, axis=1)
+    return Polytope(P.A[rows][:, list(index)], P.b[rows])
+
+
+def _assemble(parts: list[tuple[Polytope, list]], dim: int) -> Polytope:
+    """The product of per-channel sets, each placed at its coordinates of ``R^dim``."""
+    return Polytope.intersect(*[P.embed(dim, idx) for P, idx in parts])
+
+
+@dataclass(frozen=True, eq=False)
+class Design:
+    """The design artifact: spec, gains, every set, every check, and a content hash."""
+
+    spec: DesignSpec
+    gains: Gains
+    channels: list
+    sets: dict
+    checks: list
+    assumption7: S.Assumption7
+    info: dict
+    seconds: dict = field(default_factory=dict)
+
+    @property
+    def verified(self) -> bool:
+        return bool(all(c.passed for c in self.checks) and self.assumption7.holds
+                    and self.gains.assumption17 and self.riccati_ok)
+
+    @property
+    def riccati_ok(self) -> bool:
+        return bool(self.gains.riccati_residual <= 1e-8 * max(1.0, np.abs(self.gains.P).max()))
+
+    @property
+    def failures(self) -> list[str]:
+        """One line per failed condition, with its margin."""
+        out = [f"{c.set}: {c.property} fails by {-c.margin:.3g}" for c in self.checks
+               if not c.passed]
+        a7 = self.assumption7
+        if not a7.holds:
+            out.append(f"Assumption 7 fails: -B_d D_s is covered only up to scale {a7.scale:.4f}"
+                       f" (worst vertex {np.round(a7.worst_vertex, 6).tolist()}, short by "
+                       f"{1 - a7.scale:.3g})")
+        if not self.gains.assumption17:
+            r, c = self.gains.steady_size
+            out.append(f"Assumption 17 fails: [[A-I, B], [C, 0]] is {r}x{c} with rank "
+                       f"{self.gains.steady_rank}")
+        if not self.riccati_ok:
+            out.append(f"inequality (23) fails: its largest eigenvalue is "
+                       f"{self.gains.riccati_residual:.3g} > 0")
+        return out
+
+    def set_status(self) -> dict:
+        """Per set: facet count and whether all its checks passed (None: derived, no check)."""
+        out = {}
+        for name, P in self.sets.items():
+            mine = [c.passed for c in self.checks if name in c.set.split(",")]
+            out[name] = {"facets": P.n_facets, "dim": P.dim,
+                         "verified": all(mine) if mine else None}
+        return out
+
+    def summary(self) -> dict:
+        """The machine-readable summary that ``apc design --json`` prints."""
+        g, a7 = self.gains, self.assumption7
+        return {
+            "design": self.spec.name,
+            "hash": self.hash,
+            "seconds": round(self.seconds.get("total", 0.0), 3),
+            "P": g.P.tolist(),
+            "P_source": g.P_source,
+            "K_bar": g.K_bar.tolist(),
+            "rho": g.rho,
+            "riccati_residual": g.riccati_residual,
+            "assumption7": {"holds": a7.holds, "margin": a7.margin, "scale": a7.scale,
+                            "worst_vertex": a7.worst_vertex},
+            "assumption17": g.assumption17,
+            "sets": self._sets_summary(),
+            "verified": self.verified,
+            "failures": self.failures,
+        }
+
+    def _sets_summary(self) -> dict:
+        """:meth:`set_status`, with S_K's largest excess over Raković's outer approximation
+        in any direction (a fraction; per channel and the largest)."""
+        out = self.set_status()
+        per = self.info.get("excess_max", {}).get("S_K")
+        if per:
+            out["S_K"].update(excess_max=max(per), excess_max_per_channel=per)
+        return out
+
+    # ---------------------------------------------------------------- serialisation
+    def to_dict(self) -> dict:
+        s, g = self.spec, self.gains
+        body = {
+            "format": FORMAT,
+            "name": s.name,
+            "dims": {"n": s.n, "m": s.m, "nd": s.nd, "p": s.p, "N": s.N},
+            "model": {"A": s.A.tolist(), "B": s.B.tolist(), "Bd": s.Bd.tolist(),
+                      "C": s.C.tolist(), "ts": s.ts},
+            "constraints": {k: getattr(s, k).to_dict() for k in ("X", "U", "D1", "D2")},
+            "weights": {k: getattr(s, k).tolist() for k in ("Q", "R", "Py", "Pd")},
+            "gains": {"K": s.K.tolist(), "L": s.L.tolist(), "P": g.P.tolist(),
+                      "K_bar": g.K_bar.tolist(), "P_source": g.P_source},
+            "lambda": s.lam,
+            "template_facets": s.template_facets,
+            "rho": g.rho,
+            "riccati_residual": g.riccati_residual,
+            "assumption17": {"holds": g.assumption17, "rank": g.steady_rank,
+                             "size": list(g.steady_size), "condition": g.steady_condition},
+            "assumption7": {"holds": self.assumption7.holds, "scale": self.assumption7.scale,
+                            "margin": self.assumption7.margin,
+                            "worst_vertex": self.assumption7.worst_vertex,
+                            "vertices_checked": self.assumption7.vertices_checked},
+            "channels": [{"states": list(c.states), "inputs": list(c.inputs),
+                          "dists": list(c.dists)} for c in self.channels],
+            "sets": {k: v.to_dict() for k, v in self.sets.items()},
+            "checks": [{"set": c.set, "property": c.property, "margin": c.margin,
+                        "passed": c.passed} for c in self.checks],
+            "info": self.info,
+            "verified": self.verified,
+            "extra": s.extra,
+        }
+        body["hash"] = content_hash(body)
+        return body
+
+    @property
+    def hash(self) -> str:
+        return self.to_dict()["hash"]
+
+    def artifact(self) -> Artifact:
+        """The design as later stages see it (the same object :func:`load_artifact` returns)."""
+        return artifact_from_dict(self.to_dict())
+
+    def save(self, out_dir: str | Path) -> Path:
+        """Write ``design.json`` (byte-identical for the same design) into ``out_dir``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / "design.json"
+        path.write_text(json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n")
+        return path
+
+
+# ---------------------------------------------------------------------- the offline stage
+def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) -> dict:
+    """All sets of one channel, in its own coordinates."""
+    x, u, d = list(ch.states), list(ch.inputs), list(ch.dists)
+    A, B, Bd = spec.A[np.ix_(x, x)], spec.B[np.ix_(x, u)], spec.Bd[np.ix_(x, d)]
+    K, Kb, L = spec.K[np.ix_(u, x)], K_bar[np.ix_(u, x)], spec.L[np.ix_(d, x)]
+    X, U = restrict(spec.X, ch.states), restrict(spec.U, ch.inputs)
+    D1, D2 = restrict(spec.D1, ch.dists), restrict(spec.D2, ch.dists)
+    f = spec.template_facets
+
+    D_L = S.estimation_error_set(L, Bd, D2, f)
+    D_s = S.steady_disturbance_set(D1, D_L.set)
+    W_L = S.tube_disturbance_set(Bd, D1, D_L.set)
+    S_K = S.tube_set(A, B, K, W_L, f)
+    S_K_excess = excess_max(A + B @ K, W_L, S_K.set)
+    X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
+    Theta, steps = S.invariant_set_for_tracking(A, B, Kb, X_bar, U_bar, spec.lam,
+                                                desc=f"Θ {tag}")
+    return {"D_L": D_L, "D_s": D_s, "W_L": W_L, "S_K": S_K, "S_K_excess_max": S_K_excess,
+            "X_bar": X_bar,
+            "U_bar": U_bar, "Theta": Theta, "gt_steps": steps,
+            "K_S_K": S_K.set.linear_map(K) if len(u) else None}
+
+
+#: What a numerical routine raises when the numbers of a design defeat it (overflow, a
+#: singular matrix, NaNs reaching scipy): a numerical failure (exit 4), not a traceback.
+_NUMERICAL = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError,
+              ValueError)
+
+
+def build_design(spec: DesignSpec) -> Design:
+    """Compute gains and every set of the design, and verify each by LPs.
+
+    Raises
+    ------
+    CertificationError
+        A gain check fails (ρ >= 1) or the DARE has no stabilising solution.
+    NumericalError
+        A numerical routine failed on the design's numbers.
+    """
+    try:
+        return _build_design(spec)
+    except _NUMERICAL as exc:
+        raise NumericalError(f"design {spec.name}: numerical failure while computing the sets "
+                             f"(got {type(exc).__name__}: {short_repr(str(exc), 120)}; want "
+                             "better-scaled matrices and sets)") from exc
+
+
+def _build_design(spec: DesignSpec) -> Design:
+    t0 = time.perf_counter()
+    seconds = {}
+    gains = compute_gains(spec)
+    channels = find_channels(spec, gains.K_bar)
+    n, m, nd = spec.n, spec.m, spec.nd
+
+    per = [_channel_sets(spec, gains.K_bar, ch, f"channel {i + 1}/{len(channels)}")
+           for i, ch in enumerate(channels)]
+    seconds["sets"] = time.perf_counter() - t0
+
+    def assemble(key, space, dim):
+        return _assemble([(p[key].set if hasattr(p[key], "set") else p[key], space(ch))
+                          for p, ch in zip(per, channels)], dim)
+
+    xs = lambda ch: list(ch.states)            # noqa: E731
+    us = lambda ch: list(ch.inputs)            # noqa: E731
+    ds = lambda ch: list(ch.dists)             # noqa: E731
+    theta_idx = lambda ch: list(ch.states) + [n + i for i in ch.states] + \
+        [2 * n + i for i in ch.inputs]         # noqa: E731
+    sets = {
+        "D_L": assemble("D_L", ds, nd),
+        "D_s": assemble("D_s", ds, nd),
+        "W_L": assemble("W_L", xs, n),
+        "S_K": assemble("S_K", xs, n),
+        "K_S_K": assemble("K_S_K", us, m),
+        "X_bar": assemble("X_bar", xs, n),
+        "U_bar": assemble("U_bar", us, m),
+        "Theta": assemble("Theta", theta_idx, 2 * n + m),
+    }
+    sets["X_s"] = sets["X_bar"].scaled(spec.lam)
+    sets["U_s"] = sets["U_bar"].scaled(spec.lam)
+    sets["X_f0"] = S.terminal_set(sets["Theta"], sets["U_s"], np.zeros(n), n)
+
+    t1 = time.perf_counter()
+    checks = _verify(spec, gains, sets)
+    a7 = S.assumption7(spec.A, spec.B, spec.Bd, sets["X_s"], sets["U_s"], sets["D_s"])
+    seconds["checks"] = time.perf_counter() - t1
+    seconds["total"] = time.perf_counter() - t0
+    info = {
+        "rakovic_terms": {"D_L": [p["D_L"].rakovic_terms for p in per],
+                          "S_K": [p["S_K"].rakovic_terms for p in per]},
+        "excess_over_rakovic": {"D_L": [p["D_L"].excess_over_rakovic for p in per],
+                                "S_K": [p["S_K"].excess_over_rakovic for p in per]},
+        "excess_max": {"S_K": [p["S_K_excess_max"] for p in per]},
+        "gilbert_tan_steps": [p["gt_steps"] for p in per],
+    }
+    return Design(spec, gains, channels, sets, checks, a7, info, seconds)
+
+
+def _check(name: str, prop: str, margin: float) -> SetCheck:
+    return SetCheck(name, prop, float(margin), bool(margin >= -LP_TOL))
+
+
+def _verify(spec: DesignSpec, gains: Gains, sets: dict) -> list[SetCheck]:
+    """The LP check of each set's defining property, on the assembled sets."""
+    n, m, nd = spec.n, spec.m, spec.nd
+    I_n, I_d = np.eye(n), np.eye(nd)
+    A_L = I_d - spec.L @ spec.Bd
+    A_K = spec.A + spec.B @ spec.K
+    A_a = S.augmented_system(spec.A, spec.B, gains.K_bar)
+    X_a = S.admissible_augmented_set(sets["X_bar"], sets["U_bar"], gains.K_bar, spec.lam)
+    Th = sets["Theta"]
+    checks = [
+        _check("D_L", "A_L D_L ⊕ D_2 ⊆ D_L (RPI, eq. 5)",
+               invariance_margin(A_L, sets["D_L"], spec.D2)),
+        _check("D_s", "D_s = D_1 ⊕ (-D_L) (eq. 6)",
+               S.minkowski_margin(sets["D_s"], [spec.D1, sets["D_L"]], [I_d, -I_d])),
+        _check("W_L", "W_L = B_d (D_1 ⊕ -D_1 ⊕ D_L)",
+               S.minkowski_margin(sets["W_L"], [spec.D1, spec.D1, sets["D_L"]],
+                                  [spec.Bd, -spec.Bd, spec.Bd])),
+        _check("S_K", "A_K S_K ⊕ W_L ⊆ S_K (RPI, eq. 15)",
+               invariance_margin(A_K, sets["S_K"], sets["W_L"])),
+        _check("X_bar", "X̄ ⊕ S_K ⊆ X (eq. 16)",
+               S.sum_margin(spec.X, [sets["X_bar"], sets["S_K"]], [I_n, I_n])),
+        _check("X_bar", "X̄ non-empty (Chebyshev radius)", sets["X_bar"].chebyshev()[1]),
+        _check("U_bar", "Ū ⊕ K S_K ⊆ U (eq. 16)",
+               S.sum_margin(spec.U, [sets["U_bar"], sets["S_K"]], [np.eye(m), spec.K])),
+        _check("U_bar", "Ū non-empty (Chebyshev radius)", sets["U_bar"].chebyshev()[1]),
+        _check("Theta", "A_a Θ ⊆ Θ (eq. 20)", invariance_margin(A_a, Th)),
+        _check("Theta", "Θ ⊆ X_a (eq. 20)", X_a.containment_margin(Th)),
+    ]
+    checks += _steady_set_checks(spec, sets, n, m)
+    return checks
+
+
+def _steady_set_checks(spec: DesignSpec, sets: dict, n: int, m: int) -> list[SetCheck]:
+    """``X_s × U_s = Proj_{(x_s, u_s)} Θ`` (eq. 21) by LPs, and by cdd in low dimension.
+
+    ``⊆``: the support of Θ along every facet normal of ``X_s × U_s`` is at most its offset.
+    ``⊇``: every vertex ``(x_s, u_s)`` of ``X_s × U_s`` gives a steady point ``(x_s, x_s, u_s)``
+    of ``A_a`` that lies in Θ.
+    """
+    Th = sets["Theta"]
+    XU = sets["X_s"].cartesian(sets["U_s"])
+    dirs = np.hstack([np.zeros((XU.n_facets, n)), XU.A])
+    inner = float(np.min(XU.b - Th.support_lp(dirs)))
+    corners = _box_corners(sets["X_s"], sets["U_s"])
+    outer = min(float(np.min(Th.b - Th.A @ np.r_[xs, xs, us])) for xs, us in corners)
+    checks = [_check("X_s,U_s", "Proj_{x_s,u_s} Θ ⊆ X_s × U_s (support LPs)", inner),
+              _check("X_s,U_s", "X_s × U_s ⊆ Proj_{x_s,u_s} Θ (steady points in Θ)", outer)]
+    if Th.dim <= 6:
+        proj = Polytope.from_vertices(Th.vertices[:, n:])
+        gap = float(np.max(np.abs(proj.support(XU.A) - XU.b)))
+        gap = max(gap, float(np.max(np.abs(XU.support(proj.A) - proj.b))))
+        checks.append(_check("X_s,U_s", "X_s × U_s equals the cdd projection of Θ",
+                             -gap + 1e-7))
+    return checks
+
+
+def _box_corners(X_s: Polytope, U_s: Polytope):
+    """Vertex pairs of ``X_s × U_s`` (product of the two vertex lists)."""
+    return [(xv, uv) for xv in X_s.vertices for uv in U_s.vertices]

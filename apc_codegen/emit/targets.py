@@ -1,0 +1,251 @@
+"""Embedded targets: the generated controller for a Cortex-M MCU, freestanding and static.
+
+``apc codegen DESIGN --target cortex-m4f`` (or ``cortex-m7``) emits a folder whose Makefile
+builds ``libapc.a`` with arm-none-eabi-gcc: no POSIX (time comes through the firmware's tick
+hook, :c:func:`apc_set_tick_source`), no heap (DAQP's workspace is the one DAQP's own setup
+computes at codegen, its constant matrices in flash, its iterates static arrays), only the DAQP
+sources the design reaches, and an iteration cap per QP chosen from the target's time budget
+(beyond it the certified shifted solution (A.1) is applied). The same folder builds a QEMU
+harness that replays the recorded bench trajectory as constant data with an
+instruction-counting timer, and the same sources for the host (the bit-identity check).
+
+:func:`apc_codegen.bench.target.bench_target` is what ``apc bench`` does with such a folder.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import jinja2
+
+from apc_codegen.emit.binding import BuildError
+from apc_codegen.emit.codegen import (CodegenOptions, build_qps, daqp_sources, template_context,
+                                      template_dir, write_artifact)
+from apc_codegen.errors import ApcError, DesignFileError
+
+__all__ = ["Target", "TARGETS", "generate_target", "build_target", "is_target_folder",
+           "toolchain", "iteration_caps", "make"]
+
+#: DAQP's sources that a design with a positive definite Hessian and plain inequality rows
+#: reaches; templates/target/daqp_unused.c stands in for the rest.
+DAQP_CORE = ("api.c", "auxiliary.c", "daqp.c", "factorization.c", "utils.c")
+
+#: DAQP features that a design may reach (daqp_render.c reports them) and their source.
+FEATURE_SOURCES = {"prox": "daqp_prox.c"}
+
+#: Files rendered for a target: (template, output). Those under target/ are target-only.
+TARGET_TEMPLATES = (
+    ("apc_controller.h.j2", "apc_controller.h"),
+    ("apc_controller.c.j2", "apc_controller.c"),
+    ("apc_backend.h.j2", "apc_backend.h"),
+    ("apc_data.h.j2", "apc_data.h"),
+    ("target/backend_daqp_static.c.j2", "apc_backend.c"),
+    ("target/daqp_unused.c.j2", "daqp_unused.c"),
+    ("target/daqp_render.c.j2", "daqp_render.c"),
+    ("target/startup.c.j2", "startup.c"),
+    ("target/link.ld.j2", "link.ld"),
+    ("target/harness.h.j2", "harness.h"),
+    ("target/host_io.c.j2", "host_io.c"),
+    ("target/harness_main.c.j2", "harness_main.c"),
+    ("target/minimal_main.c.j2", "minimal_main.c"),
+    ("target/Makefile.j2", "Makefile"),
+    ("target/README.md.j2", "README.md"),
+)
+
+
+
+@dataclass(frozen=True)
+class Target:
+    """One MCU class and the QEMU machine that stands in for it."""
+
+    name: str
+    cpu_flags: str
+    float_type: str
+    qemu_machine: str
+    #: The clock at which instructions are turned into time (CPI 1 assumed).
+    clock_mhz: float
+    flash_origin: str
+    flash_kb: int
+    ram_origin: str
+    ram_kb: int
+    timer: str               # "stm32" (TIM2) or "cmsdk" (MPS2 timer 0)
+    icount_shift: int
+    ticks_per_instruction: float
+    #: Real-time budget of one step; the iteration caps are chosen from it.
+    budget_us: float = 2000.0
+    mcu: str = ""
+
+
+TARGETS = {
+    "cortex-m4f": Target(
+        "cortex-m4f", "-mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard", "float",
+        "netduinoplus2", 168.0, "0x08000000", 1024, "0x20000000", 128, "stm32", 0, 1.0,
+        mcu="STM32F405 (Crazyflie 2.1, Pixhawk FMUv2-v4)"),
+    "cortex-m7": Target(
+        "cortex-m7", "-mcpu=cortex-m7 -mthumb -mfpu=fpv5-d16 -mfloat-abi=hard", "double",
+        "mps2-an500", 216.0, "0x00000000", 4096, "0x20000000", 256, "cmsdk", 6, 1.6,
+        mcu="STM32F7/H7 (Pixhawk FMUv5/v6)"),
+}
+
+#: Cost of a DAQP solve in instructions, fitted to `apc bench` runs under QEMU (the drone
+#: design's three QPs, without caps): a QP of n variables and m rows costs about
+#: a0 + b0 n m (the update of the LDP's vectors and the check) plus a + b n m per iteration
+#: (the feasibility scan over the rows dominates); the rest of a step (observer, control law)
+#: costs about `rest`. These are averages; an iteration that removes constraints or refines
+#: costs more, so the caps count each iteration `margin` times (the worst capped steps under
+#: QEMU then stay within the budget).
+COST = {"cortex-m4f": {"solve": (2200.0, 18.1), "iter": (480.0, 5.1), "rest": 4000.0},
+        "cortex-m7": {"solve": (1600.0, 16.0), "iter": (510.0, 3.9), "rest": 4000.0},
+        "margin": 1.25}
+
+
+def iteration_caps(qps, target: Target) -> list[int]:
+    """Per QP the largest iteration count that keeps a step within the target's budget.
+
+    The static QPs P_d and P_r get n + m iterations each (more than an active set of these
+    small projections ever needs); P_N gets what is left of the budget
+    (``target.budget_us`` at ``target.clock_mhz``, CPI 1) after the fixed costs of
+    :data:`COST`.
+    """
+    cost = COST[target.name]
+    (a0, b0), (a, b) = cost["solve"], cost["iter"]
+    small = [q.n_var + q.n_con for q in qps[:2]]
+    left = target.budget_us * target.clock_mhz - cost["rest"]
+    for k, q in enumerate(qps):
+        nm = q.n_var * q.n_con
+        left -= a0 + b0 * nm + (small[k] * (a + b * nm) if k < 2 else 0.0)
+    pn = qps[2]
+    per_iter = COST["margin"] * (a + b * pn.n_var * pn.n_con)
+    return small + [max(1, int(left // per_iter))]
+
+
+def generate_target(art, out_dir, target: str, **override) -> list[Path]:
+    """Emit the controller of ``art`` for ``target`` into ``out_dir``; returns the files."""
+    tgt = TARGETS[target]
+    if override.get("float_type") is None:
+        override["float_type"] = tgt.float_type
+    if override["float_type"] == "float" and override.get("accept_tol") is None:
+        # Set and verified for float (apc bench's violations and fallbacks): the certified rows
+        # can be checked in single precision only to about 1e-5 (rounding of A z), so 1e-6
+        # rejected a third of DAQP's correct solutions; P_N's back-off stays 1e-4 (smaller
+        # back-offs made DAQP report the thin rows of D_s infeasible in float).
+        override["accept_tol"] = 1e-5
+    opts = CodegenOptions.from_artifact(art, **override)
+    if opts.backend != "daqp":
+        raise DesignFileError(f"--target {target}: only the daqp backend runs without a heap "
+                              f"(the design asks for {opts.backend!r}; pass --backend daqp)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("osqp", "daqp", "obj", "host"):
+        shutil.rmtree(out / stale, ignore_errors=True)
+    for stale in ("bench_main.c", "libapc.so", "bench"):
+        (out / stale).unlink(missing_ok=True)
+    qps = build_qps(art, opts)
+    single = opts.float_type == "float"
+    qp_list = [qps[k] for k in ("p_d", "p_r", "p_n")]
+    context = {**template_context(art, qps, opts), "target": target,
+               "cpu_flags": tgt.cpu_flags, "qemu_machine": tgt.qemu_machine,
+               "clock_mhz": tgt.clock_mhz, "budget_us": tgt.budget_us,
+               "flash_origin": tgt.flash_origin, "flash_kb": tgt.flash_kb,
+               "ram_origin": tgt.ram_origin, "ram_kb": tgt.ram_kb, "timer": tgt.timer,
+               "icount_shift": tgt.icount_shift,
+               "ticks_per_instruction": tgt.ticks_per_instruction, "mcu": tgt.mcu,
+               "daqp_sources": DAQP_CORE, "daqp_features": (),
+               "primal_tol": "(c_float)1e-6" if single else "1e-9",
+               "caps": iteration_caps(qp_list, tgt)}
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
+                             undefined=jinja2.StrictUndefined, trim_blocks=True,
+                             lstrip_blocks=True, keep_trailing_newline=True)
+
+    def render() -> list[Path]:
+        paths = []
+        for template, output in TARGET_TEMPLATES:
+            path = out / output
+            path.write_text(env.get_template(template).render(template=template, **context))
+            paths.append(path)
+        return paths
+
+    # DAQP's setup (at codegen, in the target's precision) tells which of its features the
+    # design reaches; only their sources are compiled in.
+    render()
+    workspace = render_workspace(out)
+    features = tuple(sorted(set(re.findall(r"/\* feature: (\w+) \*/", workspace.read_text()))))
+    context["daqp_features"] = features
+    context["daqp_sources"] = DAQP_CORE + tuple(FEATURE_SOURCES[f] for f in features)
+    written = render() + [workspace]
+    csrc = daqp_sources()
+    for sub, names in (("src", context["daqp_sources"]), ("include", None)):
+        files = ([csrc / sub / n for n in names] if names
+                 else sorted((csrc / sub).glob("*.h")))
+        for src in files:
+            dst = out / "daqp" / sub / src.name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
+            written.append(dst)
+    written.append(write_artifact(art, out))
+    (out / "target.json").write_text(json.dumps(
+        {"target": target, "float_type": opts.float_type, "clock_mhz": tgt.clock_mhz,
+         "budget_us": tgt.budget_us, "iteration_caps": context["caps"],
+         "daqp_features": list(features),
+         "qemu_machine": tgt.qemu_machine, "icount_shift": tgt.icount_shift,
+         "ticks_per_instruction": tgt.ticks_per_instruction}, indent=1) + "\n")
+    written.append(out / "target.json")
+    return sorted(written)
+
+
+def render_workspace(out: Path) -> Path:
+    """Run daqp_render.c on the host (all of DAQP, in double) into apc_daqp_workspace.h."""
+    csrc = daqp_sources()
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = Path(tmp) / "daqp_render"
+        # Double precision whatever the target's (see daqp_render.c).
+        cmd = ["cc", "-std=c99", "-O2", "-ffp-contract=off", f"-I{out}", f"-I{csrc / 'include'}", str(out / "daqp_render.c"),
+               *map(str, sorted((csrc / "src").glob("*.c"))), "-lm", "-o", str(exe)]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise ApcError(f"{out}: compiling daqp_render.c failed: {res.stderr.strip()[-300:]}")
+        res = subprocess.run([str(exe)], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise ApcError(f"{out}: {res.stderr.strip()[-300:]}")
+    path = out / "apc_daqp_workspace.h"
+    path.write_text(res.stdout)
+    return path
+
+
+def is_target_folder(folder: Path) -> bool:
+    return (Path(folder) / "target.json").is_file()
+
+
+def toolchain() -> dict | None:
+    """Versions of arm-none-eabi-gcc and qemu-system-arm, or None if either is missing."""
+    versions = {}
+    for tool in ("arm-none-eabi-gcc", "qemu-system-arm"):
+        if shutil.which(tool) is None:
+            return None
+        res = subprocess.run([tool, "--version"], capture_output=True, text=True)
+        versions[tool] = res.stdout.splitlines()[0].strip() if res.stdout else "?"
+    return versions
+
+
+def make(folder: Path, *goals: str) -> None:
+    res = subprocess.run(["make", "-s", "-C", str(folder), "-j2", *goals],
+                         capture_output=True, text=True)
+    if res.returncode != 0:
+        out = f"{res.stdout}{res.stderr}"
+        first = next((ln for ln in out.splitlines() if "error" in ln.lower()), out[-200:])
+        raise BuildError(f"{folder}: make {' '.join(goals)} failed: {first.strip()[:200]}", out)
+
+
+def build_target(folder: str | Path) -> Path:
+    """``make`` in a target folder: libapc.a and minimal.elf; returns libapc.a."""
+    if toolchain() is None:
+        raise ApcError("arm-none-eabi-gcc or qemu-system-arm is not installed (Debian: apt-get "
+                       "install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+    make(Path(folder))
+    return Path(folder) / "libapc.a"

@@ -1,0 +1,319 @@
+"""The design report: ``report.md`` with every check, every set and the figures of Fig. 5.
+
+The four figures redraw Fig. 5 of the paper, one subplot per decoupled channel: (a) the state
+tube, (b) the control tube, (c) the steady sets and (d) Assumption 7. Sets are products over
+channels, so each channel's factor is read off the product by :func:`restrict`; a channel with
+more than two states is drawn projected onto its first two.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from apc_codegen.plots import pyplot as plt
+from matplotlib.colors import to_rgba
+from matplotlib.patches import Polygon
+import numpy as np
+
+from apc_codegen.design.build import Channel, Design, restrict
+from apc_codegen.design.polytope import Polytope
+
+__all__ = ["write_report"]
+
+DPI = 110
+#: Names of the drone's states and inputs (design files with a ``[vehicle]`` table).
+VEHICLE_STATES = ("p_y", "p_z", "v_v", "v_w")
+VEHICLE_INPUTS = ("φ_c", "1-T/mg")
+#: Legend label, colour and edge line style of each drawn set.
+STYLE = {
+    "X": (r"$\mathbb{X}$", "0.45", "-"),
+    "X_bar": (r"$\bar{\mathbb{X}}$", "tab:blue", "-"),
+    "X_s": (r"$\mathbb{X}_s$", "tab:green", "--"),
+    "S_K": (r"$S_K$", "tab:red", "-"),
+    "U": (r"$\mathbb{U}$", "0.45", "-"),
+    "U_bar": (r"$\bar{\mathbb{U}}$", "tab:blue", "-"),
+    "U_s": (r"$\mathbb{U}_s$", "tab:green", "--"),
+    "K_S_K": (r"$K S_K$", "tab:red", "-"),
+    "reach": (r"$(A-I)\mathbb{X}_s \oplus B\mathbb{U}_s$", "tab:blue", "-"),
+    "dist": (r"$-B_d \mathbb{D}_s$", "tab:orange", "-"),
+}
+FIGURES = {
+    "state_tube.png": "(a) State tube",
+    "control_tube.png": "(b) Control tube",
+    "steady_sets.png": "(c) Steady sets",
+    "assumption7.png": "(d) Assumption 7: disturbance set",
+}
+
+
+def write_report(design: Design, out_dir: str | Path) -> Path:
+    """Write ``report.md`` and its four PNG figures into ``out_dir``.
+
+    Parameters
+    ----------
+    design : Design
+        A built design (:func:`apc_codegen.design.build.build_design`).
+    out_dir : str or Path
+        Folder for the report; created if missing.
+
+    Returns
+    -------
+    Path
+        The path of ``report.md``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _state_tube(design, out / "state_tube.png")
+    _control_tube(design, out / "control_tube.png")
+    _steady_sets(design, out / "steady_sets.png")
+    _assumption7_figure(design, out / "assumption7.png")
+    sections = [_header(design), _gains_table(design), _sets_table(design),
+                _checks_table(design), _rpi_facts(design), _timing(design),
+                _matrices(design), _failures(design), _figures()]
+    path = out / "report.md"
+    path.write_text("\n\n".join("\n".join(s) for s in sections) + "\n")
+    return path
+
+
+# ---------------------------------------------------------------------- names and geometry
+def _names(design: Design) -> tuple[list[str], list[str]]:
+    """State and input names: ``[vehicle] states`` or the drone's for a vehicle design, else
+    ``x1, ...``, ``u1, ...``."""
+    s = design.spec
+    vehicle = s.extra.get("vehicle") or {}
+    names = vehicle.get("states")
+    if names and len(names) == s.n and s.m == len(VEHICLE_INPUTS):
+        return [str(v) for v in names], list(VEHICLE_INPUTS)
+    if vehicle and (s.n, s.m) == (len(VEHICLE_STATES), len(VEHICLE_INPUTS)):
+        return list(VEHICLE_STATES), list(VEHICLE_INPUTS)
+    return [f"x{i + 1}" for i in range(s.n)], [f"u{i + 1}" for i in range(s.m)]
+
+
+def _outline(P: Polytope) -> np.ndarray:
+    """Vertices of ``P`` (projected onto its first two coordinates) in boundary order."""
+    V = P.vertices
+    if P.dim > 2:
+        V = Polytope.from_vertices(V[:, :2]).vertices
+    c = V.mean(axis=0)
+    return V[np.argsort(np.arctan2(V[:, 1] - c[1], V[:, 0] - c[0]))]
+
+
+def _factor(design: Design, name: str, index: tuple) -> Polytope:
+    """The channel factor (coordinates ``index``) of a design set or of X, U."""
+    P = getattr(design.spec, name) if name in ("X", "U") else design.sets[name]
+    return restrict(P, index)
+
+
+def _assumption7_sets(design: Design, ch: Channel) -> tuple[Polytope, Polytope]:
+    """``(A - I) X_s ⊕ B U_s`` and ``-B_d D_s`` of one channel, in its state coordinates
+    (projected onto its first two states when it has more)."""
+    s = design.spec
+    x, u, w = list(ch.states), list(ch.inputs), list(ch.dists)
+    A_I = s.A[np.ix_(x, x)] - np.eye(len(x))
+    keep = slice(0, min(len(x), 2))
+    image = lambda name, index, M: Polytope.from_vertices(  # noqa: E731
+        (_factor(design, name, index).vertices @ M.T)[:, keep])
+    reach = image("X_s", ch.states, A_I).minkowski_sum(
+        image("U_s", ch.inputs, s.B[np.ix_(x, u)]))
+    return reach, image("D_s", ch.dists, -s.Bd[np.ix_(x, w)])
+
+
+# ---------------------------------------------------------------------- drawing
+def _panel(ax, regions: list[tuple[str, Polytope]], axis_names: list[str], title: str) -> None:
+    """Draw ``(style key, set)`` pairs, largest first: polygons in 2-D, bars in 1-D."""
+    if regions[0][1].dim == 1:
+        _bars(ax, regions, axis_names[0])
+    else:
+        for key, P in regions:
+            label, colour, line = STYLE[key]
+            ax.add_patch(Polygon(_outline(P), closed=True, facecolor=to_rgba(colour, 0.2),
+                                 edgecolor=colour, linestyle=line, linewidth=1.8, label=label))
+        ax.autoscale_view()
+        ax.set_xlabel(axis_names[0])
+        ax.set_ylabel(axis_names[1])
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=9)
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, alpha=0.3)
+
+
+def _bars(ax, regions: list[tuple[str, Polytope]], axis_name: str) -> None:
+    """Intervals as horizontal bars, one row per set, the first on top."""
+    rows = np.arange(len(regions))[::-1]
+    for row, (key, P) in zip(rows, regions):
+        lo, hi = P.vertices[:, 0].min(), P.vertices[:, 0].max()
+        _, colour, line = STYLE[key]
+        ax.barh(row, hi - lo, left=lo, height=0.6, color=to_rgba(colour, 0.35),
+                edgecolor=colour, linestyle=line, linewidth=1.5)
+    ax.set_yticks(rows, [STYLE[key][0] for key, _ in regions])
+    ax.set_ylim(-0.7, len(regions) - 0.3)
+    ax.use_sticky_edges = False  # bars stick to their left end; keep a margin there too
+    ax.margins(x=0.05)
+    ax.set_xlabel(axis_name)
+
+
+def _channel_title(design: Design, i: int, names: list[str], index: tuple) -> str:
+    """``channel i: (names)`` for a multi-channel design, else just the names."""
+    shown = ", ".join(names[j] for j in index[:2])
+    if len(design.channels) == 1:
+        return f"({shown})"
+    return f"channel {i + 1}: ({shown})"
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def _tube_figure(design: Design, path: Path, keys: tuple, space: str, title: str) -> None:
+    """One panel per channel with the sets ``keys`` in the channel's states or inputs."""
+    names = _names(design)[0 if space == "states" else 1]
+    fig, axes = plt.subplots(1, len(design.channels), figsize=(5 * len(design.channels), 4),
+                             squeeze=False)
+    for i, (ax, ch) in enumerate(zip(axes[0], design.channels)):
+        index = getattr(ch, space)
+        regions = [(k, _factor(design, k, index)) for k in keys]
+        _panel(ax, regions, [names[j] for j in index],
+               f"{title} " + _channel_title(design, i, names, index))
+    _save(fig, path)
+
+
+def _state_tube(design: Design, path: Path) -> None:
+    """Fig. 5(a): X, X̄, X_s and S_K per channel."""
+    _tube_figure(design, path, ("X", "X_bar", "X_s", "S_K"), "states", "State tube")
+
+
+def _control_tube(design: Design, path: Path) -> None:
+    """Fig. 5(b): U, Ū, U_s and K S_K per channel."""
+    _tube_figure(design, path, ("U", "U_bar", "U_s", "K_S_K"), "inputs", "Control tube")
+
+
+def _steady_sets(design: Design, path: Path) -> None:
+    """Fig. 5(c): X_s (left) and U_s (right), one row per channel."""
+    states, inputs = _names(design)
+    rows = len(design.channels)
+    fig, axes = plt.subplots(rows, 2, figsize=(10, 4 * rows), squeeze=False)
+    for i, (ax, ch) in enumerate(zip(axes, design.channels)):
+        _panel(ax[0], [("X_s", _factor(design, "X_s", ch.states))],
+               [states[j] for j in ch.states],
+               "Steady states " + _channel_title(design, i, states, ch.states))
+        _panel(ax[1], [("U_s", _factor(design, "U_s", ch.inputs))],
+               [inputs[j] for j in ch.inputs],
+               "Steady inputs " + _channel_title(design, i, inputs, ch.inputs))
+    _save(fig, path)
+
+
+def _assumption7_figure(design: Design, path: Path) -> None:
+    """Fig. 5(d): ``-B_d D_s`` inside ``(A - I) X_s ⊕ B U_s`` per channel (Assumption 7)."""
+    states, _ = _names(design)
+    fig, axes = plt.subplots(1, len(design.channels), figsize=(5 * len(design.channels), 4),
+                             squeeze=False)
+    for i, (ax, ch) in enumerate(zip(axes[0], design.channels)):
+        reach, dist = _assumption7_sets(design, ch)
+        _panel(ax, [("reach", reach), ("dist", dist)], [states[j] for j in ch.states],
+               "Assumption 7 " + _channel_title(design, i, states, ch.states))
+    _save(fig, path)
+
+
+# ---------------------------------------------------------------------- markdown
+def _verdict(ok: bool | None) -> str:
+    return {True: "pass", False: "**FAIL**", None: "derived"}[ok]
+
+
+def _vector(v) -> str:
+    return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+
+
+def _header(d: Design) -> list[str]:
+    states, inputs = _names(d)
+    lines = [f"# Design report: {d.spec.name}", "",
+             f"Design hash: `{d.hash}`", "",
+             f"Verified: **{'yes' if d.verified else 'NO'}**", "",
+             f"Dimensions: n = {d.spec.n}, m = {d.spec.m}, n_d = {d.spec.nd}, "
+             f"p = {d.spec.p}, N = {d.spec.N}, λ = {d.spec.lam}", "", "Channels:", ""]
+    for i, ch in enumerate(d.channels):
+        lines.append(f"{i + 1}. states ({', '.join(states[j] for j in ch.states)}), "
+                     f"inputs ({', '.join(inputs[j] for j in ch.inputs)}), "
+                     f"disturbances {list(ch.dists)}")
+    return lines
+
+
+def _gains_table(d: Design) -> list[str]:
+    g, a7 = d.gains, d.assumption7
+    r, c = g.steady_size
+    lines = ["## Gains and assumptions", "",
+             "| Check | Value | Requirement | Result |", "|---|---|---|---|"]
+    for name, value in g.rho.items():
+        lines.append(f"| ρ({name}) | {value:.4f} | < 1 | {_verdict(value < 1.0)} |")
+    lines += [
+        f"| Inequality (23), largest eigenvalue | {g.riccati_residual:.3e} | ≤ 0 | "
+        f"{_verdict(d.riccati_ok)} |",
+        f"| Assumption 17, rank of [[A-I, B], [C, 0]] | {g.steady_rank} of {r}x{c}, "
+        f"condition {g.steady_condition:.4g} | full rank | {_verdict(g.assumption17)} |",
+        f"| Assumption 7, scale of -B_d D_s covered | {a7.scale:.4f} (margin "
+        f"{100 * a7.margin:+.2f} %, worst vertex {_vector(a7.worst_vertex)}, "
+        f"{a7.vertices_checked} vertices) | ≥ 1 | {_verdict(a7.holds)} |",
+    ]
+    return lines
+
+
+def _sets_table(d: Design) -> list[str]:
+    lines = ["## Sets", "", "| Set | Dimension | Facets | Vertices | Verified |",
+             "|---|---|---|---|---|"]
+    for name, st in d.set_status().items():
+        P = d.sets[name]
+        vertices = len(P.vertices) if P.dim <= 6 else "—"
+        lines.append(f"| {name} | {P.dim} | {P.n_facets} | {vertices} | "
+                     f"{_verdict(st['verified'])} |")
+    return lines
+
+
+def _checks_table(d: Design) -> list[str]:
+    lines = ["## Set checks", "", "| Set | Property | Margin | Result |", "|---|---|---|---|"]
+    for c in d.checks:
+        lines.append(f"| {c.set} | {c.property} | {c.margin:.3e} | {_verdict(c.passed)} |")
+    return lines
+
+
+def _rpi_facts(d: Design) -> list[str]:
+    info = d.info
+    lines = ["## RPI sets", "",
+             "Excess: the set's support over that of Raković's outer approximation of the "
+             "minimal RPI set, minus one; along the template's own rows, and the largest "
+             "over 2000 random unit directions plus the facet normals and axes (S_K).", "",
+             "| Channel | Set | Raković terms | Excess along the template | Largest excess |",
+             "|---|---|---|---|---|"]
+    largest = info.get("excess_max", {})
+    for name in ("D_L", "S_K"):
+        for i, (terms, ratio) in enumerate(zip(info["rakovic_terms"][name],
+                                               info["excess_over_rakovic"][name])):
+            worst = largest.get(name)
+            cell = f"{100 * worst[i]:+.3g} %" if worst else "—"
+            lines.append(f"| {i + 1} | {name} | {terms} | {100 * (ratio - 1):+.3g} % | {cell} |")
+    steps = ", ".join(str(s) for s in info["gilbert_tan_steps"])
+    return lines + ["", f"Gilbert–Tan steps for Θ, per channel: {steps}"]
+
+
+def _timing(d: Design) -> list[str]:
+    return ["## Computation time", "",
+            ", ".join(f"{k} {v:.2f} s" for k, v in d.seconds.items())]
+
+
+def _matrix(M: np.ndarray) -> list[str]:
+    return ["    " + " ".join(f"{v:10.4f}" for v in row) for row in np.atleast_2d(M)]
+
+
+def _matrices(d: Design) -> list[str]:
+    g = d.gains
+    return ["## Terminal gains", "", f"P ({g.P_source}):", "", *_matrix(g.P), "",
+            f"K̄ ({g.P_source}):", "", *_matrix(g.K_bar)]
+
+
+def _failures(d: Design) -> list[str]:
+    return ["## Failures", "", *([f"- {f}" for f in d.failures] or ["None."])]
+
+
+def _figures() -> list[str]:
+    lines = ["## Figures"]
+    for name, caption in FIGURES.items():
+        lines += ["", f"![{caption}]({name})"]
+    return lines

@@ -1,0 +1,76 @@
+"""What the bridge and the mocked vehicle both need: attitude quaternions, the signing key.
+
+The bridge never imports :mod:`firmware_bridge.mock`; the mock and the bridge share these.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+__all__ = ["euler_from_quaternion", "quaternion_from_euler", "parse_signing_key"]
+
+
+def euler_from_quaternion(q) -> tuple[float, float, float]:
+    """ZYX Euler angles of a unit quaternion ``(w, x, y, z)`` (MAVLink's order).
+
+    Parameters
+    ----------
+    q : sequence of float
+        Quaternion; it is normalised here.
+
+    Returns
+    -------
+    tuple of float
+        ``(roll, pitch, yaw)`` [rad].
+
+    Raises
+    ------
+    ValueError
+        If the quaternion is not finite or has (near) zero norm.
+    """
+    w, x, y, z = (float(c) for c in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-6:
+        raise ValueError(f"quaternion {tuple(q)} is not a finite non-zero quaternion")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(w, x, y, z)`` of ZYX Euler angles [rad]."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def parse_signing_key(text: str | bytes | None) -> bytes | None:
+    """A 32-byte MAVLink 2 signing key from 64 hex digits or a passphrase (sha256 of it).
+
+    Parameters
+    ----------
+    text : str, bytes or None
+        64 hexadecimal digits, any other passphrase, or 32 raw bytes; None disables signing.
+    """
+    if text is None:
+        return None
+    if isinstance(text, (bytes, bytearray)):
+        if len(text) != 32:
+            raise ValueError(f"a raw signing key must be 32 bytes, got {len(text)}")
+        return bytes(text)
+    s = str(text).strip()
+    if not s:
+        raise ValueError("the signing key is empty")
+    if len(s) == 64:
+        try:
+            return bytes.fromhex(s)
+        except ValueError:
+            pass
+    return hashlib.sha256(s.encode("utf-8")).digest()
