@@ -1,0 +1,116 @@
+"""The package structure (issue 14): stages import one way, the bridge never imports the mock.
+
+The import graph is read from the sources (every ``import``, module level or inside a
+function), so a lazy import cannot hide a cycle.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+from tests.conftest import ROOT
+
+PACKAGES = ("apc_codegen", "firmware_bridge")
+
+#: Stages in pipeline order: a module may import its own stage or an earlier one, never a later.
+STAGES = ("apc_codegen.errors", "apc_codegen.validate", "apc_codegen.design", "apc_codegen.qp",
+          "apc_codegen.emit", "apc_codegen.sim", "apc_codegen.plots", "apc_codegen.bench",
+          "apc_codegen.scale", "firmware_bridge", "firmware_bridge.mock", "apc_codegen.cli")
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return mods
+
+
+def _imports(name: str, path: Path, mods: dict) -> set[str]:
+    """The project modules ``name`` imports (a submodule where ``from pkg import sub``)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module is not None:
+            base = node.module
+            if node.level:
+                here = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+                base = ".".join(here[:len(here) - node.level + 1] + [node.module])
+            found |= {f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base
+                      for a in node.names}
+    return {m for m in found if m in mods and m != name}
+
+
+def _graph() -> dict[str, set[str]]:
+    mods = _modules()
+    return {name: _imports(name, path, mods) for name, path in mods.items()}
+
+
+def _stage(module: str) -> int:
+    """Index in :data:`STAGES` of the longest stage name that is a prefix of ``module``."""
+    matches = [i for i, s in enumerate(STAGES) if module == s or module.startswith(s + ".")]
+    assert matches, f"{module} belongs to no stage of STAGES"
+    return max(matches, key=lambda i: len(STAGES[i]))
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle, or None (depth-first search, colouring on the way)."""
+    state: dict[str, int] = {}
+    path: list[str] = []
+
+    def visit(v: str) -> list[str] | None:
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph[v]):
+            if state.get(w) == 1:
+                return path[path.index(w):] + [w]
+            if w not in state and (found := visit(w)):
+                return found
+        state[v] = 2
+        path.pop()
+        return None
+
+    for v in sorted(graph):
+        if v not in state and (found := visit(v)):
+            return found
+    return None
+
+
+def test_the_import_graph_has_no_cycle():
+    cycle = _cycle(_graph())
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_stages_import_only_earlier_stages():
+    late = [f"{m} ({STAGES[_stage(m)]}) imports {t} ({STAGES[_stage(t)]})"
+            for m, targets in _graph().items() for t in sorted(targets)
+            if _stage(t) > _stage(m)]
+    assert not late, "\n".join(late)
+
+
+def test_no_bridge_module_imports_the_mock():
+    """Only the command line (``apc mock``) and the mock itself reach firmware_bridge.mock."""
+    bad = [f"{m} imports {t}" for m, targets in _graph().items()
+           if m.startswith("firmware_bridge") and not m.startswith("firmware_bridge.mock")
+           for t in targets
+           if t.startswith("firmware_bridge.mock")]
+    assert not bad, "\n".join(bad)
+
+
+def test_matplotlib_is_configured_in_one_place():
+    """``matplotlib.use`` and the pyplot import live in apc_codegen.plots, nowhere else."""
+    where = set()
+    for path in _modules().values():
+        for node in ast.walk(ast.parse(path.read_text())):
+            uses = (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                    and node.func.attr == "use" and getattr(node.func.value, "id", "") == "matplotlib")
+            pyplot = (isinstance(node, ast.Import) and any(a.name == "matplotlib.pyplot"
+                                                           for a in node.names)) or \
+                     (isinstance(node, ast.ImportFrom) and node.module == "matplotlib"
+                      and any(a.name == "pyplot" for a in node.names))
+            if uses or pyplot:
+                where.add(path.relative_to(ROOT).as_posix())
+    assert where == {"apc_codegen/plots/__init__.py"}, sorted(where)
