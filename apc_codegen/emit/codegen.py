@@ -108,8 +108,8 @@ class CodegenOptions:
 
 def template_dir() -> Path:
     """``templates/`` of the source tree, or the copy installed as package data."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "templates", here / "templates"):
+    package = Path(__file__).resolve().parents[1]
+    for cand in (package.parent / "templates", package / "templates"):
         if cand.is_dir():
             return cand
     raise FileNotFoundError("templates/ not found next to apc_codegen")
