@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 # bridge (a shortened wind test over UDP on 127.0.0.1), write plots, the log and a summary.
 demo: setup
 	$(BIN)/apc design designs/drone.toml --out build/drone
-	$(BIN)/apc codegen designs/drone.toml --out generated/drone
+	$(BIN)/apc codegen build/drone/design.json --out generated/drone
 	$(BIN)/python -m firmware_bridge.mock.demo
 	@echo "design report: build/drone/report.md"
 

@@ -17,8 +17,8 @@ import warnings
 from pathlib import Path
 
 from apc_codegen.design.config import load_design_file
-from apc_codegen.design.build import Design, build_design
-from apc_codegen.design.loader import load_any_design
+from apc_codegen.design.build import Design
+from apc_codegen.pipeline import certify, load_any_design
 from apc_codegen.errors import ApcError, CertificationError, describe
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
 
@@ -71,7 +71,7 @@ def print_design_table(d: Design, out=sys.stdout) -> None:
 def cmd_design(args) -> int:
     if args.out:
         check_out_dir(args.out)
-    design = build_design(load_design_file(args.design_file))
+    design = certify(load_design_file(args.design_file))
     if args.out:
         out = Path(args.out)
         design.save(out)

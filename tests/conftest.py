@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from apc_codegen.design.config import load_design_file
-from apc_codegen.design.build import build_design
+from apc_codegen.pipeline import certify
 
 ROOT = Path(__file__).resolve().parents[1]
 DESIGNS = ROOT / "designs"
@@ -23,12 +23,12 @@ def drone_spec():
 
 @pytest.fixture(scope="session")
 def paper_design(paper_spec):
-    return build_design(paper_spec)
+    return certify(paper_spec)
 
 
 @pytest.fixture(scope="session")
 def drone_design(drone_spec):
-    return build_design(drone_spec)
+    return certify(drone_spec)
 
 
 @pytest.fixture(scope="session")

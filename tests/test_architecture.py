@@ -15,6 +15,7 @@ PACKAGES = ("apc_codegen", "firmware_bridge")
 
 #: Stages in pipeline order: a module may import its own stage or an earlier one, never a later.
 STAGES = ("apc_codegen.errors", "apc_codegen.validate", "apc_codegen.design", "apc_codegen.qp",
+          "apc_codegen.pipeline",
           "apc_codegen.emit", "apc_codegen.sim", "apc_codegen.plots", "apc_codegen.bench",
           "apc_codegen.scale", "firmware_bridge", "firmware_bridge.mock", "apc_codegen.cli")
 

@@ -96,6 +96,29 @@ def test_shifted_candidate_is_feasible(qps, art):
         assert qp.violation(z_next, np.r_[x_next, [-0.4, 0.8], [-1.0, 1.0]]) <= 1e-7
 
 
+def test_the_artifact_records_p_n_rows_and_later_stages_read_them(drone_design, monkeypatch):
+    """The pipeline computes P_N's kept rows once (issue 14); P_N is then built from the
+    artifact without an LP, and a row index beyond P_N is a design-file error."""
+    from dataclasses import replace
+
+    from apc_codegen.design.artifact import artifact_from_dict, content_hash
+    from apc_codegen.errors import DesignFileError
+    art = drone_design.artifact()
+    full = problems._tube_mpc(art, estimate_in_model=False)
+    assert np.array_equal(art.p_n_rows, problems.unimplied_rows(full))
+
+    def no_lps(qp):
+        raise AssertionError("P_N's row LPs ran again")
+    monkeypatch.setattr(problems, "unimplied_rows", no_lps)
+    assert problems.p_n(art).n_con == art.p_n_rows.size
+    with pytest.raises(AssertionError, match="ran again"):
+        problems.p_n(replace(art, p_n_rows=None))
+    body = {**art.body, "qp": {"p_n_rows": [*art.p_n_rows.tolist(), full.n_con]}}
+    body["hash"] = content_hash(body)
+    with pytest.raises(DesignFileError, match=f"names row {full.n_con} of P_N"):
+        problems.p_n(artifact_from_dict(body))
+
+
 def test_dropped_rows_of_the_drone_p_n_are_implied(drone_design):
     """P_N keeps the rows no other θ-independent rows imply: 147 of 310 on the drone. Random
     points of the reduced feasible set (vertices found by DAQP for random costs) satisfy

@@ -72,7 +72,8 @@ ARTIFACT_SETS = {
     "U_bar": lambda n, m, nd: m, "Theta": lambda n, m, nd: 2 * n + m,
     "X_s": lambda n, m, nd: n, "U_s": lambda n, m, nd: m, "X_f0": lambda n, m, nd: n,
 }
-_RESERVED = ("name", "description", "model", "constraints", "weights", "gains", "horizon", "sets")
+_RESERVED = ("name", "description", "model", "constraints", "weights", "gains", "horizon", "sets",
+             "qp")
 
 
 def validate_artifact(body: dict, source: str) -> None:
@@ -93,6 +94,7 @@ def validate_artifact(body: dict, source: str) -> None:
     extra = body.get("extra", {})
     if not isinstance(extra, dict) or any(k in extra for k in _RESERVED):
         r.fail("extra", f"expected an object of pass-through tables (got {short_repr(extra)})")
+    _check_p_n_rows(r, body.get("qp"))
     mdl, g = body["model"], body["gains"]
     tree = {
         "name": body["name"],
@@ -124,6 +126,18 @@ def validate_artifact(body: dict, source: str) -> None:
                    f"{b.size} offsets, want {dim} columns and one offset per row)")
 
 
+def _check_p_n_rows(r: _Reader, qp) -> None:
+    """``qp.p_n_rows``, when present: increasing row indices (their range is P_N's, checked
+    when P_N is built)."""
+    if qp is None:
+        return
+    rows = qp.get("p_n_rows") if isinstance(qp, dict) else None
+    if set(qp if isinstance(qp, dict) else ()) != {"p_n_rows"} or not isinstance(rows, list) \
+            or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in rows) \
+            or any(b <= a for a, b in zip(rows, rows[1:])):
+        r.fail("qp", f"expected {{p_n_rows: increasing row indices}} (got {short_repr(qp)})")
+
+
 @dataclass(frozen=True, eq=False)
 class Artifact(Dimensions):
     """What the QPs, the code generator and the bridge read: matrices and sets, no checks."""
@@ -152,6 +166,8 @@ class Artifact(Dimensions):
     D2: Polytope
     sets: dict
     extra: dict
+    #: P_N's kept rows (``qp.p_n_rows``), or None when the QP stage has not recorded them.
+    p_n_rows: np.ndarray | None
     #: The JSON body it was read from (written out again unchanged by code generation).
     body: dict
 
@@ -177,6 +193,7 @@ def artifact_from_dict(body: dict) -> Artifact:
         **{k: Polytope.from_dict(c[k]) for k in ("X", "U", "D1", "D2")},
         sets={k: Polytope.from_dict(v) for k, v in body["sets"].items()},
         extra=body.get("extra", {}), body=body,
+        p_n_rows=(np.asarray(body["qp"]["p_n_rows"], int) if "qp" in body else None),
     )
 
 

@@ -122,6 +122,9 @@ class Design:
     assumption7: S.Assumption7
     info: dict
     seconds: dict = field(default_factory=dict)
+    #: P_N's rows that its other rows do not imply, recorded by the QP stage
+    #: (:func:`apc_codegen.pipeline.certify`) so that no later stage re-runs their LPs.
+    p_n_rows: tuple | None = None
 
     @property
     def verified(self) -> bool:
@@ -221,6 +224,8 @@ class Design:
             "verified": self.verified,
             "extra": s.extra,
         }
+        if self.p_n_rows is not None:
+            body["qp"] = {"p_n_rows": list(self.p_n_rows)}
         body["hash"] = content_hash(body)
         return body
 

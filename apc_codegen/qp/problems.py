@@ -25,7 +25,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.errors import DesignFileError
 from apc_codegen.design.polytope import LP_TOL, Polytope, lp_max
 
-__all__ = ["ParametricQP", "p_d", "p_r", "p_n", "decode", "shift", "backed_off",
+__all__ = ["ParametricQP", "p_d", "p_r", "p_n", "p_n_rows", "decode", "shift", "backed_off",
            "backoff_vector", "steady_map",
            "conventional_mpc", "tracking_offset_free_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF",
            "EMBEDDED_OSQP_SETTINGS"]
@@ -290,13 +290,19 @@ def p_n(art: Artifact) -> ParametricQP:
     (:func:`unimplied_rows`): the feasible set is the same, the QP half the size.
     """
     qp = _tube_mpc(art, estimate_in_model=False)
-    if art.hash not in _KEPT_ROWS:
-        _KEPT_ROWS[art.hash] = unimplied_rows(qp)
-    return select_rows(qp, _KEPT_ROWS[art.hash])
+    return select_rows(qp, p_n_rows(art, qp))
 
 
-#: P_N's rows kept by :func:`unimplied_rows`, per design hash (the LPs take about 1 s).
-_KEPT_ROWS: dict[str, np.ndarray] = {}
+def p_n_rows(art: Artifact, qp: ParametricQP | None = None) -> np.ndarray:
+    """P_N's kept rows: those the artifact records (``qp.p_n_rows``, written by
+    :func:`apc_codegen.pipeline.certify`), else :func:`unimplied_rows` now (about 1 s of LPs)."""
+    qp = qp if qp is not None else _tube_mpc(art, estimate_in_model=False)
+    if art.p_n_rows is None:
+        return unimplied_rows(qp)
+    if art.p_n_rows.size and art.p_n_rows[-1] >= qp.n_con:
+        raise DesignFileError(f"design {art.name}: qp.p_n_rows names row {art.p_n_rows[-1]} "
+                              f"of P_N, which has {qp.n_con} rows")
+    return art.p_n_rows
 
 
 def unimplied_rows(qp: ParametricQP) -> np.ndarray:

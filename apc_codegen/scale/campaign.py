@@ -40,7 +40,7 @@ from apc_codegen.scale.cluster import (add_cluster_arguments, dask_client, posit
                       worker_count)
 from apc_codegen.qp.controller import make_controller
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.design.loader import load_any_design
+from apc_codegen.pipeline import load_any_design
 from apc_codegen.errors import CertificationError
 from apc_codegen.sim.scenarios import Scenario
 
