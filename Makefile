@@ -56,9 +56,11 @@ bench: codegen
 	$(BIN)/apc bench generated/drone --steps 10000 --peers --out build/bench
 	$(BIN)/python -m firmware_bridge.link_bench --design generated/drone --out build/link-bench
 
-# pytest exits 5 when it collected nothing; that must fail, and it does (non-zero).
+# ruff first (the lint rules are in pyproject.toml). pytest exits 5 when it collected nothing;
+# that must fail, and it does (non-zero).
 # In a loopback-only network namespace where the machine allows it (tests/isolated.sh).
 test: setup
+	$(BIN)/ruff check .
 	sh tests/isolated.sh $(BIN)/python -m pytest -q
 
 help:

@@ -16,10 +16,10 @@ import traceback
 import warnings
 from pathlib import Path
 
-from apc_codegen.design.config import load_design_file
 from apc_codegen.design.build import Design
-from apc_codegen.pipeline import certify, load_any_design
+from apc_codegen.design.config import load_design_file
 from apc_codegen.errors import ApcError, CertificationError, describe
+from apc_codegen.pipeline import certify, load_any_design
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
 
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
@@ -123,8 +123,8 @@ def cmd_sim(args) -> int:
 
 
 def cmd_codegen(args) -> int:
-    from apc_codegen.emit.binding import build
     from apc_codegen.emit import generate
+    from apc_codegen.emit.binding import build
 
     def out_of(name: str) -> Path:
         return Path(args.out) if args.out else Path("generated") / name
@@ -268,9 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _precheck(args) -> None:
     """What the flight commands would find out only after connecting: checked first here."""
     if args.command == "bridge":
-        from firmware_bridge.missions import load_mission
         from apc_codegen.design.artifact import load_artifact
         from apc_codegen.validate import check_out_file
+        from firmware_bridge.missions import load_mission
         load_artifact(args.design).require_ts("apc bridge")
         load_mission(args.mission, args.duration_scale)
         if args.log:

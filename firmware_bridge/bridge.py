@@ -70,18 +70,17 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from apc_codegen.errors import ApcError
 from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.errors import ApcError
 from apc_codegen.sim.scenarios import acceleration_disturbance
-
 from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
 from firmware_bridge.controllers import CONTROLLER_KINDS, ControlStep, make_controller
 from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
 from firmware_bridge.link import Endpoint, UdpPort
 from firmware_bridge.missions import load_mission
-from firmware_bridge.shared import parse_signing_key
 from firmware_bridge.records import StepLog, TlogWriter, companion_paths, summarize
+from firmware_bridge.shared import parse_signing_key
 from firmware_bridge.state import StateConfig, StateMap, VehicleState
 from firmware_bridge.supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
 from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport

@@ -33,7 +33,6 @@ from scipy.linalg import expm
 from scipy.optimize import least_squares
 
 from apc_codegen.errors import ApcError
-
 from firmware_bridge.state import StateConfig
 
 __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",

@@ -283,8 +283,8 @@ class UdpPort:
 
         Datagrams are read until the socket is empty or the ``timeout`` is used up, checked
         after each datagram (so at least one is read): a flood delays the caller by one
-        datagram at most. When the time is up after a flood (>= 256 datagrams in this call; telemetry is
-        about 7 per step), what is still pending is dropped unread for at most 1 ms
+        datagram at most. When the time is up after a flood (>= 256 datagrams in this call;
+        telemetry is about 7 per step), what is still pending is dropped unread for at most 1 ms
         (``over_budget``), so a backlog cannot grow from step to step and delay the state.
         """
         deadline = time.monotonic() + max(0.0, timeout)

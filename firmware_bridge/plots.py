@@ -15,9 +15,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from apc_codegen.plots import pyplot as plt
 import numpy as np
 
+from apc_codegen.plots import pyplot as plt
 from firmware_bridge.records import companion_paths, load_steps
 
 __all__ = ["write_flight_plots", "write_comparison"]

@@ -40,7 +40,8 @@ def euler_from_quaternion(q) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+def quaternion_from_euler(roll: float, pitch: float,
+                          yaw: float) -> tuple[float, float, float, float]:
     """Unit quaternion ``(w, x, y, z)`` of ZYX Euler angles [rad]."""
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)

@@ -35,8 +35,8 @@ def drone_design(drone_spec):
 def drone_daqp(drone_design, tmp_path_factory):
     """The drone's generated C controller (DAQP backend), generated and built once per session
     for every module that flies it (the bridge, PX4 SITL)."""
-    from apc_codegen.emit.binding import build
     from apc_codegen.emit import generate
+    from apc_codegen.emit.binding import build
     out = tmp_path_factory.mktemp("drone-daqp") / "drone"
     generate(drone_design.artifact(), out, backend="daqp")
     build(out)

@@ -107,7 +107,8 @@ def test_matplotlib_is_configured_in_one_place():
     for path in _modules().values():
         for node in ast.walk(ast.parse(path.read_text())):
             uses = (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-                    and node.func.attr == "use" and getattr(node.func.value, "id", "") == "matplotlib")
+                    and node.func.attr == "use"
+                    and getattr(node.func.value, "id", "") == "matplotlib")
             pyplot = (isinstance(node, ast.Import) and any(a.name == "matplotlib.pyplot"
                                                            for a in node.names)) or \
                      (isinstance(node, ast.ImportFrom) and node.module == "matplotlib"

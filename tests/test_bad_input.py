@@ -1,12 +1,25 @@
 """Each class of bad input gets its exit code and a one-line message, never a traceback."""
 
+import copy
+import json
+import os
 import re
+import signal
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from apc_codegen.cli import main
-
-from tests.conftest import DESIGNS
+from apc_codegen.design.artifact import content_hash
+from apc_codegen.design.config import NAME_PATTERN, load_design_file
+from apc_codegen.errors import DesignFileError
+from tests.conftest import DESIGNS, ROOT
 
 PAPER = (DESIGNS / "paper_example.toml").read_text()
 
@@ -28,7 +41,8 @@ def edit(old, new):
 @pytest.mark.parametrize("text, pattern", [
     (PAPER.replace("N = 3", "N = = 3"), r"malformed TOML.*line \d+"),
     (edit('B  = [[0.0, 1.0], [1.0, 0.0]]\n', ""), r"model\.B: missing key"),
-    (edit("B  = [[0.0, 1.0], [1.0, 0.0]]", "B  = [[0.0, 1.0, 2.0]]"), r"model\.B: has 1 rows, expected 2"),
+    (edit("B  = [[0.0, 1.0], [1.0, 0.0]]", "B  = [[0.0, 1.0, 2.0]]"),
+     r"model\.B: has 1 rows, expected 2"),
     (edit("K = [[-0.72, -0.80], [-0.44, -0.72]]", "K = [[-0.72], [-0.44]]"),
      r"gains\.K: has 1 columns, expected 2"),
     (edit("X  = { lower = [-5.0, -5.0], upper = [4.0, 4.0] }",
@@ -39,7 +53,8 @@ def edit(old, new):
      r"constraints\.D2: is unbounded"),
     (edit("Q  = { diag = [1.0, 1.0] }", "Q  = { diag = [1.0, -1.0] }"),
      r"weights\.Q: is not positive semidefinite \(got smallest eigenvalue -1, want >= 0\)"),
-    (edit("lambda = 0.99", "lambda = 1.0"), r"horizon\.lambda: out of range \(got 1, want a number in \(0, 1\)\)"),
+    (edit("lambda = 0.99", "lambda = 1.0"),
+     r"horizon\.lambda: out of range \(got 1, want a number in \(0, 1\)\)"),
     (edit('P = "dare"', 'P = "riccati"'), r'gains\.P: expected a matrix or "dare"'),
     (edit("\nN = 3\n", "\nN = 3\nlamda = 0.9\n"), r"horizon: unknown key 'lamda'"),
     (edit("D1 = { lower = [-0.4, -0.4], upper = [0.8, 0.8] }",
@@ -83,7 +98,8 @@ def test_assumption7_failure_exits_3_with_vertex_and_margin(tmp_path, capsys):
     code, err = run(tmp_path, edit("U  = { lower = [-6.0, -6.0], upper = [8.0, 8.0] }",
                                    "U  = { lower = [-5.0, -4.0], upper = [5.0, 5.0] }"), capsys)
     assert code == 3
-    assert re.search(r"Assumption 7 fails: .*scale 0\.\d+ \(worst vertex \[.*\], short by", err), err
+    assert re.search(r"Assumption 7 fails: .*scale 0\.\d+ \(worst vertex \[.*\], short by",
+                     err), err
 
 
 def test_assumption17_failure_exits_3(tmp_path, capsys):
@@ -97,25 +113,6 @@ def test_assumption17_failure_exits_3(tmp_path, capsys):
 # Issue 13: every defect found by probing the commands from outside, one test each.
 # The CLI runs in-process (``main(argv)``); each case asserts the exit code, one line on
 # stderr, no traceback and the words of the message.
-
-import copy
-import json
-import os
-import signal
-import struct
-import subprocess
-import sys
-import time
-from dataclasses import replace
-from pathlib import Path
-
-import numpy as np
-
-from apc_codegen.design.config import NAME_PATTERN, load_design_file
-from apc_codegen.design.artifact import content_hash
-from apc_codegen.errors import DesignFileError
-
-from tests.conftest import ROOT
 
 READ_ONLY = Path("/proc/apc-test-out")       # a read-only file system, whoever runs the test
 
@@ -450,7 +447,8 @@ def test_mission_file_not_utf8(tmp_path):
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["bridge", "--target-system", "300"], "--target-system: out of range (got 300, want [1, 255])"),
+    (["bridge", "--target-system", "300"],
+     "--target-system: out of range (got 300, want [1, 255])"),
     (["bridge", "--target-component", "-1"], "--target-component: out of range"),
     (["bridge", "--duration-scale", "nan"], "--duration-scale: not a finite number (got nan"),
     (["bridge", "--duration-scale", "0"], "--duration-scale: out of range"),

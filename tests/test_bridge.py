@@ -28,21 +28,19 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge import bridge as bridge_cli
-from firmware_bridge.mock import vehicle as mock_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
 from firmware_bridge.controllers import make_controller
-from firmware_bridge.mock.demo import run_demo
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
 from firmware_bridge.link_bench import tlog_bad_records
 from firmware_bridge.missions import BUILTIN_MISSIONS, MissionError, load_mission
+from firmware_bridge.mock import vehicle as mock_cli
+from firmware_bridge.mock.demo import run_demo
 from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
-from firmware_bridge.shared import parse_signing_key
-from firmware_bridge.shared import quaternion_from_euler
 from firmware_bridge.replay import open_loop, read_tlog, read_ulog, replay
+from firmware_bridge.shared import parse_signing_key, quaternion_from_euler
 from firmware_bridge.state import StateConfig, StateMap
-
 from tests.ulog_writer import write_ulog
 
 LOOPBACK = "127.0.0.1"
@@ -581,7 +579,8 @@ def _bridge_process(generated, tmp_path, name: str):
                                      lockstep=True))
     stop = threading.Event()
     threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True).start()
-    cmd = [sys.executable, "-m", "apc_codegen.cli", "bridge", "--connect", f"udpin:{LOOPBACK}:{port}",
+    cmd = [sys.executable, "-m", "apc_codegen.cli", "bridge",
+           "--connect", f"udpin:{LOOPBACK}:{port}",
            "--design", str(generated), "--mission", "hover", "--lockstep", "--no-plots",
            "--log", str(tmp_path / f"{name}.tlog")]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

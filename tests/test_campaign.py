@@ -6,10 +6,9 @@ import json
 import numpy as np
 import pytest
 
+from apc_codegen.errors import DesignFileError
 from apc_codegen.scale import campaign as C
 from apc_codegen.scale import sweep as S
-from apc_codegen.errors import DesignFileError
-
 from tests.conftest import DESIGNS
 
 RUNS, STEPS = 200, 60

@@ -5,12 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from apc_codegen.design import sets as S
 from apc_codegen.cli import main
-from apc_codegen.design.build import build_design, find_channels
+from apc_codegen.design import sets as S
 from apc_codegen.design.artifact import load_design
+from apc_codegen.design.build import build_design, find_channels
 from apc_codegen.design.gains import dare_gain, riccati_residual
-
 from tests.conftest import DESIGNS
 
 PAPER_P = np.array([[1.96, 1.17], [1.17, 2.54]])

@@ -27,14 +27,13 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, settings, strategies as st
-from hypothesis import given
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import apc_codegen.cli as cli_module
 from apc_codegen.cli import main
 from apc_codegen.design.build import build_design as real_build_design
 from apc_codegen.errors import ApcError
-
 from tests.conftest import DESIGNS
 
 EXAMPLES = 300
@@ -387,10 +386,10 @@ def flag_values(data, action, root: Path, paths: dict) -> list[str]:
 def stub_commands(monkeypatch, stub_builds):
     """The long-running or networked work of every command stops after its checks."""
     import apc_codegen.bench.host
-    import apc_codegen.scale.campaign
     import apc_codegen.emit.codegen
-    import apc_codegen.sim.closed_loop
+    import apc_codegen.scale.campaign
     import apc_codegen.scale.sweep
+    import apc_codegen.sim.closed_loop
     import firmware_bridge.bridge
     import firmware_bridge.identify
     import firmware_bridge.mock.vehicle
@@ -401,8 +400,10 @@ def stub_commands(monkeypatch, stub_builds):
 
     def stop_cmd(args):
         return 0
-    for module, name in ((apc_codegen.bench.host, "bench"), (apc_codegen.scale.campaign, "campaign"),
-                         (apc_codegen.emit.codegen, "generate"), (apc_codegen.sim.closed_loop, "simulate"),
+    for module, name in ((apc_codegen.bench.host, "bench"),
+                         (apc_codegen.scale.campaign, "campaign"),
+                         (apc_codegen.emit.codegen, "generate"),
+                         (apc_codegen.sim.closed_loop, "simulate"),
                          (apc_codegen.scale.sweep, "sweep"), (firmware_bridge.replay, "replay")):
         monkeypatch.setattr(module, name, stop)
     monkeypatch.setattr(firmware_bridge.bridge, "cmd_bridge", stop_cmd)

@@ -7,12 +7,26 @@ import numpy as np
 import pytest
 
 from apc_codegen.design.gains import dare_gain
-from firmware_bridge.identify import (AttitudeLoop, Excitation, Flight, IdentifyError,
-                                      attitude_model, drone_model, fit_attitude,
-                                      fit_hover_throttle, lateral_model, load_identified,
-                                      read_flight)
-from firmware_bridge.mock.physics import (ATTITUDE_DELAY, ATTITUDE_OMEGA_N, ATTITUDE_ZETA, Quadrotor,
-                                     VehicleParams)
+from firmware_bridge.identify import (
+    AttitudeLoop,
+    Excitation,
+    Flight,
+    IdentifyError,
+    attitude_model,
+    drone_model,
+    fit_attitude,
+    fit_hover_throttle,
+    lateral_model,
+    load_identified,
+    read_flight,
+)
+from firmware_bridge.mock.physics import (
+    ATTITUDE_DELAY,
+    ATTITUDE_OMEGA_N,
+    ATTITUDE_ZETA,
+    Quadrotor,
+    VehicleParams,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 IDENTIFIED = ROOT / "designs" / "px4_sih.identified.toml"

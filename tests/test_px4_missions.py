@@ -20,8 +20,13 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.bridge import Bridge, BridgeConfig
-from firmware_bridge.identify import (Excitation, fit_attitude, fly_excitation, load_identified,
-                                      read_flight)
+from firmware_bridge.identify import (
+    Excitation,
+    fit_attitude,
+    fly_excitation,
+    load_identified,
+    read_flight,
+)
 from firmware_bridge.px4_sitl import Px4Sitl, available
 
 OFFBOARD_PORT = "udpin:127.0.0.1:14540"

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from apc_codegen.qp import problems
 from apc_codegen.design import sets as S
+from apc_codegen.qp import problems
 from apc_codegen.qp.controller import OsqpSolver, solve_with_qpsolvers
 
 

@@ -1,8 +1,8 @@
 """P_N under OSQP as the generated C runs it: embedded mode 2, adaptive rho on a fixed
 interval, set up at a typical parameter, warm start from the last iterate.
 
-One OSQP workspace with :data:`apc_codegen.qp.problems.EMBEDDED_OSQP_SETTINGS` replays the parameters
-θ = (x, d_f⁰, r_f⁰) of a reference closed loop in order, as the generated C would. Every
+One OSQP workspace with :data:`apc_codegen.qp.problems.EMBEDDED_OSQP_SETTINGS` replays the
+parameters θ = (x, d_f⁰, r_f⁰) of a reference closed loop in order, as the generated C would. Every
 solved step is compared with DAQP on the same P_N through the applied input
 u = K(x - x̄(0)) + ū(0). No timing is asserted. (The generated C, with its polishing, is
 tested over the drone's closed loop in test_codegen.py.)

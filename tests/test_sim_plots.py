@@ -2,9 +2,9 @@
 
 import pytest
 
+from apc_codegen.plots.sim import write_sim_plots
 from apc_codegen.sim.closed_loop import simulate
 from apc_codegen.sim.scenarios import scenario
-from apc_codegen.plots.sim import write_sim_plots
 
 
 @pytest.fixture(scope="module")

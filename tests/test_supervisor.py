@@ -14,8 +14,16 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.bridge import EXIT_CODES, Bridge, BridgeConfig
-from firmware_bridge.supervisor import (ARMED_PHASES, RESUME, TABLE, TERMINAL, Event, Phase,
-                                        phase_timeouts, table_markdown)
+from firmware_bridge.supervisor import (
+    ARMED_PHASES,
+    RESUME,
+    TABLE,
+    TERMINAL,
+    Event,
+    Phase,
+    phase_timeouts,
+    table_markdown,
+)
 from firmware_bridge.telemetry import VehicleReport
 
 ACTIVE = [p for p in Phase if p not in TERMINAL]

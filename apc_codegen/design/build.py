@@ -21,10 +21,10 @@ import numpy as np
 from apc_codegen.design import sets as S
 from apc_codegen.design.artifact import FORMAT, Artifact, artifact_from_dict, content_hash
 from apc_codegen.design.config import DesignSpec
-from apc_codegen.errors import DesignFileError, NumericalError, short_repr
 from apc_codegen.design.gains import Gains, compute_gains
 from apc_codegen.design.invariance import excess_max, invariance_margin
 from apc_codegen.design.polytope import LP_TOL, Polytope
+from apc_codegen.errors import DesignFileError, NumericalError, short_repr
 
 __all__ = ["Channel", "SetCheck", "Design", "build_design", "find_channels", "restrict"]
 

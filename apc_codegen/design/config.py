@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from apc_codegen.errors import DesignFileError, NumericalError, describe, short_repr
 from apc_codegen.design.polytope import Polytope
+from apc_codegen.errors import DesignFileError, NumericalError, describe, short_repr
 
 __all__ = ["Dimensions", "DesignSpec", "load_design_file", "parse_design", "NAME_PATTERN",
            "check_name", "check_codegen_table", "check_vehicle_table", "MAX_ABS", "MAX_DIM",
@@ -178,7 +178,8 @@ class _Reader:
         """A C-set given as a box (``lower``, ``upper``) or as ``A x <= b``."""
         val = self.get(key)
         if not isinstance(val, dict):
-            self.fail(key, "expected a table {lower = [...], upper = [...]} or {A = [[...]], b = [...]}")
+            self.fail(key, "expected a table {lower = [...], upper = [...]} or "
+                      "{A = [[...]], b = [...]}")
         self.only(key, {"lower", "upper"} if ("lower" in val or "upper" in val) else {"A", "b"})
         if "lower" in val or "upper" in val:
             lo = self._numbers(key + ".lower", self.get(key + ".lower"), 1)

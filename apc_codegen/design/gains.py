@@ -8,8 +8,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from apc_codegen.design.config import DesignSpec
-from apc_codegen.errors import CertificationError
 from apc_codegen.design.invariance import spectral_radius
+from apc_codegen.errors import CertificationError
 
 __all__ = ["Gains", "dare_gain", "riccati_residual", "steady_matrix", "compute_gains"]
 
@@ -79,8 +79,9 @@ def compute_gains(spec: DesignSpec) -> Gains:
     for name, value in rho.items():
         if value >= 1.0:
             raise CertificationError(
-                f"ρ({name}) = {value:.6f} >= 1: the {'observer' if name == 'A_L' else 'closed loop'}"
-                f" is not stable (margin {1.0 - value:.3g})")
+                f"ρ({name}) = {value:.6f} >= 1: the "
+                f"{'observer' if name == 'A_L' else 'closed loop'} is not stable "
+                f"(margin {1.0 - value:.3g})")
     M = steady_matrix(spec.A, spec.B, spec.C)
     sv = np.linalg.svd(M, compute_uv=False)
     rank = int(np.sum(sv > 1e-10 * sv[0]))

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from apc_codegen.errors import CertificationError, NumericalError
 from apc_codegen.design.polytope import LP_TOL, Polytope, lp_max
+from apc_codegen.errors import CertificationError, NumericalError
 
 __all__ = ["template_directions", "modal_directions", "rakovic_support", "rpi_set", "RpiResult",
            "excess_max",

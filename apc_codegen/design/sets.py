@@ -11,9 +11,9 @@ from functools import reduce
 
 import numpy as np
 
-from apc_codegen.errors import CertificationError
 from apc_codegen.design.invariance import RpiResult, maximal_admissible_set, rpi_set
 from apc_codegen.design.polytope import LP_TOL, Polytope, lp_max
+from apc_codegen.errors import CertificationError
 
 __all__ = [
     "estimation_error_set", "steady_disturbance_set", "tube_disturbance_set", "tube_set",

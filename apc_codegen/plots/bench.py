@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from apc_codegen.plots import pyplot as plt
 import numpy as np
 
 from apc_codegen.emit.targets import Target
+from apc_codegen.plots import pyplot as plt
 from apc_codegen.qp.controller import MODULES
 
 __all__ = ["write_histograms"]
@@ -35,7 +35,8 @@ def write_histograms(rows: list[dict], result: dict, out: Path, columns: dict,
         ax.set_ylabel("steps")
         ax.set_xscale("log")
     axes[-1].set_xlabel("time per step [µs] (dashed: the 33.33 ms sample time)")
-    fig.suptitle(f"{result['design']} — {result['backend']} — {len(times['step'])} steps", fontsize=10)
+    fig.suptitle(f"{result['design']} — {result['backend']} — {len(times['step'])} steps",
+                 fontsize=10)
     fig.tight_layout()
     path = out / "histogram.png"
     fig.savefig(path, dpi=110)

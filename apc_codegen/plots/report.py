@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from apc_codegen.plots import pyplot as plt
+import numpy as np
 from matplotlib.colors import to_rgba
 from matplotlib.patches import Polygon
-import numpy as np
 
 from apc_codegen.design.build import Channel, Design, restrict
 from apc_codegen.design.polytope import Polytope
+from apc_codegen.plots import pyplot as plt
 
 __all__ = ["write_report"]
 

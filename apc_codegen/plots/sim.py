@@ -10,14 +10,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from apc_codegen.plots import pyplot as plt
+import numpy as np
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
-import numpy as np
 
 from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.design.sets import deoa_set
+from apc_codegen.plots import pyplot as plt
 from apc_codegen.sim.closed_loop import SimResult
 
 __all__ = ["write_sim_plots"]

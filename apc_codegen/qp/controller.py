@@ -14,9 +14,9 @@ import osqp
 import qpsolvers
 import scipy.sparse as sp
 
-from apc_codegen.qp import problems
 from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.qp import problems
 
 __all__ = ["QpResult", "OsqpSolver", "solve_with_qpsolvers", "ApcController",
            "ConventionalController", "CONTROLLERS", "make_controller"]
@@ -201,7 +201,8 @@ class ConventionalController:
 
     ``strict=True`` (``conventional``): the classical steady target with y_s = r as an
     equality (:func:`apc_codegen.qp.problems.conventional_mpc`); ``strict=False``
-    (``tracking-offset-free``): y_s free at a cost (:func:`~apc_codegen.qp.problems.tracking_offset_free_mpc`).
+    (``tracking-offset-free``): y_s free at a cost
+    (:func:`~apc_codegen.qp.problems.tracking_offset_free_mpc`).
     Both share P_N's tube, sets and control law (12).
 
     What an infeasible step does: the shifted previous solution (A.1) at the previous θ, so
@@ -212,7 +213,8 @@ class ConventionalController:
 
     def __init__(self, art: Artifact, z0=None, strict: bool = True, **settings):
         self.art = art
-        self.qps = {"mpc": problems.conventional_mpc(art) if strict else problems.tracking_offset_free_mpc(art)}
+        build = problems.conventional_mpc if strict else problems.tracking_offset_free_mpc
+        self.qps = {"mpc": build(art)}
         self.solver = OsqpSolver(self.qps["mpc"], **settings)
         self.saturation = InputSaturation(art.U)
         self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)

@@ -22,12 +22,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.errors import DesignFileError
 from apc_codegen.design.polytope import LP_TOL, Polytope, lp_max
+from apc_codegen.errors import DesignFileError
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "p_n_rows", "decode", "shift", "backed_off",
-           "backoff_vector", "steady_map",
-           "conventional_mpc", "tracking_offset_free_mpc", "unimplied_rows", "select_rows", "typical_theta", "INF",
+           "backoff_vector", "steady_map", "conventional_mpc", "tracking_offset_free_mpc",
+           "unimplied_rows", "select_rows", "typical_theta", "INF",
            "EMBEDDED_OSQP_SETTINGS"]
 
 #: Bound used for one-sided rows (OSQP_INFTY; the C code clips to it too).

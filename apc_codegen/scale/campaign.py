@@ -32,16 +32,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import daqp
-from apc_codegen.plots import pyplot as plt
 import numpy as np
 
-from apc_codegen.qp import problems
-from apc_codegen.scale.cluster import (add_cluster_arguments, dask_client, positive_int, progress,
-                      worker_count)
-from apc_codegen.qp.controller import make_controller
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.pipeline import load_any_design
 from apc_codegen.errors import CertificationError
+from apc_codegen.pipeline import load_any_design
+from apc_codegen.plots import pyplot as plt
+from apc_codegen.qp import problems
+from apc_codegen.qp.controller import make_controller
+from apc_codegen.scale.cluster import (
+    add_cluster_arguments,
+    dask_client,
+    positive_int,
+    progress,
+    worker_count,
+)
 from apc_codegen.sim.scenarios import Scenario
 
 __all__ = ["KINDS", "CONTROLLERS", "VIOLATION_TOL", "ESTIMATE_ERROR", "CampaignQPs", "draw_run",
@@ -317,8 +322,8 @@ def _artifact(design) -> Artifact:
 def _controller_files(art: Artifact, out: Path, backend: str) -> dict:
     """The C controller built in ``out/controller`` (again only if the design or backend
     changed, as the stamp file records); its design.json and library as bytes."""
-    from apc_codegen.emit.binding import build
     from apc_codegen.emit import generate
+    from apc_codegen.emit.binding import build
     folder, stamp = out / "controller", f"{art.hash} {backend}\n"
     stamp_file = folder / "campaign.stamp"
     if not (stamp_file.exists() and stamp_file.read_text() == stamp

@@ -26,15 +26,15 @@ import time
 import tomllib
 from pathlib import Path
 
-from apc_codegen.plots import pyplot as plt
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from apc_codegen.scale.cluster import add_cluster_arguments, dask_client, progress, worker_count
-from apc_codegen.design.config import load_design_file, parse_design
 from apc_codegen.design.build import build_design
-from apc_codegen.errors import ApcError, DesignFileError
+from apc_codegen.design.config import load_design_file, parse_design
 from apc_codegen.design.polytope import Polytope
+from apc_codegen.errors import ApcError, DesignFileError
+from apc_codegen.plots import pyplot as plt
+from apc_codegen.scale.cluster import add_cluster_arguments, dask_client, progress, worker_count
 
 __all__ = ["PARAMETERS", "parse_param", "grid", "operability", "evaluate_point", "sweep",
            "markdown_table", "add_parsers", "cmd_sweep"]

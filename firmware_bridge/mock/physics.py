@@ -168,7 +168,8 @@ class VehicleParams:
         if not 0.0 < self.hover_throttle < 1.0:
             raise ValueError(f"hover_throttle must lie in (0, 1), got {self.hover_throttle}")
         if not 0.0 <= self.thrust_model_factor <= 1.0:
-            raise ValueError(f"thrust_model_factor must lie in [0, 1], got {self.thrust_model_factor}")
+            raise ValueError("thrust_model_factor must lie in [0, 1], got "
+                             f"{self.thrust_model_factor}")
 
     def _curve(self, u: float) -> float:
         f = self.thrust_model_factor
@@ -203,8 +204,9 @@ class Wind:
     0.10 m/s^2 downwards, and it changes by at most about 0.0005 m/s^2 per 1/30 s from the
     gust and 0.0032 m/s^2 per 1/30 s per (m/s) of flight speed from its spatial gradient --
     inside the certified envelope |a_y| <= 0.5, a_down in [-0.3, 1.5], 0.015 per step, with
-    0.1 m/s^2 of the lateral bound left for what the attitude model misses. Behind the fan (p_y > 2.5 m, outside the flight volume
-    |p_y| <= 2.5 m of the design) the model is not meaningful.
+    0.1 m/s^2 of the lateral bound left for what the attitude model misses. Behind the fan
+    (p_y > 2.5 m, outside the flight volume |p_y| <= 2.5 m of the design) the model is not
+    meaningful.
 
     Parameters
     ----------

@@ -50,8 +50,18 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.mavlink_io import parse_datagram
-from firmware_bridge.mock.physics import (ATTITUDE_DELAY, ATTITUDE_OMEGA_N, ATTITUDE_ZETA, WIND_LEVELS, Bungee,
-                      Disturbance, Quadrotor, Sensor, VehicleParams, Wind)
+from firmware_bridge.mock.physics import (
+    ATTITUDE_DELAY,
+    ATTITUDE_OMEGA_N,
+    ATTITUDE_ZETA,
+    WIND_LEVELS,
+    Bungee,
+    Disturbance,
+    Quadrotor,
+    Sensor,
+    VehicleParams,
+    Wind,
+)
 from firmware_bridge.shared import euler_from_quaternion, parse_signing_key
 
 __all__ = [
@@ -162,7 +172,8 @@ def _loopback(addr) -> tuple[str, int]:
     except ValueError:
         ok = False
     if not ok:
-        raise ValueError(f"address {host!r} is not a loopback address; the mock talks to loopback only")
+        raise ValueError(f"address {host!r} is not a loopback address; the mock talks to "
+                         "loopback only")
     if not 0 <= int(port) <= 65535:
         raise ValueError(f"port {port} is out of range")
     return host, int(port)
@@ -379,13 +390,15 @@ class MockVehicle:
         self.sensor = Sensor(cfg.noise_pos_std, cfg.noise_vel_std, cfg.noise_att_std, cfg.seed)
         self._lock = threading.RLock()
         self._link = _UdpLink(cfg.listen, cfg.target, cfg.reply_to_sender)
-        self.mav = mavlink.MAVLink(self._link, srcSystem=cfg.system_id, srcComponent=cfg.component_id)
+        self.mav = mavlink.MAVLink(self._link, srcSystem=cfg.system_id,
+                                   srcComponent=cfg.component_id)
         self.mav.robust_parsing = True
         if cfg.signing_key is not None:
             self.mav.signing.secret_key = cfg.signing_key
             self.mav.signing.sign_outgoing = True
             self.mav.signing.allow_unsigned_callback = None
-            self.mav.signing.timestamp = int((max(time.time(), _SIGNING_EPOCH) - _SIGNING_EPOCH) * 1e5)
+            since_epoch = max(time.time(), _SIGNING_EPOCH) - _SIGNING_EPOCH
+            self.mav.signing.timestamp = int(since_epoch * 1e5)     # MAVLink's 10 µs units
         self.stats = dict(datagrams=0, messages=0, garbage=0, rejected_signature=0, ignored=0,
                           setpoints=0, invalid_setpoints=0, commands=0, handler_errors=0)
         status = _interval(cfg.status_rate_hz)
@@ -787,7 +800,8 @@ class MockVehicle:
 
     # -- commands -----------------------------------------------------------------------------
     def _ack(self, msg, command: int, result: int) -> None:
-        self.mav.command_ack_send(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.mav.command_ack_send(command, result, 0, 0, msg.get_srcSystem(),
+                                  msg.get_srcComponent())
 
     def _on_command(self, msg, command: int, params: tuple) -> None:
         self.stats["commands"] += 1
@@ -1035,8 +1049,8 @@ def _check_args(args) -> Path | None:
         raise ValueError(f"--seed: out of range (got {args.seed}, want 0 <= seed < 2**63)")
     if not args.record:
         return None
-    from apc_codegen.validate import check_out_file
     from apc_codegen.errors import ApcError
+    from apc_codegen.validate import check_out_file
     try:                               # numpy appends .npz to a name without it
         return check_out_file(args.record, "--record", ".npz")
     except ApcError as exc:
