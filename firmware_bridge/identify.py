@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import least_squares
+from scipy.signal import lfilter, ss2tf
 
-from apc_codegen.errors import ApcError
+from apc_codegen.errors import ApcError, UsageError
 from firmware_bridge.state import StateConfig
 
 __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",
@@ -40,10 +41,8 @@ __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", 
            "DRONE_STATES", "load_identified", "add_parsers"]
 
 
-class IdentifyError(ApcError):
-    """A log without the data an identification needs, or a fit that failed."""
-
-    exit_code = 2
+class IdentifyError(UsageError):
+    """A log without the data an identification needs, or a fit that failed (exit 2)."""
 
 
 @dataclass(frozen=True)
@@ -89,14 +88,27 @@ def _zoh(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray
     return M[:n, :n], M[:n, n:]
 
 
-def _simulate_step(loop: AttitudeLoop, t: np.ndarray) -> np.ndarray:
+def _response(loop: AttitudeLoop, dt: float, u: np.ndarray, x0=(0.0, 0.0)) -> np.ndarray:
+    """Roll and roll rate of the loop every ``dt`` from ``x0`` under ``u`` (held over each
+    ``dt``): row k is the state before ``u[k]`` acts.
+
+    ``x(k) = Ad^k x0 + sum_{j<k} Ad^(k-1-j) Bd u(j)``; both terms run through
+    ``scipy.signal.lfilter`` (the free response as the impulse response of a system whose
+    input matrix is x0), which is exact for this LTI system and a C loop, not a Python one.
+    """
     A, B = _continuous(loop)
-    Ad, Bd = _zoh(A, B, float(t[1] - t[0]))
-    x, out = np.zeros(2), np.empty(len(t))
-    for i, ti in enumerate(t):
-        out[i] = x[0]
-        x = Ad @ x + Bd[:, 0] * (1.0 if ti >= loop.delay else 0.0)
-    return out
+    Ad, Bd = _zoh(A, B, dt)
+    eye, zero = np.eye(2), np.zeros((2, 1))
+    forced, den = ss2tf(Ad, Bd, eye, zero)
+    free, _ = ss2tf(Ad, np.asarray(x0, float).reshape(2, 1), eye, zero)
+    impulse = np.zeros(len(u) + 1)
+    impulse[0] = 1.0
+    return np.column_stack([lfilter(forced[i], den, u) + lfilter(free[i], den, impulse)[1:]
+                            for i in range(2)])
+
+
+def _simulate_step(loop: AttitudeLoop, t: np.ndarray) -> np.ndarray:
+    return _response(loop, float(t[1] - t[0]), (t >= loop.delay).astype(float))[:, 0]
 
 
 def attitude_model(loop: AttitudeLoop, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -327,16 +339,9 @@ def read_flight(path: str | Path, autopilot: int = 1, clock: str = "wall") -> Fl
 
 def _simulate(loop: AttitudeLoop, f: Flight, t_grid: np.ndarray, x0) -> np.ndarray:
     """Roll and roll rate on ``t_grid`` (1 ms steps), driven by the commands as sent."""
-    A, B = _continuous(loop)
-    dt = float(t_grid[1] - t_grid[0])
-    Ad, Bd = _zoh(A, B, dt)
     idx = np.searchsorted(f.t_cmd, t_grid - loop.delay, side="right") - 1
     u = np.where(idx >= 0, f.roll_cmd[np.clip(idx, 0, None)], f.roll_cmd[0])
-    x, out = np.array(x0, float), np.empty((len(t_grid), 2))
-    for i in range(len(t_grid)):
-        out[i] = x
-        x = Ad @ x + Bd[:, 0] * u[i]
-    return out
+    return _response(loop, float(t_grid[1] - t_grid[0]), u, x0)
 
 
 def _first_doublet(f: Flight) -> float:
