@@ -18,23 +18,11 @@ from pathlib import Path
 
 from apc_codegen.design.build import Design
 from apc_codegen.design.config import load_design_file
-from apc_codegen.errors import ApcError, CertificationError, describe
+from apc_codegen.errors import EXIT_CODES, ApcError, CertificationError, describe
 from apc_codegen.pipeline import certify, load_any_design
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
 
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
-
-#: Exit codes of every command (the README's table).
-EXIT_CODES = {0: "success",
-              1: "replay did not reproduce the setpoints / a campaign run left X or U",
-              2: "bad input: design file, artifact, flag, path, mission file or log",
-              3: "the design does not certify", 4: "numerical failure or internal error",
-              5: "bridge: landed after a failsafe, autopilot landed, or yielded",
-              6: "bridge: failed or aborted",
-              7: "bridge: vehicle lost (telemetry timed out)",
-              8: "campaign, sweep: the Dask cluster cannot be reached",
-              130: "interrupted (Ctrl-C)"}
-
 
 ApcArgumentParser = OneLineArgumentParser
 

@@ -6,7 +6,8 @@ Every message is one line, ``where: what (got X, want Y)``: :func:`describe` bui
 from __future__ import annotations
 
 __all__ = ["ApcError", "DesignFileError", "UsageError", "CertificationError", "NumericalError",
-           "describe", "short_repr"]
+           "UnsupportedDesignError", "ToolchainError", "EXIT_CODES", "describe",
+           "short_repr"]
 
 
 class ApcError(Exception):
@@ -15,28 +16,67 @@ class ApcError(Exception):
     exit_code = 1
 
 
-class DesignFileError(ApcError):
-    """The design file is malformed: bad TOML, a missing key, wrong dimensions, a bad set."""
+class DesignFileError(ApcError, ValueError):
+    """The design file or artifact is malformed: bad TOML, a missing key, wrong dimensions."""
 
     exit_code = 2
 
 
-class UsageError(ApcError):
-    """Bad input other than a design file: a flag, an output path, a mission file, a log."""
+class UsageError(ApcError, ValueError):
+    """Bad input other than a design: a flag, an output path, a mission file, a log."""
 
     exit_code = 2
 
 
-class CertificationError(ApcError):
-    """The design does not certify: a gain, a set or an assumption fails, with its margin."""
+class CertificationError(ApcError, ValueError):
+    """The design does not certify: a gain, a set or an assumption fails, with its margin.
+
+    ``check`` names what failed and ``margin`` by how much (negative, or NaN where the
+    failure has no size); :func:`apc_codegen.design.build.build_design` turns it into a
+    failed check of the :class:`~apc_codegen.design.build.Design` it returns.
+    """
 
     exit_code = 3
 
+    def __init__(self, message: str, check: str = "design", margin: float = float("nan")):
+        super().__init__(message)
+        self.check, self.margin = check, margin
 
-class NumericalError(ApcError):
-    """A numerical routine (LP, vertex enumeration) failed on well-formed input."""
+
+class NumericalError(ApcError, ArithmeticError):
+    """A numerical routine (LP, DARE, vertex enumeration) failed on well-formed input."""
 
     exit_code = 4
+
+
+class UnsupportedDesignError(ApcError, NotImplementedError):
+    """A well-formed design outside what apc builds (e.g. a B_d that P_N cannot eliminate)."""
+
+    exit_code = 9
+
+
+class ToolchainError(ApcError, OSError):
+    """A tool apc runs failed or is missing: the C compiler, make, QEMU, a source download."""
+
+    exit_code = 10
+
+
+#: Every exit status of every command, bridge included (README, "Exit codes").
+EXIT_CODES = {
+    0: "success",
+    1: "a result that is not a success: replay did not reproduce the setpoints, a campaign run "
+       "left X or U",
+    2: "bad input: design file, artifact, flag, path, mission file or log",
+    3: "the design does not certify",
+    4: "numerical failure or internal error",
+    5: "bridge: landed after a failsafe, autopilot landed, or yielded",
+    6: "bridge: failed or aborted",
+    7: "bridge: vehicle lost (telemetry timed out), or gave up waiting for the autopilot",
+    8: "campaign, sweep: the Dask cluster cannot be reached",
+    9: "the design is well-formed but of a kind apc does not build",
+    10: "a tool failed or is missing: compiler, make, QEMU, a source download",
+    130: "interrupted (Ctrl-C)",
+}
 
 
 def short_repr(value, limit: int = 60) -> str:

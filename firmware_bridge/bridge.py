@@ -933,12 +933,12 @@ def cmd_bridge(args) -> int:
                         format="%(asctime)s bridge %(message)s")
     try:
         bridge = Bridge(_config(args))
+    except ApcError as exc:                 # before ValueError/OSError: some subclass them
+        print(f"apc bridge: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     except (ValueError, OSError) as exc:
         print(f"apc bridge: error: {exc}", file=sys.stderr)
         return 2
-    except ApcError as exc:
-        print(f"apc bridge: error: {exc}", file=sys.stderr)
-        return exc.exit_code
     handlers = {sig: signal.signal(sig, lambda *_: bridge.request_stop())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -30,15 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.design.config import read_text_file
-from apc_codegen.errors import ApcError, describe, short_repr
+from apc_codegen.errors import UsageError, describe, short_repr
 
 __all__ = ["Hold", "Mission", "MissionError", "BUILTIN_MISSIONS", "load_mission"]
 
 
-class MissionError(ApcError):
-    """A mission name or file is malformed."""
-
-    exit_code = 2
+class MissionError(UsageError):
+    """A mission name or file is malformed (exit 2)."""
 
 
 @dataclass(frozen=True)

@@ -116,3 +116,30 @@ def test_matplotlib_is_configured_in_one_place():
             if uses or pyplot:
                 where.add(path.relative_to(ROOT).as_posix())
     assert where == {"apc_codegen/plots/__init__.py"}, sorted(where)
+
+
+def test_one_exit_code_table_for_every_error_class_and_the_readme():
+    """Each error class has one code of EXIT_CODES, subclasses a builtin, and README's table
+    lists exactly EXIT_CODES; the bridge's results exit with codes of the same table."""
+    import re
+
+    import importlib
+
+    import apc_codegen.errors as errors
+    from firmware_bridge.bridge import EXIT_CODES as BRIDGE_CODES
+    for name in _modules():
+        importlib.import_module(name)
+    classes, todo = [], [errors.ApcError]
+    while todo:
+        subs = todo.pop().__subclasses__()
+        classes += subs
+        todo += subs
+    assert len(classes) >= 9
+    for cls in classes:
+        assert cls.exit_code in errors.EXIT_CODES, cls
+        builtin = [b for b in cls.__mro__[1:] if b.__module__ == "builtins" and b is not object]
+        assert builtin and builtin[0] is not Exception, f"{cls.__name__} subclasses no builtin"
+    assert set(BRIDGE_CODES.values()) <= set(errors.EXIT_CODES)
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
+    assert {int(c) for c in re.findall(r"^\| (\d+) \|", table, re.M)} == set(errors.EXIT_CODES)

@@ -598,7 +598,7 @@ def test_internal_error_exits_4_with_a_hint(monkeypatch, capsys):
 
     def broken(spec):
         return 1 / 0
-    monkeypatch.setattr(cli_module, "build_design", broken)
+    monkeypatch.setattr(cli_module, "certify", broken)
     code, err = cli(["design", DESIGNS / "paper_example.toml"], capsys)
     assert code == 4
     assert "internal error: ZeroDivisionError" in err and "please report it" in err

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from apc_codegen.errors import DesignFileError
+from apc_codegen.errors import UsageError
 from apc_codegen.scale import campaign as C
 from apc_codegen.scale import sweep as S
 from tests.conftest import DESIGNS
@@ -114,7 +114,7 @@ def test_sweep_grid_of_matrix_expressions():
     assert [p["L"][0] for p in points[::3]] == ["0.3*I", "0.6*I", "0.9*I"]
     np.testing.assert_allclose(points[3]["L"][1], 0.6 * np.eye(2))
     assert [p["N"][0] for p in points[:3]] == [2, 3, 4]
-    with pytest.raises(DesignFileError, match="L"):
+    with pytest.raises(UsageError, match="L"):
         S.grid(DESIGNS / "paper_example.toml", {"L": ("0.3*J", "0.9*I", 3)})
-    with pytest.raises(DesignFileError, match="NAME=LO:HI:COUNT"):
+    with pytest.raises(UsageError, match="NAME=LO:HI:COUNT"):
         S.parse_param("mu=1:2:3")

@@ -24,7 +24,7 @@ from apc_codegen.design.config import DesignSpec
 from apc_codegen.design.gains import Gains, compute_gains
 from apc_codegen.design.invariance import excess_max, invariance_margin
 from apc_codegen.design.polytope import LP_TOL, Polytope
-from apc_codegen.errors import DesignFileError, NumericalError, short_repr
+from apc_codegen.errors import ApcError, DesignFileError, NumericalError, short_repr
 
 __all__ = ["Channel", "SetCheck", "Design", "build_design", "find_channels", "restrict"]
 
@@ -288,6 +288,8 @@ def build_design(spec: DesignSpec) -> Design:
     """
     try:
         return _build_design(spec)
+    except ApcError:
+        raise                       # typed already (CertificationError is a ValueError too)
     except _NUMERICAL as exc:
         raise NumericalError(f"design {spec.name}: numerical failure while computing the sets "
                              f"(got {type(exc).__name__}: {short_repr(str(exc), 120)}; want "

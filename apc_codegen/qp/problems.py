@@ -23,7 +23,7 @@ import scipy.sparse as sp
 
 from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.polytope import LP_TOL, Polytope, lp_max
-from apc_codegen.errors import DesignFileError
+from apc_codegen.errors import DesignFileError, UnsupportedDesignError
 
 __all__ = ["ParametricQP", "p_d", "p_r", "p_n", "p_n_rows", "decode", "shift", "backed_off",
            "backoff_vector", "steady_map", "conventional_mpc", "tracking_offset_free_mpc",
@@ -213,8 +213,9 @@ class _Condensed:
             self.ss = slice(m * N + n, self.nz)
             xu, xu_t = eye[self.ss], zero_t(n + m)
             if art.Bd.shape[0] != art.Bd.shape[1] or np.linalg.cond(art.Bd) > 1e12:
-                raise DesignFileError("P_N eliminates d_s through B_d⁻¹; this design's B_d "
-                                      f"({art.Bd.shape[0]}x{art.Bd.shape[1]}) is not invertible")
+                rows, cols = art.Bd.shape
+                raise UnsupportedDesignError(f"P_N eliminates d_s through B_d⁻¹; this design's "
+                                             f"B_d ({rows}x{cols}) is not invertible")
             Bd_inv = np.linalg.inv(art.Bd)
             self.d_s = -Bd_inv @ np.hstack([art.A - np.eye(n), art.B]) @ xu
             self.d_s_t = zero_t(nd)

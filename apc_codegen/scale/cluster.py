@@ -24,7 +24,7 @@ __all__ = ["ClusterError", "dask_client", "worker_count", "progress", "positive_
 CONNECT_TIMEOUT = 30
 
 
-class ClusterError(ApcError):
+class ClusterError(ApcError, ConnectionError):
     """The Dask cluster cannot be reached or has no workers (exit 8: README, "Exit codes")."""
 
     exit_code = 8

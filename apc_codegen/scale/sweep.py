@@ -32,7 +32,7 @@ from scipy.spatial import ConvexHull
 from apc_codegen.design.build import build_design
 from apc_codegen.design.config import load_design_file, parse_design
 from apc_codegen.design.polytope import Polytope
-from apc_codegen.errors import ApcError, DesignFileError
+from apc_codegen.errors import ApcError, UsageError
 from apc_codegen.plots import pyplot as plt
 from apc_codegen.scale.cluster import add_cluster_arguments, dask_client, progress, worker_count
 
@@ -63,7 +63,7 @@ def parse_param(text: str) -> tuple[str, tuple]:
     name, eq, spec = text.partition("=")
     name, parts = name.strip(), spec.split(":")
     if not eq or name not in PARAMETERS or len(parts) not in (1, 3):
-        raise DesignFileError(f"--param {text!r}: expected NAME=LO:HI:COUNT or NAME=VALUE "
+        raise UsageError(f"--param {text!r}: expected NAME=LO:HI:COUNT or NAME=VALUE "
                               f"with NAME one of {sorted(PARAMETERS)}")
     if len(parts) == 1:
         return name, (parts[0], parts[0], 1)
@@ -72,7 +72,7 @@ def parse_param(text: str) -> tuple[str, tuple]:
     except ValueError:
         count = 0
     if not 1 <= count <= MAX_COUNT:
-        raise DesignFileError(f"--param {text!r}: COUNT out of range (got {parts[2].strip()!r}, "
+        raise UsageError(f"--param {text!r}: COUNT out of range (got {parts[2].strip()!r}, "
                               f"want an integer in [1, {MAX_COUNT}])")
     return name, (parts[0].strip(), parts[1].strip(), count)
 
@@ -81,9 +81,9 @@ def _number(name: str, text) -> float:
     try:
         value = float(text)
     except (TypeError, ValueError):
-        raise DesignFileError(f"parameter {name}: {text!r} is not a number") from None
+        raise UsageError(f"parameter {name}: {text!r} is not a number") from None
     if not np.isfinite(value):
-        raise DesignFileError(f"parameter {name}: not a finite number (got {text!r}, want a "
+        raise UsageError(f"parameter {name}: not a finite number (got {text!r}, want a "
                               "finite number)")
     return value
 
@@ -102,9 +102,9 @@ def _endpoint(name: str, text, base: np.ndarray) -> tuple[float, str, np.ndarray
     elif form.startswith("diag(") and form.endswith(")"):
         M = np.diag([_number(name, v) for v in form[5:-1].split(",")])
     else:
-        raise DesignFileError(f"parameter {name}: {text!r}: expected c*I, c*diag(a, b, ..) or c")
+        raise UsageError(f"parameter {name}: {text!r}: expected c*I, c*diag(a, b, ..) or c")
     if M.shape != base.shape:
-        raise DesignFileError(f"parameter {name}: {text!r} is {M.shape[0]}x{M.shape[1]}, the "
+        raise UsageError(f"parameter {name}: {text!r} is {M.shape[0]}x{M.shape[1]}, the "
                               f"design's {name} is {base.shape[0]}x{base.shape[1]}")
     return c, form, M
 
@@ -161,14 +161,14 @@ def grid(design_file: str | Path, params: dict) -> tuple[dict, list[dict]]:
     axes = []
     for name, spec in params.items():
         if name not in PARAMETERS:
-            raise DesignFileError(f"parameter {name!r}: expected one of {sorted(PARAMETERS)}")
+            raise UsageError(f"parameter {name!r}: expected one of {sorted(PARAMETERS)}")
         spec = tuple(spec) if isinstance(spec, (tuple, list)) else (spec, spec, 1)
         if len(spec) != 3 or int(spec[2]) < 1:
-            raise DesignFileError(f"parameter {name}: expected (lo, hi, count), got {spec!r}")
+            raise UsageError(f"parameter {name}: expected (lo, hi, count), got {spec!r}")
         axes.append([(name, v) for v in _values(name, spec, base_spec)])
     size = int(np.prod([len(a) for a in axes]))
     if size > MAX_POINTS:
-        raise DesignFileError(f"--param: the grid is too large (got {size} points, want at most "
+        raise UsageError(f"--param: the grid is too large (got {size} points, want at most "
                               f"{MAX_POINTS})")
     return data, [{name: v for name, v in combo} for combo in itertools.product(*axes)]
 
@@ -359,7 +359,7 @@ def add_parsers(subparsers) -> None:
 def cmd_sweep(args) -> int:
     """``apc sweep``: 0 when the sweep ran (points that do not certify are results)."""
     if not args.param:
-        raise DesignFileError("apc sweep needs at least one --param NAME=LO:HI:COUNT")
+        raise UsageError("apc sweep needs at least one --param NAME=LO:HI:COUNT")
     params = dict(parse_param(p) for p in args.param)
     from apc_codegen.validate import check_out_dir
     check_out_dir(args.out)

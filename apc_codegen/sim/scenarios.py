@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.errors import DesignFileError, describe
+from apc_codegen.errors import UsageError, describe
 from apc_codegen.qp import problems
 from apc_codegen.qp.controller import OsqpSolver
 
@@ -250,18 +250,18 @@ def check_scenario(name: str, spec) -> None:
     drone's steps a sample time and the (p_y, p_z) output of the drone's [vehicle] states.
     """
     if name not in SCENARIOS:
-        raise DesignFileError(describe("--scenario", "unknown scenario", name,
+        raise UsageError(describe("--scenario", "unknown scenario", name,
                                        f"one of {sorted(SCENARIOS)}"))
     dims = f"n={spec.n}, n_d={spec.nd}, p={spec.p}"
     if name in ("paper-fig7", "feasibility-stress") and (spec.n, spec.nd, spec.p) != (2, 2, 2):
-        raise DesignFileError(describe("--scenario", f"{name!r} is written for the "
+        raise UsageError(describe("--scenario", f"{name!r} is written for the "
                                        f"paper_example design, not for {spec.name!r}", dims,
                                        "n=2, n_d=2, p=2"))
     if name in ("drone-steps", "drone-steps-short"):
         names = (spec.extra.get("vehicle", {}).get("states")
                  or ["p_y", "p_z", "v_y", "v_z"])
         if spec.ts is None or spec.p != 2 or not (len(names) == spec.n == spec.nd):
-            raise DesignFileError(describe(
+            raise UsageError(describe(
                 "--scenario", f"{name!r} is written for the drone design, not for "
                 f"{spec.name!r}", f"{dims}, ts={spec.ts}",
                 "a model.ts, p=2 and n = n_d = the [vehicle] states"))
@@ -272,7 +272,7 @@ def scenario(name: str, art: Artifact) -> Scenario:
     check_scenario(name, art)
     sc = SCENARIOS[name](art)
     if sc.d.shape[1] != art.nd or sc.r.shape[1] != art.p or sc.x0.size != art.n:
-        raise DesignFileError(f"scenario {name!r} is written for the {sc.design} design, "
+        raise UsageError(f"scenario {name!r} is written for the {sc.design} design, "
                               f"not for {art.name!r} (n={art.n}, n_d={art.nd}, p={art.p})")
     return sc
 
