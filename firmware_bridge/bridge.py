@@ -308,7 +308,7 @@ class Bridge:
         self.k, self.row, self.state_problem = 0, {}, None
         self.steady_roll, self.steady_ratio = 0.0, 1.0
         self.last_d_f = np.zeros(self.art.nd)
-        self._u_s_box = _box(self.art.sets["U_s"], self.art.m)
+        self._u_s_box = _box(self.art.sets.U_s, self.art.m)
         self._u_saturation = InputSaturation(self.art.U)
         self._last_own_hb, self._wall0, self._clips = -math.inf, time.monotonic(), 0
 

@@ -75,8 +75,8 @@ def test_assumption7_margin_is_the_critical_scaling(paper_design):
     d = paper_design
     t = d.assumption7.scale
     for factor, holds in ((0.999 * t, True), (1.001 * t, False)):
-        a7 = S.assumption7(d.spec.A, d.spec.B, d.spec.Bd, d.sets["X_s"], d.sets["U_s"],
-                           d.sets["D_s"].scaled(factor))
+        a7 = S.assumption7(d.spec.A, d.spec.B, d.spec.Bd, d.sets.X_s, d.sets.U_s,
+                           d.sets.D_s.scaled(factor))
         assert a7.holds is holds
 
 
@@ -84,18 +84,18 @@ def test_tube_is_rpi_and_tightening_is_exact(paper_design):
     d = paper_design
     A_K = d.spec.A + d.spec.B @ d.spec.K
     # Sampled check on top of the LP check: vertices of A_K S_K + W_L stay in S_K.
-    V = (d.sets["S_K"].vertices @ A_K.T)[:, None, :] + d.sets["W_L"].vertices[None, :, :]
-    assert all(d.sets["S_K"].contains(v, 1e-8) for v in V.reshape(-1, 2))
+    V = (d.sets.S_K.vertices @ A_K.T)[:, None, :] + d.sets.W_L.vertices[None, :, :]
+    assert all(d.sets.S_K.contains(v, 1e-8) for v in V.reshape(-1, 2))
     # X̄ = X ⊖ S_K for boxes minus a symmetric S_K is the box shrunk by S_K's extent.
-    ext = d.sets["S_K"].support(np.eye(2))
-    np.testing.assert_allclose(d.sets["X_bar"].support(np.eye(2)), 4 - ext, atol=1e-9)
+    ext = d.sets.S_K.support(np.eye(2))
+    np.testing.assert_allclose(d.sets.X_bar.support(np.eye(2)), 4 - ext, atol=1e-9)
 
 
 def test_steady_sets_are_lambda_tightened_sets(paper_design):
     d = paper_design
     I2 = np.vstack([np.eye(2), -np.eye(2)])
-    np.testing.assert_allclose(d.sets["X_s"].support(I2), 0.99 * d.sets["X_bar"].support(I2))
-    np.testing.assert_allclose(d.sets["U_s"].support(I2), 0.99 * d.sets["U_bar"].support(I2))
+    np.testing.assert_allclose(d.sets.X_s.support(I2), 0.99 * d.sets.X_bar.support(I2))
+    np.testing.assert_allclose(d.sets.U_s.support(I2), 0.99 * d.sets.U_bar.support(I2))
 
 
 def test_drone_decouples_into_y_and_z(drone_design):
@@ -104,15 +104,15 @@ def test_drone_decouples_into_y_and_z(drone_design):
     assert chans == [((0, 2, 4, 5, 6), (0,), (0, 2, 4, 5, 6)), ((1, 3), (1,), (1, 3))]
     # The independent study's sizes were for 2-D channels (Θ about 200 rows); the lateral
     # channel in 5-D gives about twice as many, and a larger S_K.
-    assert 300 <= drone_design.sets["Theta"].n_facets <= 500
-    assert drone_design.sets["S_K"].n_facets <= 160
+    assert 300 <= drone_design.sets.Theta.n_facets <= 500
+    assert drone_design.sets.S_K.n_facets <= 160
 
 
 def test_deoa_set_contains_the_steady_outputs(paper_design):
     d, s = paper_design, paper_design.spec
-    Y = S.deoa_set(s.A, s.B, s.Bd, s.C, d.sets["X_s"], d.sets["U_s"], np.array([-0.4, -0.4]))
+    Y = S.deoa_set(s.A, s.B, s.Bd, s.C, d.sets.X_s, d.sets.U_s, np.array([-0.4, -0.4]))
     assert Y.contains([-1.0, 1.0])          # Fig. 7: r = (-1, 1) is reachable for k in 20..39
-    Y2 = S.deoa_set(s.A, s.B, s.Bd, s.C, d.sets["X_s"], d.sets["U_s"], np.array([0.8, 0.8]))
+    Y2 = S.deoa_set(s.A, s.B, s.Bd, s.C, d.sets.X_s, d.sets.U_s, np.array([0.8, 0.8]))
     assert not Y2.contains([-1.0, 1.0])     # ... and not for k in 40..60
 
 
@@ -156,6 +156,6 @@ def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(p
     along_rows = d.info["excess_over_rakovic"]["S_K"][0] - 1.0
     assert s_k["excess_max"] >= along_rows - 1e-9
     c = np.array([[1.0, -1.0]]) / np.sqrt(2.0)
-    h_r, _ = rakovic_support(spec.A + spec.B @ spec.K, d.sets["W_L"], c)
-    gap = float(d.sets["S_K"].support_lp(c)[0] / h_r[0] - 1.0)
+    h_r, _ = rakovic_support(spec.A + spec.B @ spec.K, d.sets.W_L, c)
+    gap = float(d.sets.S_K.support_lp(c)[0] / h_r[0] - 1.0)
     assert along_rows + 0.05 < gap <= s_k["excess_max"] + 1e-6   # (the diagonal is sampled)

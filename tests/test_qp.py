@@ -49,7 +49,7 @@ def test_p_d_is_the_projection_onto_D_s(qps, art):
     np.testing.assert_allclose(solver.solve(inside).z, inside, atol=1e-8)
     far = np.array([3.5, -4.5])                      # the d̂(0) of Fig. 7
     d_f = solver.solve(far).z
-    assert art.sets["D_s"].contains(d_f, 1e-8) and not art.sets["D_s"].contains(far)
+    assert art.sets.D_s.contains(d_f, 1e-8) and not art.sets.D_s.contains(far)
     np.testing.assert_allclose(d_f, [0.9, -0.5], atol=1e-8)   # the box corner of D_s
     np.testing.assert_allclose(d_f, solve_with_qpsolvers(qps["p_d"], far), atol=1e-7)
 
@@ -57,7 +57,7 @@ def test_p_d_is_the_projection_onto_D_s(qps, art):
 def test_p_r_returns_r_inside_the_deoa_set_and_its_projection_outside(qps, art):
     solver = OsqpSolver(qps["p_r"])
     d = np.array([0.8, 0.8])
-    Y = S.deoa_set(art.A, art.B, art.Bd, art.C, art.sets["X_s"], art.sets["U_s"], d)
+    Y = S.deoa_set(art.A, art.B, art.Bd, art.C, art.sets.X_s, art.sets.U_s, d)
     r_in = np.array([-0.5, 0.3])
     assert Y.contains(r_in)
     np.testing.assert_allclose(solver.solve(np.r_[d, r_in]).z, r_in, atol=1e-8)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ from apc_codegen.design.config import Dimensions, _Reader, check_name, parse_des
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.errors import DesignFileError, describe, short_repr
 
-__all__ = ["FORMAT", "Artifact", "content_hash", "load_design", "load_artifact",
+__all__ = ["FORMAT", "Artifact", "DesignSets", "content_hash", "load_design", "load_artifact",
            "artifact_from_dict"]
 
 FORMAT = "apc-design/1"
@@ -65,8 +65,39 @@ def load_design(path: str | Path) -> dict:
     return body
 
 
-#: The sets of an artifact later stages read, with their dimension as a function of (n, m, n_d).
-ARTIFACT_SETS = {
+@dataclass(frozen=True, eq=False)
+class DesignSets:
+    """Every set of a design, by its name in the paper (Sections 2.2, 3.2, 3.3; eq. numbers in
+    :mod:`apc_codegen.design.sets`). Iterating gives the names, :meth:`items` the pairs."""
+
+    D_L: Polytope       #: estimation-error set of the DOB (after eq. 5)
+    D_s: Polytope       #: steady disturbance set, the range of d_f⁰ (7)
+    W_L: Polytope       #: disturbance set of the tube dynamics
+    S_K: Polytope       #: the tube: an RPI set of A_K under W_L
+    K_S_K: Polytope     #: K S_K, what the tube costs the input
+    X_bar: Polytope     #: X ⊖ S_K (16)
+    U_bar: Polytope     #: U ⊖ K S_K (16)
+    Theta: Polytope     #: invariant set for tracking in (x, x_s, u_s)
+    X_s: Polytope       #: λ X̄, the steady states
+    U_s: Polytope       #: λ Ū, the steady inputs
+    X_f0: Polytope      #: the terminal set for x_s = 0, u_s = 0
+
+    def __iter__(self):
+        return (f.name for f in fields(self))
+
+    def items(self):
+        return ((name, getattr(self, name)) for name in self)
+
+    def to_dict(self) -> dict:
+        return {name: P.to_dict() for name, P in self.items()}
+
+    @classmethod
+    def from_dict(cls, body: dict) -> "DesignSets":
+        return cls(**{name: Polytope.from_dict(body[name]) for name in _SET_DIMS})
+
+
+#: The dimension of each set as a function of (n, m, n_d), for the artifact's checks.
+_SET_DIMS = {
     "D_L": lambda n, m, nd: nd, "D_s": lambda n, m, nd: nd, "W_L": lambda n, m, nd: n,
     "S_K": lambda n, m, nd: n, "K_S_K": lambda n, m, nd: m, "X_bar": lambda n, m, nd: n,
     "U_bar": lambda n, m, nd: m, "Theta": lambda n, m, nd: 2 * n + m,
@@ -114,7 +145,7 @@ def validate_artifact(body: dict, source: str) -> None:
         if isinstance(got, bool) or got != want:
             r.fail(f"dims.{key}", f"does not match the matrices (got {short_repr(got)}, "
                    f"want {want})")
-    for name, dim_of in ARTIFACT_SETS.items():
+    for name, dim_of in _SET_DIMS.items():
         dim = dim_of(spec.n, spec.m, spec.nd)
         val = r.get(f"sets.{name}")
         if not isinstance(val, dict) or set(val) != {"A", "b"}:
@@ -164,7 +195,7 @@ class Artifact(Dimensions):
     U: Polytope
     D1: Polytope
     D2: Polytope
-    sets: dict
+    sets: DesignSets
     extra: dict
     #: P_N's kept rows (``qp.p_n_rows``), or None when the QP stage has not recorded them.
     p_n_rows: np.ndarray | None
@@ -191,7 +222,7 @@ def artifact_from_dict(body: dict) -> Artifact:
         K=arr(g["K"]), L=arr(g["L"]), P=arr(g["P"]), K_bar=arr(g["K_bar"]),
         N=int(body["dims"]["N"]), lam=float(body["lambda"]),
         **{k: Polytope.from_dict(c[k]) for k in ("X", "U", "D1", "D2")},
-        sets={k: Polytope.from_dict(v) for k, v in body["sets"].items()},
+        sets=DesignSets.from_dict(body["sets"]),
         extra=body.get("extra", {}), body=body,
         p_n_rows=(np.asarray(body["qp"]["p_n_rows"], int) if "qp" in body else None),
     )

@@ -19,7 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.design import sets as S
-from apc_codegen.design.artifact import FORMAT, Artifact, artifact_from_dict, content_hash
+from apc_codegen.design.artifact import (
+    FORMAT,
+    Artifact,
+    DesignSets,
+    artifact_from_dict,
+    content_hash,
+)
 from apc_codegen.design.config import DesignSpec
 from apc_codegen.design.gains import Gains, compute_gains
 from apc_codegen.design.invariance import excess_max, invariance_margin
@@ -117,7 +123,7 @@ class Design:
     spec: DesignSpec
     gains: Gains
     channels: list
-    sets: dict
+    sets: DesignSets
     checks: list
     assumption7: S.Assumption7
     info: dict
@@ -217,7 +223,7 @@ class Design:
                             "vertices_checked": self.assumption7.vertices_checked},
             "channels": [{"states": list(c.states), "inputs": list(c.inputs),
                           "dists": list(c.dists)} for c in self.channels],
-            "sets": {k: v.to_dict() for k, v in self.sets.items()},
+            "sets": self.sets.to_dict(),
             "checks": [{"set": c.set, "property": c.property, "margin": c.margin,
                         "passed": c.passed} for c in self.checks],
             "info": self.info,
@@ -316,23 +322,17 @@ def _build_design(spec: DesignSpec) -> Design:
     ds = lambda ch: list(ch.dists)             # noqa: E731
     theta_idx = lambda ch: list(ch.states) + [n + i for i in ch.states] + \
         [2 * n + i for i in ch.inputs]         # noqa: E731
-    sets = {
-        "D_L": assemble("D_L", ds, nd),
-        "D_s": assemble("D_s", ds, nd),
-        "W_L": assemble("W_L", xs, n),
-        "S_K": assemble("S_K", xs, n),
-        "K_S_K": assemble("K_S_K", us, m),
-        "X_bar": assemble("X_bar", xs, n),
-        "U_bar": assemble("U_bar", us, m),
-        "Theta": assemble("Theta", theta_idx, 2 * n + m),
-    }
-    sets["X_s"] = sets["X_bar"].scaled(spec.lam)
-    sets["U_s"] = sets["U_bar"].scaled(spec.lam)
-    sets["X_f0"] = S.terminal_set(sets["Theta"], sets["U_s"], np.zeros(n), n)
+    X_bar, U_bar = assemble("X_bar", xs, n), assemble("U_bar", us, m)
+    Theta, U_s = assemble("Theta", theta_idx, 2 * n + m), U_bar.scaled(spec.lam)
+    sets = DesignSets(
+        D_L=assemble("D_L", ds, nd), D_s=assemble("D_s", ds, nd), W_L=assemble("W_L", xs, n),
+        S_K=assemble("S_K", xs, n), K_S_K=assemble("K_S_K", us, m), X_bar=X_bar, U_bar=U_bar,
+        Theta=Theta, X_s=X_bar.scaled(spec.lam), U_s=U_s,
+        X_f0=S.terminal_set(Theta, U_s, np.zeros(n), n))
 
     t1 = time.perf_counter()
     checks = _verify(spec, gains, sets)
-    a7 = S.assumption7(spec.A, spec.B, spec.Bd, sets["X_s"], sets["U_s"], sets["D_s"])
+    a7 = S.assumption7(spec.A, spec.B, spec.Bd, sets.X_s, sets.U_s, sets.D_s)
     seconds["checks"] = time.perf_counter() - t1
     seconds["total"] = time.perf_counter() - t0
     info = {
@@ -350,31 +350,31 @@ def _check(name: str, prop: str, margin: float) -> SetCheck:
     return SetCheck(name, prop, float(margin), bool(margin >= -LP_TOL))
 
 
-def _verify(spec: DesignSpec, gains: Gains, sets: dict) -> list[SetCheck]:
+def _verify(spec: DesignSpec, gains: Gains, sets: DesignSets) -> list[SetCheck]:
     """The LP check of each set's defining property, on the assembled sets."""
     n, m, nd = spec.n, spec.m, spec.nd
     I_n, I_d = np.eye(n), np.eye(nd)
     A_L = I_d - spec.L @ spec.Bd
     A_K = spec.A + spec.B @ spec.K
     A_a = S.augmented_system(spec.A, spec.B, gains.K_bar)
-    X_a = S.admissible_augmented_set(sets["X_bar"], sets["U_bar"], gains.K_bar, spec.lam)
-    Th = sets["Theta"]
+    X_a = S.admissible_augmented_set(sets.X_bar, sets.U_bar, gains.K_bar, spec.lam)
+    Th = sets.Theta
     checks = [
         _check("D_L", "A_L D_L ⊕ D_2 ⊆ D_L (RPI, eq. 5)",
-               invariance_margin(A_L, sets["D_L"], spec.D2)),
+               invariance_margin(A_L, sets.D_L, spec.D2)),
         _check("D_s", "D_s = D_1 ⊕ (-D_L) (eq. 6)",
-               S.minkowski_margin(sets["D_s"], [spec.D1, sets["D_L"]], [I_d, -I_d])),
+               S.minkowski_margin(sets.D_s, [spec.D1, sets.D_L], [I_d, -I_d])),
         _check("W_L", "W_L = B_d (D_1 ⊕ -D_1 ⊕ D_L)",
-               S.minkowski_margin(sets["W_L"], [spec.D1, spec.D1, sets["D_L"]],
+               S.minkowski_margin(sets.W_L, [spec.D1, spec.D1, sets.D_L],
                                   [spec.Bd, -spec.Bd, spec.Bd])),
         _check("S_K", "A_K S_K ⊕ W_L ⊆ S_K (RPI, eq. 15)",
-               invariance_margin(A_K, sets["S_K"], sets["W_L"])),
+               invariance_margin(A_K, sets.S_K, sets.W_L)),
         _check("X_bar", "X̄ ⊕ S_K ⊆ X (eq. 16)",
-               S.sum_margin(spec.X, [sets["X_bar"], sets["S_K"]], [I_n, I_n])),
-        _check("X_bar", "X̄ non-empty (Chebyshev radius)", sets["X_bar"].chebyshev()[1]),
+               S.sum_margin(spec.X, [sets.X_bar, sets.S_K], [I_n, I_n])),
+        _check("X_bar", "X̄ non-empty (Chebyshev radius)", sets.X_bar.chebyshev()[1]),
         _check("U_bar", "Ū ⊕ K S_K ⊆ U (eq. 16)",
-               S.sum_margin(spec.U, [sets["U_bar"], sets["S_K"]], [np.eye(m), spec.K])),
-        _check("U_bar", "Ū non-empty (Chebyshev radius)", sets["U_bar"].chebyshev()[1]),
+               S.sum_margin(spec.U, [sets.U_bar, sets.S_K], [np.eye(m), spec.K])),
+        _check("U_bar", "Ū non-empty (Chebyshev radius)", sets.U_bar.chebyshev()[1]),
         _check("Theta", "A_a Θ ⊆ Θ (eq. 20)", invariance_margin(A_a, Th)),
         _check("Theta", "Θ ⊆ X_a (eq. 20)", X_a.containment_margin(Th)),
     ]
@@ -382,18 +382,18 @@ def _verify(spec: DesignSpec, gains: Gains, sets: dict) -> list[SetCheck]:
     return checks
 
 
-def _steady_set_checks(spec: DesignSpec, sets: dict, n: int, m: int) -> list[SetCheck]:
+def _steady_set_checks(spec: DesignSpec, sets: DesignSets, n: int, m: int) -> list[SetCheck]:
     """``X_s × U_s = Proj_{(x_s, u_s)} Θ`` (eq. 21) by LPs, and by cdd in low dimension.
 
     ``⊆``: the support of Θ along every facet normal of ``X_s × U_s`` is at most its offset.
     ``⊇``: every vertex ``(x_s, u_s)`` of ``X_s × U_s`` gives a steady point ``(x_s, x_s, u_s)``
     of ``A_a`` that lies in Θ.
     """
-    Th = sets["Theta"]
-    XU = sets["X_s"].cartesian(sets["U_s"])
+    Th = sets.Theta
+    XU = sets.X_s.cartesian(sets.U_s)
     dirs = np.hstack([np.zeros((XU.n_facets, n)), XU.A])
     inner = float(np.min(XU.b - Th.support_lp(dirs)))
-    corners = _box_corners(sets["X_s"], sets["U_s"])
+    corners = _box_corners(sets.X_s, sets.U_s)
     outer = min(float(np.min(Th.b - Th.A @ np.r_[xs, xs, us])) for xs, us in corners)
     checks = [_check("X_s,U_s", "Proj_{x_s,u_s} Θ ⊆ X_s × U_s (support LPs)", inner),
               _check("X_s,U_s", "X_s × U_s ⊆ Proj_{x_s,u_s} Θ (steady points in Θ)", outer)]

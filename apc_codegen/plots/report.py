@@ -99,7 +99,7 @@ def _outline(P: Polytope) -> np.ndarray:
 
 def _factor(design: Design, name: str, index: tuple) -> Polytope:
     """The channel factor (coordinates ``index``) of a design set or of X, U."""
-    P = getattr(design.spec, name) if name in ("X", "U") else design.sets[name]
+    P = getattr(design.spec, name) if name in ("X", "U") else getattr(design.sets, name)
     return restrict(P, index)
 
 
@@ -260,7 +260,7 @@ def _sets_table(d: Design) -> list[str]:
     lines = ["## Sets", "", "| Set | Dimension | Facets | Vertices | Verified |",
              "|---|---|---|---|---|"]
     for name, st in d.set_status().items():
-        P = d.sets[name]
+        P = getattr(d.sets, name)
         vertices = len(P.vertices) if P.dim <= 6 else "—"
         lines.append(f"| {name} | {P.dim} | {P.n_facets} | {vertices} | "
                      f"{_verdict(st['verified'])} |")

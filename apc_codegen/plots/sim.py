@@ -103,7 +103,7 @@ def _draw_bounds(ax, bounds: np.ndarray, colour: str, label: str, line: str) -> 
 def _output_panel(ax, art: Artifact, t: dict, names: list[str]) -> None:
     """y = C x with r (dashed), r_f (dotted) and the bounds of X (thin) and X̄ (dash-dot)."""
     k, y = t["k"], t["x"] @ art.C.T
-    X, X_bar = _bounds(art.X, art.C), _bounds(art.sets["X_bar"], art.C)
+    X, X_bar = _bounds(art.X, art.C), _bounds(art.sets.X_bar, art.C)
     for i, name in enumerate(names):
         c = f"C{i}"
         ax.plot(k, y[:, i], color=c, linewidth=1.6, label=name)
@@ -117,7 +117,7 @@ def _output_panel(ax, art: Artifact, t: dict, names: list[str]) -> None:
 def _input_panel(ax, art: Artifact, t: dict, names: list[str]) -> None:
     """u as steps with the bounds of U (thin) and Ū (dash-dot)."""
     eye = np.eye(art.m)
-    U, U_bar = _bounds(art.U, eye), _bounds(art.sets["U_bar"], eye)
+    U, U_bar = _bounds(art.U, eye), _bounds(art.sets.U_bar, eye)
     for j, name in enumerate(names):
         c = f"C{j}"
         ax.plot(t["k"], t["u"][:, j], color=c, linewidth=1.4, drawstyle="steps-post", label=name)
@@ -177,7 +177,7 @@ def _deoa_outlines(ax, art: Artifact, t: dict, cmap, norm) -> list[int]:
     k = t["k"]
     label, empty = r"$\mathbb{Y}_s(d_f(k))$", []
     for s in sorted(set(range(0, len(k), DEOA_EVERY)) | {len(k) - 1}):
-        Y_s = deoa_set(art.A, art.B, art.Bd, art.C, art.sets["X_s"], art.sets["U_s"],
+        Y_s = deoa_set(art.A, art.B, art.Bd, art.C, art.sets.X_s, art.sets.U_s,
                        t["d_f"][s])
         if Y_s.is_empty():
             empty.append(int(k[s]))

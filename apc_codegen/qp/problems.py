@@ -155,7 +155,7 @@ def steady_map(art: Artifact) -> tuple[np.ndarray, np.ndarray]:
 
 def p_d(art: Artifact, D_s: Polytope | None = None) -> ParametricQP:
     """P_d(d̂), eq. (7): ``d_f⁰ = argmin_{d_f ∈ D_s} |d_f - d̂|²``; θ = d̂."""
-    D_s = D_s or art.sets["D_s"]
+    D_s = D_s or art.sets.D_s
     nd = art.nd
     return _qp("p_d", 2 * np.eye(nd), np.zeros(nd), -2 * np.eye(nd),
                [("D_s", D_s.A, D_s.b, None)], nd,
@@ -167,7 +167,7 @@ def p_r(art: Artifact, X_s: Polytope | None = None, U_s: Polytope | None = None)
 
     ``Y_s(d)`` (eq. 9) is ``{y | F d + G y ∈ X_s × U_s}`` by :func:`steady_map`.
     """
-    X_s, U_s = X_s or art.sets["X_s"], U_s or art.sets["U_s"]
+    X_s, U_s = X_s or art.sets.X_s, U_s or art.sets.U_s
     nd, p = art.nd, art.p
     F, G = steady_map(art)
     S = X_s.cartesian(U_s)
@@ -236,7 +236,7 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool, strict_target: bool = Fals
     """P_N (APC) or an offset-free counterpart; see :func:`p_n`, :func:`conventional_mpc`,
     :func:`tracking_offset_free_mpc`."""
     n, nd, N = art.n, art.nd, art.N
-    c, S = _Condensed(art, estimate_in_model, strict_target), art.sets
+    c, sets = _Condensed(art, estimate_in_model, strict_target), art.sets
     th = np.eye(c.nth)
     H, Gq = np.zeros((c.nz, c.nz)), np.zeros((c.nz, c.nth))
 
@@ -262,16 +262,16 @@ def _tube_mpc(art: Artifact, estimate_in_model: bool, strict_target: bool = Fals
         return (label, P.A @ E, P.b, Gu)
 
     x_t = th[:n]
-    rows = [row("tube", S["S_K"], -c.x[0], -c.x_t[0] + x_t)]        # x - x̄(0) ∈ S_K (14a)
+    rows = [row("tube", sets.S_K, -c.x[0], -c.x_t[0] + x_t)]        # x - x̄(0) ∈ S_K (14a)
     for i in range(N):
-        rows.append(row(f"X_bar[{i}]", S["X_bar"], c.x[i], c.x_t[i]))
-        rows.append(row(f"U_bar[{i}]", S["U_bar"], c.u[i], c.u_t[i]))
-    rows.append(row("Theta", S["Theta"], np.vstack([c.x[N], c.x_s, c.u_s]),
+        rows.append(row(f"X_bar[{i}]", sets.X_bar, c.x[i], c.x_t[i]))
+        rows.append(row(f"U_bar[{i}]", sets.U_bar, c.u[i], c.u_t[i]))
+    rows.append(row("Theta", sets.Theta, np.vstack([c.x[N], c.x_s, c.u_s]),
                     np.vstack([c.x_t[N], c.x_s_t, c.u_s_t])))
     # (14f) x_s ∈ X_s, u_s ∈ U_s is implied by (14d): Θ ⊆ X_a has the rows of λX̄ × λŪ.
     # Repeating them would make every active set with x_s on its bound degenerate.
     if not estimate_in_model:
-        rows.append(row("D_s", S["D_s"], c.d_s, c.d_s_t))
+        rows.append(row("D_s", sets.D_s, c.d_s, c.d_s_t))
     z_parts = {"u": c.su, "x0": c.sx0, "steady": c.ss}
     names = ("x", "d_hat", "r") if estimate_in_model else ("x", "d_f", "r_f")
     theta_parts = dict(zip(names, (slice(0, n), slice(n, n + nd), slice(n + nd, c.nth))))
@@ -401,7 +401,7 @@ def typical_theta(art: Artifact, qp: ParametricQP) -> np.ndarray:
         E = np.eye(P.dim)
         return 0.5 * (P.support(E) + P.support(-E))
 
-    X, D_s = art.X, art.sets["D_s"]
+    X, D_s = art.X, art.sets.D_s
     out_box = np.abs(art.C) @ half_range(X)
     ranges = {"x": half_range(X), "d_hat": half_range(D_s), "d_f": half_range(D_s),
               "r": out_box, "r_f": out_box}

@@ -140,7 +140,7 @@ def _output_box(P, C: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]
 def _reference(rng, art: Artifact, steps: int) -> np.ndarray:
     """Up to three constant pieces (the last one at least half the run), each from the box
     inside the outputs of X_s or from the box beyond the outputs of X (equally likely)."""
-    boxes = (_output_box(art.sets["X_s"], art.C, 0.6), _output_box(art.X, art.C, 1.3))
+    boxes = (_output_box(art.sets.X_s, art.C, 0.6), _output_box(art.X, art.C, 1.3))
     cuts = np.sort(rng.integers(1, max(2, steps // 2), size=rng.integers(0, 3)))
     r = np.empty((steps, art.p))
     for piece in np.split(np.arange(steps), cuts):
@@ -154,7 +154,7 @@ def _initial_state(rng, art: Artifact, checker: CampaignQPs, d_hat0, r0) -> np.n
     if rng.random() < 0.5:
         return np.zeros(art.n)
     for _ in range(3):
-        x0 = rng.uniform() * _convex_point(rng, art.sets["X_bar"].vertices, 0.2)
+        x0 = rng.uniform() * _convex_point(rng, art.sets.X_bar.vertices, 0.2)
         if checker.feasible(x0, d_hat0, r0):
             return x0
     return np.zeros(art.n)

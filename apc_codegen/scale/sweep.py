@@ -222,12 +222,12 @@ def evaluate_point(data: dict, point: dict, source: str = "<sweep>") -> dict:
                 "seconds": round(time.perf_counter() - t0, 3)}
     s, sets, a7 = design.spec, design.sets, design.assumption7
     if s.n <= 3:
-        value = operability(s.A, s.B, s.Bd, sets["X_s"], sets["U_s"], sets["D_s"])
+        value = operability(s.A, s.B, s.Bd, sets.X_s, sets.U_s, sets.D_s)
         kind = _SIZE_NAMES[s.n]
     else:
         value, kind = a7.margin, "assumption7_margin"
     return {**row, "certified": design.verified, "message": "; ".join(design.failures),
-            "S_K_facets": sets["S_K"].n_facets, "Theta_facets": sets["Theta"].n_facets,
+            "S_K_facets": sets.S_K.n_facets, "Theta_facets": sets.Theta.n_facets,
             "assumption7_scale": a7.scale, "assumption7_margin": a7.margin,
             "operability": value, "operability_kind": kind,
             "seconds": round(time.perf_counter() - t0, 3)}

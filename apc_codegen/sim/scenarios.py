@@ -138,7 +138,7 @@ def _edge_reference(art: Artifact, d: np.ndarray, away_from: np.ndarray | None =
     disturbance), or the first output's upper edge without ``away_from``; moved ``beyond`` (a
     fraction of its size) further out (default 0.1 % inside, so that "at the edge" is not
     decided by rounding)."""
-    size = 10.0 * np.max(np.abs(art.sets["X_s"].support(np.vstack([art.C, -art.C]))))
+    size = 10.0 * np.max(np.abs(art.sets.X_s.support(np.vstack([art.C, -art.C]))))
     E = np.eye(art.p)
     dirs = np.vstack([E, -E, E + np.roll(E, 1, axis=0), E - np.roll(E, 1, axis=0)])
     best, best_gap = None, -np.inf
@@ -209,7 +209,7 @@ def random_scenario(art: Artifact, steps: int, seed: int, hold: int = 150) -> Sc
     """
     rng = np.random.default_rng(seed)
     dirs_y = np.vstack([np.eye(art.p), -np.eye(art.p)])
-    h = art.sets["X_s"].support(dirs_y @ art.C)
+    h = art.sets.X_s.support(dirs_y @ art.C)
     lo, hi = -1.2 * h[art.p:], 1.2 * h[:art.p]
     step_max = art.D2.support(np.vstack([np.eye(art.nd), -np.eye(art.nd)]))[:art.nd]
     r, d = np.zeros((steps, art.p)), np.zeros((steps, art.nd))
