@@ -159,3 +159,26 @@ def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(p
     h_r, _ = rakovic_support(spec.A + spec.B @ spec.K, d.sets.W_L, c)
     gap = float(d.sets.S_K.support_lp(c)[0] / h_r[0] - 1.0)
     assert along_rows + 0.05 < gap <= s_k["excess_max"] + 1e-6   # (the diagonal is sampled)
+
+
+def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
+    """``[signals]`` (issue 14): the names reach the artifact; a wrong count, a name that is
+    not a C identifier, a repeat, or states that differ from ``[vehicle] states`` are errors."""
+    import tomllib
+
+    from apc_codegen.design.config import parse_design
+    from apc_codegen.errors import DesignFileError
+    art = drone_design.artifact()
+    assert art.signals.inputs == ("roll_cmd", "thrust_dev")
+    assert art.signals.states == tuple(art.extra["vehicle"]["states"])
+    tree = tomllib.loads((DESIGNS / "paper_example.toml").read_text())
+    assert parse_design(tree, "t").signals.outputs == ("y1", "y2")     # the defaults
+    for bad, words in ((["u1"], "expected 2 names"),
+                       (["u1", "2u"], "expected 2 names, each a C identifier"),
+                       (["u1", "u1"], "names repeat")):
+        with pytest.raises(DesignFileError, match=f"signals.inputs: {words}"):
+            parse_design({**tree, "signals": {"inputs": bad}}, "t")
+    drone = tomllib.loads((DESIGNS / "drone.toml").read_text())
+    drone["signals"]["states"] = ["q", *drone["signals"]["states"][1:]]
+    with pytest.raises(DesignFileError, match=r"signals.states: differs from \[vehicle\] states"):
+        parse_design(drone, "t")

@@ -14,7 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.design.config import Dimensions, _Reader, check_name, parse_design, read_text_file
+from apc_codegen.design.config import (
+    Dimensions,
+    Signals,
+    _Reader,
+    check_name,
+    parse_design,
+    read_text_file,
+)
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.errors import DesignFileError, describe, short_repr
 
@@ -104,14 +111,14 @@ _SET_DIMS = {
     "X_s": lambda n, m, nd: n, "U_s": lambda n, m, nd: m, "X_f0": lambda n, m, nd: n,
 }
 _RESERVED = ("name", "description", "model", "constraints", "weights", "gains", "horizon", "sets",
-             "qp")
+             "qp", "signals")
 
 
 def validate_artifact(body: dict, source: str) -> None:
     """Check an artifact's JSON body field by field (the spec part as a design file is)."""
     r = _Reader(source, body)
     for key in ("name", "dims", "model", "constraints", "weights", "gains", "lambda",
-                "template_facets", "sets", "verified"):
+                "template_facets", "sets", "verified", "signals"):
         r.get(key)
     check_name(body["name"], f"{source}: name")
     for key in ("dims", "model", "constraints", "weights", "gains", "sets"):
@@ -134,6 +141,7 @@ def validate_artifact(body: dict, source: str) -> None:
         "gains": {k: g[k] for k in ("K", "L", "P", "K_bar") if k in g},
         "horizon": {"N": body["dims"].get("N"), "lambda": body["lambda"]},
         "sets": {"template_facets": body["template_facets"]},
+        "signals": body["signals"],
         **extra,
     }
     if mdl["ts"] is not None:
@@ -197,6 +205,7 @@ class Artifact(Dimensions):
     D2: Polytope
     sets: DesignSets
     extra: dict
+    signals: Signals
     #: P_N's kept rows (``qp.p_n_rows``), or None when the QP stage has not recorded them.
     p_n_rows: np.ndarray | None
     #: The JSON body it was read from (written out again unchanged by code generation).
@@ -224,6 +233,7 @@ def artifact_from_dict(body: dict) -> Artifact:
         **{k: Polytope.from_dict(c[k]) for k in ("X", "U", "D1", "D2")},
         sets=DesignSets.from_dict(body["sets"]),
         extra=body.get("extra", {}), body=body,
+        signals=Signals(**{k: tuple(v) for k, v in body["signals"].items()}),
         p_n_rows=(np.asarray(body["qp"]["p_n_rows"], int) if "qp" in body else None),
     )
 

@@ -229,6 +229,7 @@ class Design:
             "info": self.info,
             "verified": self.verified,
             "extra": s.extra,
+            "signals": s.signals.to_dict(),
         }
         if self.p_n_rows is not None:
             body["qp"] = {"p_n_rows": list(self.p_n_rows)}

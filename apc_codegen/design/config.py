@@ -64,6 +64,28 @@ class Dimensions:
 
 
 @dataclass(frozen=True, eq=False)
+class Signals:
+    """Names of the states, inputs, outputs and disturbances (``[signals]`` of a design file).
+
+    Reports, plots, the generated C's comments and the bridge use these instead of guessing
+    from shapes. Missing lists default to ``x1..``, ``u1..``, ``y1..``, ``d1..`` (the states to
+    ``[vehicle] states`` where a vehicle design gives them).
+    """
+
+    states: tuple
+    inputs: tuple
+    outputs: tuple
+    disturbances: tuple
+
+    def to_dict(self) -> dict:
+        return {k: list(getattr(self, k)) for k in _SIGNAL_PREFIX}
+
+
+#: Each group of ``[signals]`` and the prefix of its default names.
+_SIGNAL_PREFIX = {"states": "x", "inputs": "u", "outputs": "y", "disturbances": "d"}
+
+
+@dataclass(frozen=True, eq=False)
 class DesignSpec(Dimensions):
     """Everything a design file states: model (1), sets, weights (13), gains, horizon."""
 
@@ -91,6 +113,8 @@ class DesignSpec(Dimensions):
     template_facets: int = 24
     #: Free-form tables passed through to later stages ([vehicle], [codegen], [scenarios]).
     extra: dict = field(default_factory=dict)
+    #: The names of x, u, y and d (``[signals]``).
+    signals: Signals | None = None
 
 
 class _Reader:
@@ -334,6 +358,7 @@ _SCHEMA = {
     "gains": {"K", "L", "P", "K_bar"},
     "horizon": {"N", "lambda"},
     "sets": {"template_facets"},
+    "signals": set(_SIGNAL_PREFIX),
 }
 
 
@@ -399,12 +424,34 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
         _positive_definite(r, "gains.P", spec["P"])
     spec["extra"] = {k: v for k, v in data.items()
                      if k not in ("name", "description", "model", "constraints", "weights",
-                                  "gains", "horizon", "sets")}
+                                  "gains", "horizon", "sets", "signals")}
     if "codegen" in spec["extra"]:
         check_codegen_table(spec["extra"]["codegen"], f"{source}: [codegen]")
     if "vehicle" in spec["extra"]:
         check_vehicle_table(spec["extra"]["vehicle"], f"{source}: [vehicle]")
+    spec["signals"] = _signals(r, {"states": n, "inputs": m, "outputs": p, "disturbances": nd},
+                               spec["extra"].get("vehicle", {}).get("states"))
     return DesignSpec(**spec)
+
+
+def _signals(r: _Reader, dims: dict, vehicle_states) -> Signals:
+    """``[signals]``: per group, distinct C identifiers, one per row of its vector."""
+    names = {}
+    for group, dim in dims.items():
+        default = ([f"{_SIGNAL_PREFIX[group]}{i + 1}" for i in range(dim)]
+                   if group != "states" or vehicle_states is None else vehicle_states)
+        val = r.get(f"signals.{group}", default)
+        if not isinstance(val, list) or len(val) != dim or not all(
+                isinstance(v, str) and NAME_PATTERN.fullmatch(v) for v in val):
+            r.fail(f"signals.{group}", f"expected {dim} names, each a C identifier "
+                   f"(got {short_repr(val)})")
+        if len(set(val)) != dim:
+            r.fail(f"signals.{group}", f"names repeat (got {short_repr(val)})")
+        names[group] = tuple(val)
+    if vehicle_states is not None and list(names["states"]) != list(vehicle_states):
+        r.fail("signals.states", f"differs from [vehicle] states (got {list(names['states'])},"
+               f" want {vehicle_states})")
+    return Signals(**names)
 
 
 def read_text_file(path: Path, what: str, error=DesignFileError,

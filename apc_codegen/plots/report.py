@@ -22,8 +22,6 @@ __all__ = ["write_report"]
 
 DPI = 110
 #: Names of the drone's states and inputs (design files with a ``[vehicle]`` table).
-VEHICLE_STATES = ("p_y", "p_z", "v_v", "v_w")
-VEHICLE_INPUTS = ("φ_c", "1-T/mg")
 #: Legend label, colour and edge line style of each drawn set.
 STYLE = {
     "X": (r"$\mathbb{X}$", "0.45", "-"),
@@ -76,16 +74,9 @@ def write_report(design: Design, out_dir: str | Path) -> Path:
 
 # ---------------------------------------------------------------------- names and geometry
 def _names(design: Design) -> tuple[list[str], list[str]]:
-    """State and input names: ``[vehicle] states`` or the drone's for a vehicle design, else
-    ``x1, ...``, ``u1, ...``."""
-    s = design.spec
-    vehicle = s.extra.get("vehicle") or {}
-    names = vehicle.get("states")
-    if names and len(names) == s.n and s.m == len(VEHICLE_INPUTS):
-        return [str(v) for v in names], list(VEHICLE_INPUTS)
-    if vehicle and (s.n, s.m) == (len(VEHICLE_STATES), len(VEHICLE_INPUTS)):
-        return list(VEHICLE_STATES), list(VEHICLE_INPUTS)
-    return [f"x{i + 1}" for i in range(s.n)], [f"u{i + 1}" for i in range(s.m)]
+    """State and input names (``[signals]`` of the design file)."""
+    sig = design.spec.signals
+    return list(sig.states), list(sig.inputs)
 
 
 def _outline(P: Polytope) -> np.ndarray:

@@ -25,10 +25,8 @@ __all__ = ["write_sim_plots"]
 DPI = 110
 #: Sampling interval of the DEOA outlines (Fig. 6 draws one every 10 samples).
 DEOA_EVERY = 10
-#: Output and input names and axis units of the drone (design files with a ``[vehicle]`` table).
-VEHICLE_OUTPUTS = (r"$p_y$", r"$p_z$")
+#: The output axis's unit of a vehicle design (a ``[vehicle]`` table: positions in m).
 VEHICLE_OUTPUT_UNIT = "[m, relative to hover, z down]"
-VEHICLE_INPUTS = (r"$\varphi$ [rad]", r"$1-T/mg$")
 LEGEND = dict(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0.0)
 
 
@@ -61,10 +59,9 @@ def write_sim_plots(art: Artifact, result: SimResult, out_dir: str | Path) -> li
 
 # ---------------------------------------------------------------------- names and bounds
 def _names(art: Artifact) -> tuple[list[str], list[str], str]:
-    """Output names, input names and the output unit: the drone's or ``y1..``, ``u1..``."""
-    if art.extra.get("vehicle") and (art.p, art.m) == (2, 2):
-        return list(VEHICLE_OUTPUTS), list(VEHICLE_INPUTS), f" {VEHICLE_OUTPUT_UNIT}"
-    return ([f"$y_{i + 1}$" for i in range(art.p)], [f"$u_{j + 1}$" for j in range(art.m)], "")
+    """Output names, input names (``[signals]`` of the design file) and the output unit."""
+    unit = f" {VEHICLE_OUTPUT_UNIT}" if art.extra.get("vehicle") else ""
+    return list(art.signals.outputs), list(art.signals.inputs), unit
 
 
 def _bounds(P: Polytope, M: np.ndarray) -> np.ndarray:
