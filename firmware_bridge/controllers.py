@@ -111,7 +111,7 @@ class CController:
                            info["saturated"], info["input_excess"], info["u_unsat"])
 
     def close(self) -> None:
-        """Release the private copy of the library."""
+        """Release the controller's workspace in the library."""
         self._c.close()
 
 

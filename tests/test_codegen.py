@@ -73,7 +73,7 @@ def test_float_build_runs(arts, backend, tmp_path):
     generate(arts["paper_example"], out, backend=backend, float_type="float")
     build(out)
     ctrl = GeneratedController(out)
-    assert ctrl.lib.apc_float_size() == 4
+    assert ctrl.fn("apc_float_size")() == 4
     u, info = ctrl.step([-2.0, 1.0], [0.0, 0.5])
     assert info["p_n"]["solved"] and np.all(np.isfinite(u))
     ctrl.close()

@@ -47,7 +47,7 @@ def test_target_sources_are_freestanding_and_static(benched):
     for name in ("apc_backend.c", "harness_main.c", "minimal_main.c", "startup.c"):
         text = (folder / name).read_text()
         assert "malloc(" not in text and "fopen(" not in text, name
-    assert "typedef float apc_float;" in (folder / "apc_controller.h").read_text()
+    assert "typedef float paper_example_apc_float;" in (folder / "apc_controller.h").read_text()
     assert "apc_set_tick_source" in (folder / "apc_controller.h").read_text()
     # Only the DAQP sources the design reaches are compiled in.
     srcs = {p.name for p in (folder / "daqp" / "src").glob("*.c")}

@@ -22,12 +22,12 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
-from apc_codegen.qp import problems
-from apc_codegen.emit.binding import GeneratedController, build, write_trajectory
-from apc_codegen.qp.controller import MODULES, OsqpSolver
 from apc_codegen.design.artifact import load_artifact
+from apc_codegen.emit.binding import GeneratedController, build, codegen_info, write_trajectory
 from apc_codegen.errors import UsageError, describe
 from apc_codegen.plots.bench import write_histograms
+from apc_codegen.qp import problems
+from apc_codegen.qp.controller import MODULES, OsqpSolver
 from apc_codegen.sim.scenarios import random_scenario
 
 __all__ = ["record_trajectory", "run_harness", "module_stats", "peers", "daqp_ratio", "bench",
@@ -135,8 +135,9 @@ def _internal_time(solver: str, extras) -> float | None:
 
 def _solve_daqp(qp: problems.ParametricQP, theta):
     """DAQP through its own API, which reports its internal solve time."""
-    import daqp
     from ctypes import c_double, c_int
+
+    import daqp
     q, l, u = qp.vectors(theta)
     H = np.ascontiguousarray(qp.P.toarray())
     A = np.ascontiguousarray(qp.A.toarray())
@@ -253,5 +254,4 @@ def bench(folder: str | Path, steps: int = 10000, with_peers: bool = False,
 
 
 def _backend(folder: Path) -> str:
-    text = (folder / "apc_controller.h").read_text()
-    return text.split('#define APC_BACKEND "', 1)[1].split('"', 1)[0]
+    return codegen_info(folder)["backend"]

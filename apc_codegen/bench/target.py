@@ -50,7 +50,7 @@ def write_trajectory_header(path: Path, z0, xs, rs) -> Path:
     xs, rs = np.atleast_2d(xs), np.atleast_2d(rs)
     rows = [", ".join(repr(float(v)) for v in np.r_[x, r]) for x, r in zip(xs, rs)]
     text = ("/* Do not edit: the bench trajectory of apc bench (x, r per step). */\n"
-            "#ifndef TRAJECTORY_H\n#define TRAJECTORY_H\n\n#include \"apc_controller.h\"\n\n"
+            "#ifndef TRAJECTORY_H\n#define TRAJECTORY_H\n\n#include \"apc.h\"\n\n"
             f"#define TRAJ_STEPS {len(xs)}\n"
             "static const apc_float TRAJ_Z0[APC_ND] = {"
             + ", ".join(repr(float(v)) for v in z0) + "};\n"

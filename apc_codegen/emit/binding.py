@@ -1,24 +1,77 @@
 """Python access to a generated controller: build it with its own Makefile, load it by ctypes.
 
-The OSQP workspaces of a generated controller are static, so one loaded library is one
-controller. :class:`GeneratedController` loads a private copy of ``libapc.so`` per instance,
-which gives each instance its own workspaces (the tests run several side by side).
+Every external symbol of a generated controller carries its design's name (``drone_apc_step``)
+and its state lives in a workspace that the caller passes, so one loaded library serves any
+number of controllers: :class:`GeneratedController` loads ``libapc.so`` once per folder and
+gives each instance its own workspace. With the OSQP backend the solvers are OSQP's generated
+static workspaces, one per design and process: a second live instance of the same folder is
+refused (close the first one), the DAQP backend has no such limit.
+
+:data:`QP_INFO_FIELDS` and :data:`INFO_FIELDS` are the fields of the C structs
+``<name>_apc_qp_info_t`` and ``<name>_apc_info_t``: the header template renders the structs
+from them and the ctypes structures here are built from them, so the two cannot drift apart.
 """
 
 from __future__ import annotations
 
 import ctypes
 import json
-import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from apc_codegen.errors import ApcError, UsageError, describe
 
-__all__ = ["build", "GeneratedController", "BuildError", "write_trajectory"]
+__all__ = ["build", "GeneratedController", "BuildError", "write_trajectory", "QP_INFO_FIELDS",
+           "INFO_FIELDS", "INIT_CODES", "C_TYPES", "ctypes_struct", "codegen_info"]
+
+#: Fields of the C struct ``<name>_apc_qp_info_t``: (name, C type, count, comment). A count
+#: is a dimension of the design (``"NX"``, ``"NU"``, ``"ND"``, ``"NY"``) or None (a scalar).
+QP_INFO_FIELDS = (
+    ("solved", "int", None, "1: solved to the solver's tolerance, or polished"),
+    ("status", "int", None, "the solver's own status code of its last call"),
+    ("iterations", "int", None, "iterations in all"),
+    ("polished", "int", None, "1: the verified exact solution on the solver's active set"),
+)
+
+#: Fields of the C struct ``<name>_apc_info_t``, as :data:`QP_INFO_FIELDS`.
+INFO_FIELDS = (
+    ("p_d", "qp_info", None, "P_d (7)"),
+    ("p_r", "qp_info", None, "P_r (10)"),
+    ("p_n", "qp_info", None, "P_N (14)"),
+    ("fallback", "int", None, "1: P_N's solution was not usable, the shifted one (A.1) was"),
+    ("fallback_count", "int", None, "consecutive steps on the shifted solution"),
+    ("saturated", "int", None, "1: the control law's u lay outside U and was saturated to U"),
+    ("t_observer_us", "double", None, "DOB (4) + P_d"),
+    ("t_reference_us", "double", None, "P_r"),
+    ("t_controller_us", "double", None, "P_N + control law (12)"),
+    ("t_step_us", "double", None, "the whole step"),
+    ("d_hat", "float", "ND", "disturbance estimate (4b)"),
+    ("d_f", "float", "ND", "filtered estimate d_f^0 from P_d"),
+    ("r_f", "float", "NY", "reachable reference r_f^0 from P_r"),
+    ("x_bar0", "float", "NX", "nominal state x̄(0) of P_N"),
+    ("u_bar0", "float", "NU", "nominal input ū(0) of P_N"),
+    ("x_s", "float", "NX", "steady state of P_N"),
+    ("u_s", "float", "NU", "steady input of P_N"),
+    ("u_unsat", "float", "NU", "the control law (12) before the saturation to U"),
+    ("input_excess", "float", None, "how far u_unsat lay outside U (0 inside)"),
+)
+
+#: Return codes of ``<name>_apc_init`` besides 0 (rendered into the header from here).
+INIT_CODES = {"BUSY": -2, "SETUP_FAILED": -3}
+
+#: The C type of each field type above; "float" is the design's precision.
+C_TYPES = {"int": "int", "double": "double", "float": "{prefix}apc_float",
+           "qp_info": "{prefix}apc_qp_info_t"}
+
+
+def ctypes_struct(name: str, fields, real, dims: dict, structs: dict | None = None):
+    """A ctypes structure from one of the field lists (``real``: c_double or c_float)."""
+    base = {"int": ctypes.c_int, "double": ctypes.c_double, "float": real, **(structs or {})}
+    members = [(f, base[kind] * dims[count] if count else base[kind])
+               for f, kind, count, _ in fields]
+    return type(name, (ctypes.Structure,), {"_fields_": members})
 
 
 class BuildError(ApcError):
@@ -57,25 +110,33 @@ def write_trajectory(path: str | Path, z0, xs, rs) -> Path:
     return path
 
 
-def _info_struct(real, nx: int, nu: int, nd: int, ny: int):
-    class QpInfo(ctypes.Structure):
-        _fields_ = [("solved", ctypes.c_int), ("status", ctypes.c_int),
-                    ("iterations", ctypes.c_int), ("polished", ctypes.c_int)]
+#: One library per folder and build (a rebuilt libapc.so is a new file): loading the same path
+#: again would hand back the same handle anyway.
+_LIBRARIES: dict[tuple, ctypes.CDLL] = {}
 
-    class Info(ctypes.Structure):
-        _fields_ = [("p_d", QpInfo), ("p_r", QpInfo), ("p_n", QpInfo),
-                    ("fallback", ctypes.c_int), ("fallback_count", ctypes.c_int),
-                    ("saturated", ctypes.c_int),
-                    ("t_observer_us", ctypes.c_double), ("t_reference_us", ctypes.c_double),
-                    ("t_controller_us", ctypes.c_double), ("t_step_us", ctypes.c_double),
-                    ("d_hat", real * nd), ("d_f", real * nd), ("r_f", real * ny),
-                    ("x_bar0", real * nx), ("u_bar0", real * nu), ("x_s", real * nx),
-                    ("u_s", real * nu), ("u_unsat", real * nu), ("input_excess", real)]
-    return Info
+
+def _load(lib_path: Path) -> ctypes.CDLL:
+    st = lib_path.stat()
+    key = (str(lib_path.resolve()), st.st_ino, st.st_mtime_ns)
+    if key not in _LIBRARIES:
+        _LIBRARIES[key] = ctypes.CDLL(str(lib_path))
+    return _LIBRARIES[key]
+
+
+def codegen_info(folder: str | Path) -> dict:
+    """What ``apc codegen`` wrote about a folder's C (codegen.json): prefix, backend, precision."""
+    path = Path(folder) / "codegen.json"
+    if not path.is_file():
+        raise UsageError(f"{folder}: no codegen.json (a build of an older apc): regenerate it "
+                         "with `apc codegen`")
+    return json.loads(path.read_text())
 
 
 class GeneratedController:
     """A generated C controller of one design, with the interface of the Python reference.
+
+    Each instance has its own workspace in the folder's one loaded library; :meth:`close`
+    releases it (DAQP's solver memory, or the OSQP backend's claim on the design's solvers).
 
     Parameters
     ----------
@@ -95,34 +156,68 @@ class GeneratedController:
                                           "no libapc.so and no Makefile", "the --out folder "
                                           "of apc codegen (or --controller python)"))
             build(folder)
-        self._copy = Path(tempfile.mkdtemp(prefix="apc_lib_")) / "libapc.so"
-        shutil.copy(lib_path, self._copy)
-        self.lib = ctypes.CDLL(str(self._copy))
-        self.lib.apc_design_hash.restype = ctypes.c_char_p
-        if self.lib.apc_design_hash().decode() != self.design["hash"]:
+        meta = codegen_info(folder)
+        self.prefix, self.backend = meta["prefix"], meta["backend"]
+        self.lib = _load(lib_path)
+        self._ws = None
+        try:
+            design_hash = self.fn("apc_design_hash", restype=ctypes.c_char_p)()
+        except AttributeError:
+            raise UsageError(f"{lib_path} has no {self.prefix}apc_design_hash: a stale build "
+                             "(regenerate it with `apc codegen`)") from None
+        if design_hash.decode() != self.design["hash"]:
             raise UsageError(f"{lib_path} was built from another design than "
                              f"{folder}/design.json (run apc codegen again)")
         dims = self.design["dims"]
         self.nx, self.nu, self.nd, self.ny = dims["n"], dims["m"], dims["nd"], dims["p"]
-        self.real = ctypes.c_double if self.lib.apc_float_size() == 8 else ctypes.c_float
+        self.real = ctypes.c_double if self.fn("apc_float_size")() == 8 else ctypes.c_float
         self.dtype = np.float64 if self.real is ctypes.c_double else np.float32
-        self.Info = _info_struct(self.real, self.nx, self.nu, self.nd, self.ny)
-        if ctypes.sizeof(self.Info) != self.lib.apc_info_size():
+        sizes = {"NX": self.nx, "NU": self.nu, "ND": self.nd, "NY": self.ny}
+        qp_info = ctypes_struct("QpInfo", QP_INFO_FIELDS, self.real, sizes)
+        self.Info = ctypes_struct("Info", INFO_FIELDS, self.real, sizes, {"qp_info": qp_info})
+        if ctypes.sizeof(self.Info) != self.fn("apc_info_size")():
             raise UsageError(f"{lib_path} is a stale build (its apc_info_t differs from this "
-                           "apc's): regenerate it with `apc codegen`")
-        self.state = ctypes.create_string_buffer(self.lib.apc_state_size())
-        self.reset(z0)
+                             "apc's): regenerate it with `apc codegen`")
+        self._init(lib_path, z0)
+
+    def fn(self, name: str, restype=ctypes.c_int):
+        """The library's function ``<prefix><name>``, e.g. ``fn("apc_float_size")``."""
+        f = getattr(self.lib, self.prefix + name)
+        f.restype = restype
+        return f
+
+    def _init(self, lib_path: Path, z0) -> None:
+        words = -(-self.fn("apc_workspace_size", ctypes.c_size_t)() // 8)
+        ws = (ctypes.c_uint64 * words)()     # 8-byte aligned: doubles and pointers
+        rc = self.fn("apc_init")(ws, self._z(z0))
+        if rc == INIT_CODES["BUSY"]:
+            raise UsageError(f"{lib_path}: the OSQP backend has one controller per design and "
+                             "process (its solvers are OSQP's static workspaces) and another "
+                             "one is live: close() it first, or generate with --backend daqp")
+        if rc != 0:
+            raise ApcError(f"{lib_path}: {self.prefix}apc_init failed ({rc}): the solver "
+                           "could not set a QP up")
+        self._ws = ws
 
     def _vec(self, values, n):
         return (self.real * n)(*np.asarray(values, float).reshape(n))
 
+    def _z(self, z0):
+        return self._vec(np.zeros(self.nd) if z0 is None else z0, self.nd)
+
+    def _workspace(self):
+        if self._ws is None:
+            raise RuntimeError("the controller is closed")
+        return self._ws
+
     def reset(self, z0=None) -> None:
-        z = self._vec(np.zeros(self.nd) if z0 is None else z0, self.nd)
-        self.lib.apc_init(self.state, z)
+        """Restart Algorithm 1 from z(0) = ``z0`` (iteration caps are kept)."""
+        self.fn("apc_reset", None)(self._workspace(), self._z(z0))
 
     def set_max_iter(self, qp: str, max_iter: int) -> None:
         """Cap the iterations of ``"p_d"``, ``"p_r"`` or ``"p_n"`` (tests force failures)."""
-        if self.lib.apc_set_max_iter(("p_d", "p_r", "p_n").index(qp), int(max_iter)) != 0:
+        k = ("p_d", "p_r", "p_n").index(qp)   # the order of <NAME>_APC_QP_D, _R, _N
+        if self.fn("apc_set_max_iter")(self._workspace(), k, int(max_iter)) != 0:
             raise ValueError(f"bad max_iter {max_iter}")
 
     def step(self, x, r):
@@ -134,19 +229,30 @@ class GeneratedController:
         """
         u = (self.real * self.nu)()
         info = self.Info()
-        rc = self.lib.apc_step(self.state, self._vec(x, self.nx), self._vec(r, self.ny), u,
-                               ctypes.byref(info))
-        out = {"rc": rc, "fallback": bool(info.fallback), "fallback_count": info.fallback_count,
-               "saturated": bool(info.saturated), "input_excess": float(info.input_excess)}
-        for qp in ("p_d", "p_r", "p_n"):
-            q = getattr(info, qp)
-            out[qp] = {"solved": bool(q.solved), "status": q.status, "iterations": q.iterations,
-                       "polished": bool(q.polished)}
-        for key in ("t_observer_us", "t_reference_us", "t_controller_us", "t_step_us"):
-            out[key] = getattr(info, key)
-        for key in ("d_hat", "d_f", "r_f", "x_bar0", "u_bar0", "x_s", "u_s", "u_unsat"):
-            out[key] = np.array(getattr(info, key)[:], float)
+        rc = self.fn("apc_step")(self._workspace(), self._vec(x, self.nx),
+                                 self._vec(r, self.ny), u, ctypes.byref(info))
+        out = {"rc": rc}
+        for name, kind, count, _ in INFO_FIELDS:
+            value = getattr(info, name)
+            if kind == "qp_info":
+                out[name] = {f: bool(getattr(value, f)) if f in ("solved", "polished")
+                             else getattr(value, f) for f, *_ in QP_INFO_FIELDS}
+            elif count:
+                out[name] = np.array(value[:], float)
+            elif name in ("fallback", "saturated"):
+                out[name] = bool(value)
+            else:
+                out[name] = float(value) if kind != "int" else value
         return np.array(u[:], float), out
 
     def close(self) -> None:
-        shutil.rmtree(self._copy.parent, ignore_errors=True)
+        """Release this instance's workspace (idempotent)."""
+        if self._ws is not None:
+            self.fn("apc_release", None)(self._ws)
+            self._ws = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:   # interpreter shutdown: the library may be gone
+            pass

@@ -5,6 +5,13 @@ let OSQP generate each solver (one prefix each), keep one copy of OSQP's library
 strip OSQP's timestamps so the same design gives byte-identical files, and render every
 template of :data:`TEMPLATES` from one context. The templates carry data and glue; the
 algorithm of a control step is the plain C of ``templates/apc_controller.c.j2``.
+
+Every external symbol of the generated C starts with the design's name and ``_`` (the context's
+``prefix``: ``drone_apc_step``, ``drone_backend_solve``, ``drone_pn_solver``; macros of the
+public headers with ``PREFIX``, ``DRONE_APC_NX``), apart from the solver library's own (OSQP's
+or DAQP's sources, built as a library of their own), so several designs link into one program.
+``codegen.json`` says what a program or the binding needs to know of the folder (the prefix, the
+backend, the precision, how many instances a process may have).
 """
 
 from __future__ import annotations
@@ -25,25 +32,30 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from apc_codegen.qp import problems
-from apc_codegen.design.config import check_codegen_table, check_name
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.errors import DesignFileError
+from apc_codegen.design.config import check_codegen_table, check_name
 from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.emit.binding import C_TYPES, INFO_FIELDS, INIT_CODES, QP_INFO_FIELDS
+from apc_codegen.errors import DesignFileError
+from apc_codegen.qp import problems
 
-__all__ = ["CodegenOptions", "TEMPLATES", "generate_host", "template_dir"]
+__all__ = ["CodegenOptions", "TEMPLATES", "generate_host", "template_dir",
+           "write_codegen_info"]
 
 BACKENDS = ("osqp", "daqp")
 #: Every file rendered from a template: (template, output, the backends that use it);
 #: ``{backend}`` is the solver's.
 TEMPLATES = (
     ("apc_controller.h.j2", "apc_controller.h", BACKENDS),
+    ("apc_workspace.h.j2", "apc_workspace.h", BACKENDS),
+    ("apc.h.j2", "apc.h", BACKENDS),
     ("apc_controller.c.j2", "apc_controller.c", BACKENDS),
     ("apc_backend.h.j2", "apc_backend.h", BACKENDS),
     ("backend_{backend}.c.j2", "apc_backend.c", BACKENDS),
     ("apc_polish.h.j2", "apc_polish.h", ("osqp",)),
     ("apc_polish.c.j2", "apc_polish.c", ("osqp",)),
     ("apc_data.h.j2", "apc_data.h", BACKENDS),
+    ("apc_data.c.j2", "apc_data.c", BACKENDS),
     ("bench_main.c.j2", "bench_main.c", BACKENDS),
     ("Makefile.j2", "Makefile", BACKENDS),
     ("README.md.j2", "README.md", BACKENDS),
@@ -51,8 +63,11 @@ TEMPLATES = (
 #: DAQP's C sources come from its source distribution on PyPI (never committed here).
 DAQP_VERSION = "0.11.0"
 
-#: The QPs of Algorithm 1 with their C prefixes.
+#: The QPs of Algorithm 1 with their C keys (pd_workspace.c, PD_NVAR, drone_pd_solver).
 PREFIXES = (("p_d", "pd"), ("p_r", "pr"), ("p_n", "pn"))
+QP_TITLES = {"pd": "P_d", "pr": "P_r", "pn": "P_N"}
+#: The per-backend part of apc_backend.h (the solver's state in a workspace).
+BACKEND_HEADERS = {"osqp": "backend_osqp.h.j2", "daqp": "backend_daqp.h.j2"}
 
 #: OSQP settings baked into each generated workspace (embedded mode 2). P_N's pair with the
 #: back-off and the polishing (see qp.EMBEDDED_OSQP_SETTINGS); the static QPs are tiny
@@ -132,6 +147,7 @@ def generate_host(art: Artifact, out_dir: str | Path, **override) -> list[Path]:
     context = template_context(art, qps, opts)
     written += render_templates(context, out)
     written.append(write_artifact(art, out))
+    written.append(write_codegen_info(context, out))
     return sorted(written)
 
 
@@ -158,12 +174,13 @@ def emit_osqp(art: Artifact, qps: dict, out: Path, opts: CodegenOptions) -> list
             solver.setup(sp.triu(qp.P, format="csc"), q, qp.A, l, u, **settings)
             folder = Path(tmp) / prefix
             # Embedded mode 2 ("matrices") is the one in which OSQP can adapt rho.
-            solver.codegen(str(folder), parameters="matrices", prefix=f"{prefix}_",
+            # Its symbols carry the design's name (drone_pd_solver); its files keep the QP's.
+            solver.codegen(str(folder), parameters="matrices", prefix=f"{art.name}_{prefix}_",
                            use_float=opts.float_type == "float", force_rewrite=True,
                            compile=False, include_codegen_src=True)
             for ext in ("c", "h"):
-                src = folder / f"{prefix}_workspace.{ext}"
-                written.append(_copy_stripped(src, out / src.name, art.hash))
+                src = folder / f"{art.name}_{prefix}_workspace.{ext}"
+                written.append(_copy_stripped(src, out / f"{prefix}_workspace.{ext}", art.hash))
         first = Path(tmp) / PREFIXES[0][1]
         lib = out / "osqp"
         for sub in ("src", "inc"):
@@ -243,10 +260,10 @@ def _cholesky(H: np.ndarray, name: str) -> np.ndarray:
                               "weights Q, R, P_y, P_d of the design file") from None
 
 
-def _qp_context(qp: problems.ParametricQP, prefix: str) -> dict:
+def _qp_context(qp: problems.ParametricQP, key: str) -> dict:
     """Sizes, affine maps and (for DAQP) dense matrices of one QP, as C initialisers."""
     H = qp.P.toarray()
-    return {"prefix": prefix, "PREFIX": prefix.upper(), "n": qp.n_var, "m": qp.n_con,
+    return {"key": key, "KEY": key.upper(), "title": QP_TITLES[key], "n": qp.n_var, "m": qp.n_con,
             "nt": qp.n_theta, "H": _c_array(H), "H_chol": _c_array(_cholesky(H, qp.name)),
             "A": _c_array(qp.A.toarray()),
             **{k: _c_array(getattr(qp, k)) for k in ("q0", "l0", "u0")},
@@ -265,13 +282,20 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
     check_name(art.name, "design name")
     if not re.fullmatch(r"[0-9a-f]{64}", str(art.hash)):
         raise DesignFileError(f"design {art.name}: hash: not a SHA-256 digest")
+    qp_list = [_qp_context(qps[name], key) for name, key in PREFIXES]
+    prefix = f"{art.name}_"
     return {
         "name": art.name, "hash": art.hash, "osqp_version": osqp.__version__,
+        "prefix": prefix, "PREFIX": prefix.upper(),
+        "qp_info_fields": _struct_fields(QP_INFO_FIELDS, prefix),
+        "info_fields": _struct_fields(INFO_FIELDS, prefix), "init_codes": INIT_CODES,
+        "backend_header": BACKEND_HEADERS[opts.backend],
+        "max_n": max(q["n"] for q in qp_list), "max_m": max(q["m"] for q in qp_list),
         "daqp_version": DAQP_VERSION, "backend": opts.backend, "target": "host",
         "float_type": opts.float_type, "backoff": repr(float(opts.backoff)),
         "accept_tol": repr(float(opts.accept_tol)),
         "nx": art.n, "nu": art.m, "nd": art.nd, "ny": art.p, "N": art.N,
-        "qps": [_qp_context(qps[name], prefix) for name, prefix in PREFIXES],
+        "qps": qp_list,
         "K": _c_array(art.K), "K_bar": _c_array(art.K_bar), "L": _c_array(L),
         "obs_Az": _c_array(np.eye(art.nd) - L @ Bd),
         "obs_Gx": _c_array(L - L @ A - L @ Bd @ L),
@@ -285,6 +309,15 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
         "pn_backoff": _c_array(problems.backoff_vector(problems.p_n(art), opts.backoff)),
         **_input_set_context(sat),
     }
+
+
+def _struct_fields(fields, prefix: str) -> list[dict]:
+    """A field list of binding.py as C declarations (``decl``) with their comments."""
+    out = []
+    for name, kind, count, doc in fields:
+        size = f"[{prefix.upper()}APC_{count}]" if count else ""
+        out.append({"decl": f"{C_TYPES[kind].format(prefix=prefix)} {name}{size};", "doc": doc})
+    return out
 
 
 def _input_set_context(sat: InputSaturation) -> dict:
@@ -308,6 +341,22 @@ def render_templates(context: dict, out: Path) -> list[Path]:
         path.write_text(env.get_template(template).render(template=template, **context))
         written.append(path)
     return written
+
+
+#: How many controllers of one generated folder a process may run at once, per backend: OSQP's
+#: generated solvers are static (one per design), DAQP's live in each workspace.
+INSTANCES = {"osqp": 1, "daqp": None}
+
+
+def write_codegen_info(context: dict, out: Path, **extra) -> Path:
+    """codegen.json: what a program or the binding reads about this folder's C."""
+    info = {"design": context["name"], "hash": context["hash"], "prefix": context["prefix"],
+            "backend": context["backend"], "float_type": context["float_type"],
+            "target": context["target"], "instances_per_process": INSTANCES[context["backend"]],
+            **extra}
+    path = out / "codegen.json"
+    path.write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    return path
 
 
 def write_artifact(art: Artifact, out: Path) -> Path:

@@ -2,7 +2,7 @@
 
 ``apc codegen DESIGN --target cortex-m4f`` (or ``cortex-m7``) emits a folder whose Makefile
 builds ``libapc.a`` with arm-none-eabi-gcc: no POSIX (time comes through the firmware's tick
-hook, :c:func:`apc_set_tick_source`), no heap (DAQP's workspace is the one DAQP's own setup
+hook, :c:func:`<name>_apc_set_tick_source`), no heap (DAQP's workspace is the one DAQP's own setup
 computes at codegen, its constant matrices in flash, its iterates static arrays), only the DAQP
 sources the design reaches, and an iteration cap per QP chosen from the target's time budget
 (beyond it the certified shifted solution (A.1) is applied). The same folder builds a QEMU
@@ -25,8 +25,15 @@ from pathlib import Path
 import jinja2
 
 from apc_codegen.emit.binding import BuildError
-from apc_codegen.emit.codegen import (CodegenOptions, build_qps, daqp_sources, template_context,
-                                      template_dir, write_artifact)
+from apc_codegen.emit.codegen import (
+    CodegenOptions,
+    build_qps,
+    daqp_sources,
+    template_context,
+    template_dir,
+    write_artifact,
+    write_codegen_info,
+)
 from apc_codegen.errors import ApcError, DesignFileError
 
 __all__ = ["Target", "TARGETS", "generate_target", "build_target", "is_target_folder",
@@ -42,9 +49,12 @@ FEATURE_SOURCES = {"prox": "daqp_prox.c"}
 #: Files rendered for a target: (template, output). Those under target/ are target-only.
 TARGET_TEMPLATES = (
     ("apc_controller.h.j2", "apc_controller.h"),
+    ("apc_workspace.h.j2", "apc_workspace.h"),
+    ("apc.h.j2", "apc.h"),
     ("apc_controller.c.j2", "apc_controller.c"),
     ("apc_backend.h.j2", "apc_backend.h"),
     ("apc_data.h.j2", "apc_data.h"),
+    ("apc_data.c.j2", "apc_data.c"),
     ("target/backend_daqp_static.c.j2", "apc_backend.c"),
     ("target/daqp_unused.c.j2", "daqp_unused.c"),
     ("target/daqp_render.c.j2", "daqp_render.c"),
@@ -150,6 +160,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     single = opts.float_type == "float"
     qp_list = [qps[k] for k in ("p_d", "p_r", "p_n")]
     context = {**template_context(art, qps, opts), "target": target,
+               "backend_header": "target/backend_daqp_static.h.j2",
                "cpu_flags": tgt.cpu_flags, "qemu_machine": tgt.qemu_machine,
                "clock_mhz": tgt.clock_mhz, "budget_us": tgt.budget_us,
                "flash_origin": tgt.flash_origin, "flash_kb": tgt.flash_kb,
@@ -189,6 +200,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
             shutil.copyfile(src, dst)
             written.append(dst)
     written.append(write_artifact(art, out))
+    written.append(write_codegen_info(context, out))
     (out / "target.json").write_text(json.dumps(
         {"target": target, "float_type": opts.float_type, "clock_mhz": tgt.clock_mhz,
          "budget_us": tgt.budget_us, "iteration_caps": context["caps"],
@@ -205,7 +217,8 @@ def render_workspace(out: Path) -> Path:
     with tempfile.TemporaryDirectory() as tmp:
         exe = Path(tmp) / "daqp_render"
         # Double precision whatever the target's (see daqp_render.c).
-        cmd = ["cc", "-std=c99", "-O2", "-ffp-contract=off", f"-I{out}", f"-I{csrc / 'include'}", str(out / "daqp_render.c"),
+        cmd = ["cc", "-std=c99", "-O2", "-ffp-contract=off", f"-I{out}", f"-I{csrc / 'include'}",
+               str(out / "daqp_render.c"), str(out / "apc_data.c"),
                *map(str, sorted((csrc / "src").glob("*.c"))), "-lm", "-o", str(exe)]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:

@@ -5,7 +5,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 
-#include "apc_controller.h"
+#include "apc.h"
 
 void *__real_malloc(size_t n);
 void *__real_calloc(size_t n, size_t s);
@@ -41,9 +41,10 @@ int main(int argc, char **argv)
             return 2;
         z0[i] = (apc_float)v;
     }
-    apc_t ctrl;
+    apc_workspace_t *ws = malloc(apc_workspace_size());
     apc_info_t info;
-    apc_init(&ctrl, z0);
+    if (!ws || apc_init(ws, z0) != APC_OK)
+        return 2;
     int fallbacks = 0;
     for (int k = 0; k < steps; ++k) {
         for (int i = 0; i < APC_NX + APC_NY; ++i) {
@@ -52,11 +53,13 @@ int main(int argc, char **argv)
             xr[i] = (apc_float)v;
         }
         armed = 1;
-        apc_step(&ctrl, xr, xr + APC_NX, u, &info);
+        apc_step(ws, xr, xr + APC_NX, u, &info);
         armed = 0;
         fallbacks += info.fallback;
     }
     fclose(f);
+    apc_release(ws);
+    free(ws);
     printf("steps %d fallbacks %d\n", steps, fallbacks);
     return 0;
 }
