@@ -33,8 +33,14 @@ def _fmt_status(ok: bool | None) -> str:
 
 def print_design_table(d: Design, out=sys.stdout) -> None:
     """The human summary of ``apc design``."""
-    g, a7 = d.gains, d.assumption7
     w = out.write
+    if not d.complete:
+        w(f"apc design {d.spec.name}  stopped after {d.seconds.get('total', 0):.1f} s\n\n")
+        for c in d.checks:
+            w(f"  [FAIL] {c.set}  (margin {c.margin:.3g})\n")
+        w("\n  verified: NO\n")
+        return
+    g, a7 = d.gains, d.assumption7
     w(f"apc design {d.spec.name}  hash {d.hash[:12]}  {d.seconds.get('total', 0):.1f} s\n\n")
     rho = "  ".join(f"ρ({k})={v:.4f}" for k, v in g.rho.items())
     w(f"  {'gains':<14}{rho}  [ok]\n")
@@ -60,7 +66,7 @@ def cmd_design(args) -> int:
     if args.out:
         check_out_dir(args.out)
     design = certify(load_design_file(args.design_file))
-    if args.out:
+    if args.out and design.complete:
         out = Path(args.out)
         design.save(out)
         from apc_codegen.plots.report import write_report
@@ -69,7 +75,7 @@ def cmd_design(args) -> int:
         print(json.dumps(design.summary(), indent=1))
     else:
         print_design_table(design)
-        if args.out:
+        if args.out and design.complete:
             print(f"\n  wrote {Path(args.out) / 'design.json'} and {Path(args.out) / 'report.md'}")
     if not design.verified:
         raise CertificationError("the design does not certify: " + "; ".join(design.failures))

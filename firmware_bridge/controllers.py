@@ -2,7 +2,8 @@
 
 - ``c``: the generated C controller (:class:`apc_codegen.emit.binding.GeneratedController`), the
   default and the one the paper's timing refers to;
-- ``python``: the Python reference of Algorithm 1 (:class:`apc_codegen.qp.controller.ApcController`);
+- ``python``: the Python reference of Algorithm 1
+  (:class:`apc_codegen.qp.controller.ApcController`);
 - ``zero-estimate``: the reference with the disturbance estimate forced to zero (d̂ ≡ 0), the
   paper's comparison of Section 4.2.1.
 
@@ -19,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from apc_codegen.design.artifact import Artifact, load_artifact
 from apc_codegen.emit.binding import GeneratedController
 from apc_codegen.qp.controller import MODULES, ApcController
-from apc_codegen.design.artifact import Artifact, load_artifact
 
 __all__ = ["ControlStep", "CController", "PythonController", "CONTROLLER_KINDS",
            "make_controller", "MODULES"]

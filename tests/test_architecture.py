@@ -121,9 +121,8 @@ def test_matplotlib_is_configured_in_one_place():
 def test_one_exit_code_table_for_every_error_class_and_the_readme():
     """Each error class has one code of EXIT_CODES, subclasses a builtin, and README's table
     lists exactly EXIT_CODES; the bridge's results exit with codes of the same table."""
-    import re
-
     import importlib
+    import re
 
     import apc_codegen.errors as errors
     from firmware_bridge.bridge import EXIT_CODES as BRIDGE_CODES

@@ -5,8 +5,8 @@ import pytest
 import qpsolvers
 
 from apc_codegen.bench.host import MODULES, bench
-from apc_codegen.emit.binding import build
 from apc_codegen.emit import generate
+from apc_codegen.emit.binding import build
 
 
 @pytest.fixture(scope="module")

@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apc_codegen.qp import problems
-from apc_codegen.emit.binding import GeneratedController, build, write_trajectory
-from apc_codegen.emit.codegen import TEMPLATES, CodegenOptions
-from apc_codegen.emit import generate
-from apc_codegen.qp.controller import ApcController, solve_with_qpsolvers
 from apc_codegen.design.build import build_design
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.emit import generate
+from apc_codegen.emit.binding import GeneratedController, build, write_trajectory
+from apc_codegen.emit.codegen import TEMPLATES, CodegenOptions
+from apc_codegen.qp import problems
+from apc_codegen.qp.controller import ApcController, solve_with_qpsolvers
 from apc_codegen.sim.closed_loop import simulate
 from apc_codegen.sim.scenarios import scenario
 
@@ -177,7 +177,8 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     code checks."""
     art = arts["drone"]
     sc = scenario("drone-random", art)
-    qp = problems.backed_off(problems.p_n(art), CodegenOptions.from_artifact(art, backend=backend).backoff)
+    backoff = CodegenOptions.from_artifact(art, backend=backend).backoff
+    qp = problems.backed_off(problems.p_n(art), backoff)
     c = GeneratedController(generated("drone", backend), sc.z0)
     x = sc.x0.astype(float).copy()
     errors, polished, unsolved, fallbacks = [], [], 0, 0
@@ -231,7 +232,8 @@ def test_forced_qp_failure_in_c_falls_back_safely(generated, arts, backend):
 
 #: A state far from the model: the drone 3 m off to the side (outside X, so P_N is infeasible
 #: and the shifted solution (A.1) is flown), the paper example 15 off in both states.
-JUMPS = {"drone": ("drone-steps-short", {0: 3.0}, 40), "paper_example": ("paper-fig7", {0: 15.0, 1: 15.0}, 20)}
+JUMPS = {"drone": ("drone-steps-short", {0: 3.0}, 40),
+         "paper_example": ("paper-fig7", {0: 15.0, 1: 15.0}, 20)}
 JUMP_AT = 10
 
 

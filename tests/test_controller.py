@@ -5,14 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from apc_codegen.qp import problems
 from apc_codegen.cli import main
-from apc_codegen.qp.controller import ApcController, _observer_step, solve_with_qpsolvers
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.design.saturation import InputSaturation
+from apc_codegen.qp import problems
+from apc_codegen.qp.controller import ApcController, _observer_step, solve_with_qpsolvers
 from apc_codegen.sim.closed_loop import simulate
 from apc_codegen.sim.scenarios import scenario
-
 from tests.conftest import DESIGNS
 
 
@@ -111,9 +110,9 @@ def test_conventional_loses_feasibility_where_apc_does_not(art):
 def test_with_the_strict_target_a_moving_estimate_costs_feasibility(design, name, request):
     """Issue 15's scenarios (exact d̂(0), the vehicle at rest on target): the classical
     strict-target MPC becomes infeasible where APC never does (the README table has the
-    tracking peer's figures). Assumption 3 holds for the true d in every scenario. (On the drone, Y_s(d)
-    is the whole position box for every d that U_s can hold, so only the edge of X_s makes
-    the strict target fail; its ramps at the D_2 rate stay feasible.)"""
+    tracking peer's figures). Assumption 3 holds for the true d in every scenario. (On the
+    drone, Y_s(d) is the whole position box for every d that U_s can hold, so only the edge
+    of X_s makes the strict target fail; its ramps at the D_2 rate stay feasible.)"""
     a = request.getfixturevalue(design).artifact()
     sc = scenario(name, a)
     assert all(a.D1.contains(d, 1e-9) for d in sc.d)

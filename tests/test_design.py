@@ -182,3 +182,21 @@ def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
     drone["signals"]["states"] = ["q", *drone["signals"]["states"][1:]]
     with pytest.raises(DesignFileError, match=r"signals.states: differs from \[vehicle\] states"):
         parse_design(drone, "t")
+
+
+def test_a_design_that_stops_early_is_a_design_with_its_failed_check(paper_spec):
+    """build_design returns, never raises, for a design that does not certify (issue 14): an
+    unstable K stops it before any set, as one failed check with its margin."""
+    from dataclasses import replace
+
+    from apc_codegen.errors import CertificationError
+    d = build_design(replace(paper_spec, K=np.array([[0.5, 0.0], [0.0, 0.5]])))
+    assert not d.complete and not d.verified and d.sets is None
+    (check,) = d.checks
+    assert check.set == "rho(A_K)" and not check.passed and check.margin < 0
+    assert check.margin == pytest.approx(1.0 - max(abs(np.linalg.eigvals(
+        paper_spec.A + paper_spec.B @ np.diag([0.5, 0.5])))))
+    assert d.failures == [check.detail] and "ρ(A_K)" in check.detail
+    assert d.summary()["verified"] is False and d.hash is None
+    with pytest.raises(CertificationError, match="no sets, no artifact"):
+        d.artifact()

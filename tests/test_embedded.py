@@ -11,9 +11,9 @@ import subprocess
 
 import pytest
 
+from apc_codegen.bench.target import bench_target
 from apc_codegen.emit import generate
 from apc_codegen.emit.targets import TARGETS, build_target, toolchain
-from apc_codegen.bench.target import bench_target
 
 pytestmark = pytest.mark.skipif(
     toolchain() is None, reason="arm-none-eabi-gcc / qemu-system-arm not installed (apt-get "

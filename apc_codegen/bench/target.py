@@ -18,8 +18,8 @@ from apc_codegen.bench.host import machine
 from apc_codegen.design.artifact import load_artifact
 from apc_codegen.emit import generate
 from apc_codegen.emit.binding import GeneratedController, build
-from apc_codegen.emit.targets import TARGETS, Target, make, toolchain
-from apc_codegen.errors import ApcError
+from apc_codegen.emit.targets import TARGETS, Target, make, require_toolchain
+from apc_codegen.errors import ToolchainError
 from apc_codegen.plots.bench import target_histogram
 from apc_codegen.qp.controller import MODULES
 from apc_codegen.sim.scenarios import random_scenario
@@ -67,7 +67,7 @@ def _parse(text: str, nu: int) -> tuple[list[dict], dict]:
         if not parts:
             continue
         if parts[0] == "F":
-            raise ApcError(f"the harness faulted: {line}")
+            raise ToolchainError(f"the harness faulted: {line}")
         if parts[0] == "S":
             v = [int(p) for p in parts[1:13]]
             rows.append({"k": v[0], "ticks": v[1:5], "it": v[5:8], "ok": v[8:11],
@@ -75,7 +75,7 @@ def _parse(text: str, nu: int) -> tuple[list[dict], dict]:
         elif parts[0] == "E":
             end = {"stack_peak": int(parts[1]), "heap": int(parts[2])}
     if end is None:
-        raise ApcError("the harness did not finish (no end line)")
+        raise ToolchainError("the harness did not finish (no end line)")
     return rows, end
 
 
@@ -85,7 +85,7 @@ def _run_qemu(folder: Path, elf: str, tgt: Target, nu: int) -> tuple[list[dict],
            "-icount", f"shift={tgt.icount_shift}", "-kernel", str(folder / elf)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     if res.returncode != 0:
-        raise ApcError(f"QEMU {tgt.qemu_machine} ran {elf} with exit {res.returncode}: "
+        raise ToolchainError(f"QEMU {tgt.qemu_machine} ran {elf} with exit {res.returncode}: "
                        f"{(res.stdout + res.stderr).strip()[-200:]}")
     return _parse(res.stdout + res.stderr, nu)   # QEMU's semihosting console is stderr
 
@@ -147,7 +147,8 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
     return {"z0": sc.z0, "x": np.array(rec["x"]), "r": np.array(rec["r"]),
             "max_abs_du_vs_double": du, "violations": int(viol),
             "max_constraint_violation": worst, "fallback_steps": int(fallbacks),
-            "max_abs_du_vs_double_before_fallback": du_before, "first_fallback_step": first_fallback}
+            "max_abs_du_vs_double_before_fallback": du_before,
+            "first_fallback_step": first_fallback}
 
 
 def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | None = None,
@@ -162,10 +163,7 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
     the host double build.
     """
     folder = Path(folder)
-    versions = toolchain()
-    if versions is None:
-        raise ApcError("arm-none-eabi-gcc or qemu-system-arm is not installed (Debian: apt-get "
-                       "install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+    versions = require_toolchain()
     meta = json.loads((folder / "target.json").read_text())
     tgt, caps = TARGETS[meta["target"]], meta["iteration_caps"]
     art = load_artifact(folder)

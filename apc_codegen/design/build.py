@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +30,13 @@ from apc_codegen.design.config import DesignSpec
 from apc_codegen.design.gains import Gains, compute_gains
 from apc_codegen.design.invariance import excess_max, invariance_margin
 from apc_codegen.design.polytope import LP_TOL, Polytope
-from apc_codegen.errors import ApcError, DesignFileError, NumericalError, short_repr
+from apc_codegen.errors import (
+    ApcError,
+    CertificationError,
+    DesignFileError,
+    NumericalError,
+    short_repr,
+)
 
 __all__ = ["Channel", "SetCheck", "Design", "build_design", "find_channels", "restrict"]
 
@@ -52,6 +58,8 @@ class SetCheck:
     property: str
     margin: float
     passed: bool
+    #: The whole message where a failure stopped the design (its sets could not be built).
+    detail: str = ""
 
 
 def _rows_touching(M: np.ndarray) -> list[np.ndarray]:
@@ -121,11 +129,12 @@ class Design:
     """The design artifact: spec, gains, every set, every check, and a content hash."""
 
     spec: DesignSpec
-    gains: Gains
+    gains: Gains | None
     channels: list
-    sets: DesignSets
+    #: None when a failed check stopped the design before its sets existed (:attr:`complete`).
+    sets: DesignSets | None
     checks: list
-    assumption7: S.Assumption7
+    assumption7: S.Assumption7 | None
     info: dict
     seconds: dict = field(default_factory=dict)
     #: P_N's rows that its other rows do not imply, recorded by the QP stage
@@ -133,19 +142,27 @@ class Design:
     p_n_rows: tuple | None = None
 
     @property
+    def complete(self) -> bool:
+        """Every set was built (a failed gain or an empty set stops the build earlier)."""
+        return self.sets is not None
+
+    @property
     def verified(self) -> bool:
-        return bool(all(c.passed for c in self.checks) and self.assumption7.holds
-                    and self.gains.assumption17 and self.riccati_ok)
+        return bool(self.complete and all(c.passed for c in self.checks)
+                    and self.assumption7.holds and self.gains.assumption17 and self.riccati_ok)
 
     @property
     def riccati_ok(self) -> bool:
-        return bool(self.gains.riccati_residual <= 1e-8 * max(1.0, np.abs(self.gains.P).max()))
+        return bool(self.gains is not None and self.gains.riccati_residual
+                    <= 1e-8 * max(1.0, np.abs(self.gains.P).max()))
 
     @property
     def failures(self) -> list[str]:
         """One line per failed condition, with its margin."""
-        out = [f"{c.set}: {c.property} fails by {-c.margin:.3g}" for c in self.checks
-               if not c.passed]
+        out = [c.detail or f"{c.set}: {c.property} fails by {-c.margin:.3g}"
+               for c in self.checks if not c.passed]
+        if not self.complete:
+            return out
         a7 = self.assumption7
         if not a7.holds:
             out.append(f"Assumption 7 fails: -B_d D_s is covered only up to scale {a7.scale:.4f}"
@@ -163,7 +180,7 @@ class Design:
     def set_status(self) -> dict:
         """Per set: facet count and whether all its checks passed (None: derived, no check)."""
         out = {}
-        for name, P in self.sets.items():
+        for name, P in (self.sets.items() if self.complete else ()):
             mine = [c.passed for c in self.checks if name in c.set.split(",")]
             out[name] = {"facets": P.n_facets, "dim": P.dim,
                          "verified": all(mine) if mine else None}
@@ -171,6 +188,10 @@ class Design:
 
     def summary(self) -> dict:
         """The machine-readable summary that ``apc design --json`` prints."""
+        if not self.complete:
+            return {"design": self.spec.name, "hash": None, "verified": False,
+                    "seconds": round(self.seconds.get("total", 0.0), 3),
+                    "checks": [asdict(c) for c in self.checks], "failures": self.failures}
         g, a7 = self.gains, self.assumption7
         return {
             "design": self.spec.name,
@@ -200,6 +221,9 @@ class Design:
 
     # ---------------------------------------------------------------- serialisation
     def to_dict(self) -> dict:
+        if not self.complete:
+            raise CertificationError(f"design {self.spec.name} does not certify: "
+                                     + "; ".join(self.failures) + " (no sets, no artifact)")
         s, g = self.spec, self.gains
         body = {
             "format": FORMAT,
@@ -237,8 +261,8 @@ class Design:
         return body
 
     @property
-    def hash(self) -> str:
-        return self.to_dict()["hash"]
+    def hash(self) -> str | None:
+        return self.to_dict()["hash"] if self.complete else None
 
     def artifact(self) -> Artifact:
         """The design as later stages see it (the same object :func:`load_artifact` returns)."""
@@ -286,17 +310,25 @@ _NUMERICAL = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivi
 def build_design(spec: DesignSpec) -> Design:
     """Compute gains and every set of the design, and verify each by LPs.
 
+    Always returns a :class:`Design`: one that does not certify carries its failed checks
+    with their margins. A failure that leaves nothing to build on (ρ >= 1, no stabilising
+    DARE solution, an empty tightened set or Θ) returns an incomplete design
+    (``complete`` false, no sets) whose one check is that failure.
+
     Raises
     ------
-    CertificationError
-        A gain check fails (ρ >= 1) or the DARE has no stabilising solution.
     NumericalError
         A numerical routine failed on the design's numbers.
     """
+    t0 = time.perf_counter()
     try:
         return _build_design(spec)
+    except CertificationError as exc:           # a check that stops the build: its margin
+        check = SetCheck(exc.check, "holds", exc.margin, False, detail=str(exc))
+        return Design(spec, None, [], None, [check], None, {},
+                      {"total": time.perf_counter() - t0})
     except ApcError:
-        raise                       # typed already (CertificationError is a ValueError too)
+        raise                       # typed already (DesignFileError is a ValueError too)
     except _NUMERICAL as exc:
         raise NumericalError(f"design {spec.name}: numerical failure while computing the sets "
                              f"(got {type(exc).__name__}: {short_repr(str(exc), 120)}; want "

@@ -63,11 +63,11 @@ def compute_gains(spec: DesignSpec) -> Gains:
                 f'design {spec.name}: gains.P = "dare": the DARE of (A, B, Q, R) has no '
                 f'stabilising solution (got '
                 f'"{str(exc).strip()}", want (A, B) stabilisable and no mode of A that Q does not '
-                'see on the unit circle; or give P and K_bar)') from None
+                'see on the unit circle; or give P and K_bar)', check="gains.P") from None
         if not (np.all(np.isfinite(P)) and np.all(np.isfinite(K_bar))):
             raise CertificationError(f'design {spec.name}: gains.P = "dare": the DARE of (A, B, '
                                      'Q, R) has no finite solution (want (A, B) stabilisable; '
-                                     'or give P and K_bar)')
+                                     'or give P and K_bar)', check="gains.P")
         source = "dare"
     else:
         P, K_bar, source = spec.P, spec.K_bar, "given"
@@ -81,7 +81,7 @@ def compute_gains(spec: DesignSpec) -> Gains:
             raise CertificationError(
                 f"ρ({name}) = {value:.6f} >= 1: the "
                 f"{'observer' if name == 'A_L' else 'closed loop'} is not stable "
-                f"(margin {1.0 - value:.3g})")
+                f"(margin {1.0 - value:.3g})", check=f"rho({name})", margin=1.0 - value)
     M = steady_matrix(spec.A, spec.B, spec.C)
     sv = np.linalg.svd(M, compute_uv=False)
     rank = int(np.sum(sv > 1e-10 * sv[0]))

@@ -87,7 +87,8 @@ def _rakovic_horizon(A: np.ndarray, W: Polytope, alpha: float, max_terms: int) -
     if np.any(W.b <= 1e-12):
         raise CertificationError(
             "the disturbance set of an RPI computation does not contain the origin in its "
-            f"interior (smallest facet offset {W.b.min():.3g}); enlarge D_1 or D_2")
+            f"interior (smallest facet offset {W.b.min():.3g}); enlarge D_1 or D_2",
+            check="W (RPI)", margin=float(W.b.min()))
     As = np.eye(A.shape[0])
     for s in range(1, max_terms + 1):
         As = A @ As
@@ -255,7 +256,7 @@ def maximal_admissible_set(A: np.ndarray, X: Polytope, max_steps: int = 5000,
                 if not np.isfinite(val):
                     raise CertificationError(
                         "the invariant set for tracking is empty or unbounded "
-                        f"(step {k} of Gilbert-Tan); check X̄, Ū and λ")
+                        f"(step {k} of Gilbert-Tan); check X̄, Ū and λ", check="Theta")
                 if val > d + LP_TOL:
                     O_A, O_b = np.vstack([O_A, c]), np.r_[O_b, d]
                     added = True

@@ -58,7 +58,8 @@ def tightened_sets(X: Polytope, U: Polytope, S_K: Polytope, K: np.ndarray):
             raise CertificationError(
                 f"{name} is empty: the tube eats the constraint set (Chebyshev radius "
                 f"{radius:.3g}; row {worst} keeps {s.b[worst]:.4g} of {full.b[worst]:.4g}). "
-                "Shrink D_1 or D_2, or choose a K with a smaller tube")
+                "Shrink D_1 or D_2, or choose a K with a smaller tube",
+                check=name.split(" ")[0], margin=float(radius))
     return X_bar, U_bar
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.errors import ApcError, UsageError, describe
+from apc_codegen.errors import NumericalError, ToolchainError, UsageError, describe
 
 __all__ = ["build", "GeneratedController", "BuildError", "write_trajectory", "QP_INFO_FIELDS",
            "INFO_FIELDS", "INIT_CODES", "C_TYPES", "ctypes_struct", "codegen_info"]
@@ -74,10 +74,8 @@ def ctypes_struct(name: str, fields, real, dims: dict, structs: dict | None = No
     return type(name, (ctypes.Structure,), {"_fields_": members})
 
 
-class BuildError(ApcError):
+class BuildError(ToolchainError):
     """The generated C did not build (``detail``: make's whole output, shown under -v)."""
-
-    exit_code = 4
 
     def __init__(self, message: str, detail: str = ""):
         super().__init__(message)
@@ -195,7 +193,7 @@ class GeneratedController:
                              "process (its solvers are OSQP's static workspaces) and another "
                              "one is live: close() it first, or generate with --backend daqp")
         if rc != 0:
-            raise ApcError(f"{lib_path}: {self.prefix}apc_init failed ({rc}): the solver "
+            raise NumericalError(f"{lib_path}: {self.prefix}apc_init failed ({rc}): the solver "
                            "could not set a QP up")
         self._ws = ws
 

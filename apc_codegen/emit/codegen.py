@@ -36,7 +36,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.config import check_codegen_table, check_name
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.emit.binding import C_TYPES, INFO_FIELDS, INIT_CODES, QP_INFO_FIELDS
-from apc_codegen.errors import DesignFileError
+from apc_codegen.errors import DesignFileError, ToolchainError, UnsupportedDesignError
 from apc_codegen.qp import problems
 
 __all__ = ["CodegenOptions", "TEMPLATES", "generate_host", "template_dir",
@@ -203,7 +203,7 @@ def daqp_sources() -> Path:
         res = subprocess.run(cmd, capture_output=True, text=True)
         archives = list(Path(tmp).glob("daqp-*.tar.gz"))
         if res.returncode != 0 or not archives:
-            raise DesignFileError(f"could not fetch DAQP {DAQP_VERSION}'s sources from the "
+            raise ToolchainError(f"could not fetch DAQP {DAQP_VERSION}'s sources from the "
                                   f"package registry: {res.stderr.strip()[-300:]}")
         with tarfile.open(archives[0]) as tar:
             members = [m for m in tar.getmembers() if "/csrc/" in m.name]
@@ -256,8 +256,9 @@ def _cholesky(H: np.ndarray, name: str) -> np.ndarray:
     try:
         return np.linalg.cholesky(H)
     except np.linalg.LinAlgError:
-        raise DesignFileError(f"{name}: the cost matrix is not positive definite; check the "
-                              "weights Q, R, P_y, P_d of the design file") from None
+        raise UnsupportedDesignError(f"{name}: the cost matrix is not positive definite; "
+                                     "check the weights Q, R, P_y, P_d of the design file"
+                                     ) from None
 
 
 def _qp_context(qp: problems.ParametricQP, key: str) -> dict:

@@ -34,7 +34,7 @@ from apc_codegen.emit.codegen import (
     write_artifact,
     write_codegen_info,
 )
-from apc_codegen.errors import ApcError, DesignFileError
+from apc_codegen.errors import ToolchainError, UsageError
 
 __all__ = ["Target", "TARGETS", "generate_target", "build_target", "is_target_folder",
            "toolchain", "iteration_caps", "make"]
@@ -148,7 +148,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
         override["accept_tol"] = 1e-5
     opts = CodegenOptions.from_artifact(art, **override)
     if opts.backend != "daqp":
-        raise DesignFileError(f"--target {target}: only the daqp backend runs without a heap "
+        raise UsageError(f"--target {target}: only the daqp backend runs without a heap "
                               f"(the design asks for {opts.backend!r}; pass --backend daqp)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -222,10 +222,11 @@ def render_workspace(out: Path) -> Path:
                *map(str, sorted((csrc / "src").glob("*.c"))), "-lm", "-o", str(exe)]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
-            raise ApcError(f"{out}: compiling daqp_render.c failed: {res.stderr.strip()[-300:]}")
+            raise ToolchainError(f"{out}: compiling daqp_render.c failed: "
+                                 f"{res.stderr.strip()[-300:]}")
         res = subprocess.run([str(exe)], capture_output=True, text=True)
         if res.returncode != 0:
-            raise ApcError(f"{out}: {res.stderr.strip()[-300:]}")
+            raise ToolchainError(f"{out}: {res.stderr.strip()[-300:]}")
     path = out / "apc_daqp_workspace.h"
     path.write_text(res.stdout)
     return path
@@ -246,6 +247,16 @@ def toolchain() -> dict | None:
     return versions
 
 
+def require_toolchain() -> dict:
+    """:func:`toolchain`, or a :class:`ToolchainError` that says how to install it."""
+    versions = toolchain()
+    if versions is None:
+        raise ToolchainError("arm-none-eabi-gcc or qemu-system-arm is not installed (Debian: "
+                             "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi "
+                             "qemu-system-arm)")
+    return versions
+
+
 def make(folder: Path, *goals: str) -> None:
     res = subprocess.run(["make", "-s", "-C", str(folder), "-j2", *goals],
                          capture_output=True, text=True)
@@ -257,8 +268,6 @@ def make(folder: Path, *goals: str) -> None:
 
 def build_target(folder: str | Path) -> Path:
     """``make`` in a target folder: libapc.a and minimal.elf; returns libapc.a."""
-    if toolchain() is None:
-        raise ApcError("arm-none-eabi-gcc or qemu-system-arm is not installed (Debian: apt-get "
-                       "install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+    require_toolchain()
     make(Path(folder))
     return Path(folder) / "libapc.a"

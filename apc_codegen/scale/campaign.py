@@ -321,7 +321,8 @@ def _artifact(design) -> Artifact:
 
 def _controller_files(art: Artifact, out: Path, backend: str) -> dict:
     """The C controller built in ``out/controller`` (again only if the design or backend
-    changed, as the stamp file records); its design.json and library as bytes."""
+    changed, as the stamp file records); its design.json, codegen.json and library as bytes
+    (each worker thread loads its own copy: OSQP's generated solvers are one per library)."""
     from apc_codegen.emit import generate
     from apc_codegen.emit.binding import build
     folder, stamp = out / "controller", f"{art.hash} {backend}\n"
@@ -331,7 +332,8 @@ def _controller_files(art: Artifact, out: Path, backend: str) -> dict:
         generate(art, folder, backend=backend)
         build(folder)
         stamp_file.write_text(stamp)
-    return {name: (folder / name).read_bytes() for name in ("design.json", "libapc.so")}
+    return {name: (folder / name).read_bytes()
+            for name in ("design.json", "codegen.json", "libapc.so")}
 
 
 def _batches(runs: int, workers: int, batch: int | None) -> list[tuple[int, int]]:

@@ -215,8 +215,11 @@ def evaluate_point(data: dict, point: dict, source: str = "<sweep>") -> dict:
     row = {name: label for name, (label, _) in point.items()}
     try:
         design = build_design(parse_design(tree, f"{source} {row}"))
+        message = "; ".join(design.failures)
     except ApcError as exc:
-        return {**row, "certified": False, "message": str(exc), "S_K_facets": None,
+        design, message = None, str(exc)
+    if design is None or not design.complete:
+        return {**row, "certified": False, "message": message, "S_K_facets": None,
                 "Theta_facets": None, "assumption7_scale": None, "assumption7_margin": None,
                 "operability": None, "operability_kind": None,
                 "seconds": round(time.perf_counter() - t0, 3)}
@@ -226,7 +229,7 @@ def evaluate_point(data: dict, point: dict, source: str = "<sweep>") -> dict:
         kind = _SIZE_NAMES[s.n]
     else:
         value, kind = a7.margin, "assumption7_margin"
-    return {**row, "certified": design.verified, "message": "; ".join(design.failures),
+    return {**row, "certified": design.verified, "message": message,
             "S_K_facets": sets.S_K.n_facets, "Theta_facets": sets.Theta.n_facets,
             "assumption7_scale": a7.scale, "assumption7_margin": a7.margin,
             "operability": value, "operability_kind": kind,
