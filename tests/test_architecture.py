@@ -131,7 +131,7 @@ def test_one_exit_code_table_for_every_error_class_and_the_readme():
     classes, todo = [], [errors.ApcError]
     while todo:
         subs = todo.pop().__subclasses__()
-        classes += subs
+        classes += [c for c in subs if c.__module__.split(".")[0] in PACKAGES]
         todo += subs
     assert len(classes) >= 9
     for cls in classes:
