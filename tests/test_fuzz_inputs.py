@@ -31,6 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import apc_codegen.cli as cli_module
+import apc_codegen.pipeline as pipeline_module
 from apc_codegen.cli import main
 from apc_codegen.design.build import build_design as real_build_design
 from apc_codegen.errors import ApcError
@@ -142,8 +143,9 @@ def written_outside(root: Path, allowed: set, out_dirs: list) -> list:
 
 @pytest.fixture
 def stub_builds(monkeypatch):
-    """``build_design`` stops right after validation, except for the budget of real builds a
-    test grants with ``stub_builds["budget"]`` (once, before its first example)."""
+    """``build_design`` (as the pipeline calls it) stops right after validation, except for
+    the budget of real builds a test grants with ``stub_builds["budget"]`` (once, before its
+    first example)."""
     budget = {}
     built = {"real": 0, "validated": 0, "budget": budget}
 
@@ -155,7 +157,7 @@ def stub_builds(monkeypatch):
             return real_build_design(spec)
         built["validated"] += 1
         raise Validated("validated; the set computation is skipped by the test")
-    monkeypatch.setattr(cli_module, "build_design", build)
+    monkeypatch.setattr(pipeline_module, "build_design", build)
     return built
 
 
@@ -386,7 +388,7 @@ def flag_values(data, action, root: Path, paths: dict) -> list[str]:
 def stub_commands(monkeypatch, stub_builds):
     """The long-running or networked work of every command stops after its checks."""
     import apc_codegen.bench.host
-    import apc_codegen.emit.codegen
+    import apc_codegen.emit
     import apc_codegen.scale.campaign
     import apc_codegen.scale.sweep
     import apc_codegen.sim.closed_loop
@@ -402,7 +404,7 @@ def stub_commands(monkeypatch, stub_builds):
         return 0
     for module, name in ((apc_codegen.bench.host, "bench"),
                          (apc_codegen.scale.campaign, "campaign"),
-                         (apc_codegen.emit.codegen, "generate"),
+                         (apc_codegen.emit, "generate"),
                          (apc_codegen.sim.closed_loop, "simulate"),
                          (apc_codegen.scale.sweep, "sweep"), (firmware_bridge.replay, "replay")):
         monkeypatch.setattr(module, name, stop)
