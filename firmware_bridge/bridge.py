@@ -75,7 +75,7 @@ from apc_codegen.errors import ApcError
 from apc_codegen.sim.scenarios import acceleration_disturbance
 from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
-from firmware_bridge.controllers import CONTROLLER_KINDS, ControlStep, make_controller
+from firmware_bridge.controllers import CONTROLLER_KINDS, StepResult, make_controller
 from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
 from firmware_bridge.link import Endpoint, UdpPort
 from firmware_bridge.missions import load_mission
@@ -628,12 +628,12 @@ class Bridge:
     def _pitch(self, st: VehicleState) -> float:
         return self.guide.pitch(0.0, st.p_ned[0], st.v_body[0], self.period)
 
-    def _apc_setpoint(self, step: ControlStep, st: VehicleState) -> Setpoint:
+    def _apc_setpoint(self, step: StepResult, st: VehicleState) -> Setpoint:
         self.row["apc"] = 1
         return Setpoint(float(step.u[0]), self._pitch(st), 0.0,
                         self.curve.throttle_of_input(step.u[1]))
 
-    def _step_controller(self, st: VehicleState, r: np.ndarray) -> ControlStep:
+    def _step_controller(self, st: VehicleState, r: np.ndarray) -> StepResult:
         step, clipped = self._clip_to_u(self.controller.step(st.x, r))
         t = step.modules_us
         self.row.update(r=r, stepped=1, ok=int(step.ok), fallback=int(step.fallback),
@@ -648,7 +648,7 @@ class Bridge:
             self._note_steady(step.u_s[0], 1.0 - step.u_s[1], step.d_f)
         return step
 
-    def _clip_to_u(self, step: ControlStep) -> tuple[ControlStep, bool]:
+    def _clip_to_u(self, step: StepResult) -> tuple[StepResult, bool]:
         """The controller's input checked against U once more, and clipped into it (U's box
         for the drone: the roll and the thrust input 1 - T/(m g), before the throttle). A clip
         here means the controller returned an input outside U; the step then counts as
@@ -675,7 +675,7 @@ class Bridge:
         X = self.art.X
         return bool(np.all(X.A @ st.x <= X.b - 0.05) and np.all(X.A @ st.x_raw <= X.b - 0.05))
 
-    def _try_engage(self, st: VehicleState, r: np.ndarray) -> ControlStep | None:
+    def _try_engage(self, st: VehicleState, r: np.ndarray) -> StepResult | None:
         """Hand over to APC: restart it here and keep it if P_N is solved at once."""
         if not self._inside_x(st):
             return None

@@ -245,7 +245,7 @@ class ExcitationController:
 
     def step(self, x, r):
         """(φ_c, 1 - T/(m g)): PD towards ``r`` plus the schedule's offsets."""
-        from firmware_bridge.controllers import ControlStep
+        from firmware_bridge.controllers import StepResult
         p_y, p_z, v_y, v_z = (float(x[i]) for i in self._idx)
         t = self._k * float(self.art.ts)
         self._k += 1
@@ -254,9 +254,8 @@ class ExcitationController:
         down = np.clip((2.0 * (r[1] - p_z) - 2.4 * v_z) / self.g, -0.2, 0.2)
         u = np.array([roll, down - d_thrust])
         zeros = np.zeros(self.art.nd)
-        return ControlStep(u, True, False, 0, False, zeros, zeros, np.asarray(r, float),
-                           np.zeros(self.art.n), np.zeros(self.art.m), 0,
-                           dict.fromkeys(("observer", "reference", "controller", "step"), math.nan))
+        return StepResult(u=u, d_hat=zeros, d_f=zeros, r_f=np.asarray(r, float),
+                          x_s=np.zeros(self.art.n), u_s=np.zeros(self.art.m))
 
     def close(self) -> None:
         """Nothing to release."""

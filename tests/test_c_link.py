@@ -262,9 +262,9 @@ def test_binding_has_one_library_per_folder_and_a_workspace_per_controller(root,
     assert a.lib is b.lib is other.lib
     x = sc.x0.astype(float).copy()
     for k in range(40):
-        u_a, _ = a.step(x, sc.r[k])
+        u_a = a.step(x, sc.r[k]).u
         other.step(-x, -sc.r[k])
-        u_b, _ = b.step(x, sc.r[k])
+        u_b = b.step(x, sc.r[k]).u
         np.testing.assert_array_equal(u_a, u_b)
         x = art.A @ x + art.B @ u_a + art.Bd @ sc.d[k]
     for c in (a, b, other):
@@ -281,9 +281,9 @@ def test_osqp_backend_is_one_controller_per_design_and_process(arts, tmp_path):
     first = GeneratedController(out)
     with pytest.raises(UsageError, match="one controller per design and process"):
         GeneratedController(out)
-    u_first, _ = first.step([-2.0, 1.0], [0.0, 0.5])
+    u_first = first.step([-2.0, 1.0], [0.0, 0.5]).u
     first.close()
     second = GeneratedController(out)
-    u_second, _ = second.step([-2.0, 1.0], [0.0, 0.5])
+    u_second = second.step([-2.0, 1.0], [0.0, 0.5]).u
     np.testing.assert_array_equal(u_first, u_second)
     second.close()

@@ -23,6 +23,11 @@ from apc_codegen.sim.scenarios import scenario
 GUARD = Path(__file__).parent / "c" / "alloc_guard.c"
 
 
+def _unpack(res):
+    """``(u, the C info struct)`` of a generated controller's StepResult."""
+    return res.u, res.detail
+
+
 @pytest.fixture(scope="module")
 def arts(paper_design, drone_design):
     return {"paper_example": paper_design.artifact(), "drone": drone_design.artifact()}
@@ -74,7 +79,7 @@ def test_float_build_runs(arts, backend, tmp_path):
     build(out)
     ctrl = GeneratedController(out)
     assert ctrl.fn("apc_float_size")() == 4
-    u, info = ctrl.step([-2.0, 1.0], [0.0, 0.5])
+    u, info = _unpack(ctrl.step([-2.0, 1.0], [0.0, 0.5]))
     assert info["p_n"]["solved"] and np.all(np.isfinite(u))
     ctrl.close()
 
@@ -128,7 +133,7 @@ def run_both(art, folder, sc, backend):
     x = sc.x0.astype(float).copy()
     rows = []
     for k in range(sc.steps):
-        u_c, info = c.step(x, sc.r[k])
+        u_c, info = _unpack(c.step(x, sc.r[k]))
         ref = py.step(x, sc.r[k])
         rows.append((u_c, ref.u, info, ref))
         x = art.A @ x + art.B @ u_c + art.Bd @ sc.d[k]
@@ -183,7 +188,7 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     x = sc.x0.astype(float).copy()
     errors, polished, unsolved, fallbacks = [], [], 0, 0
     for k in range(sc.steps):
-        u, info = c.step(x, sc.r[k])
+        u, info = _unpack(c.step(x, sc.r[k]))
         unsolved += not info["p_n"]["solved"]
         fallbacks += info["fallback"]
         theta = np.r_[x, info["d_f"], info["r_f"]]
@@ -216,7 +221,7 @@ def test_forced_qp_failure_in_c_falls_back_safely(generated, arts, backend):
     c = GeneratedController(generated("paper_example", backend), sc.z0)
     x = sc.x0.copy()
     for k in range(40):
-        u, info = c.step(x, sc.r[k])
+        u, info = _unpack(c.step(x, sc.r[k]))
         if k == 0:
             c.set_max_iter("p_n", 1)
         elif k > 1 or backend == "osqp":
@@ -254,7 +259,7 @@ def run_jump(art, folder, backend, cap=False, python=True):
         if k == JUMP_AT:
             for i, dx in jump.items():
                 x[i] += dx
-        u, info = c.step(x, sc.r[k])
+        u, info = _unpack(c.step(x, sc.r[k]))
         ref = py.step(x, sc.r[k]) if python else None
         if k == 0 and cap:
             c.set_max_iter("p_n", 1)

@@ -46,9 +46,10 @@ def record_trajectory(folder: Path, art, steps: int, seed: int = 1) -> dict:
     x = sc.x0.astype(float).copy()
     rec = {k: [] for k in ("x", "r", "d_hat", "d_f", "r_f")}
     for k in range(steps):
-        u, info = ctrl.step(x, sc.r[k])
-        for key, val in (("x", x), ("r", sc.r[k]), ("d_hat", info["d_hat"]),
-                         ("d_f", info["d_f"]), ("r_f", info["r_f"])):
+        res = ctrl.step(x, sc.r[k])
+        u = res.u
+        for key, val in (("x", x), ("r", sc.r[k]), ("d_hat", res.d_hat), ("d_f", res.d_f),
+                         ("r_f", res.r_f)):
             rec[key].append(np.array(val, float))
         x = art.A @ x + art.B @ u + art.Bd @ sc.d[k]
     ctrl.close()

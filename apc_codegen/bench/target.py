@@ -126,8 +126,9 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
     du, viol, worst, fallbacks = 0.0, 0, 0.0, 0
     du_before, first_fallback = 0.0, None
     for k in range(steps):
-        u_ref, _ = ref.step(x_ref, sc.r[k])
-        u_tgt, info = tgt.step(x_tgt, sc.r[k])
+        u_ref = ref.step(x_ref, sc.r[k]).u
+        step = tgt.step(x_tgt, sc.r[k])
+        u_tgt = step.u
         rec["x"].append(x_ref.copy())
         rec["r"].append(np.array(sc.r[k], float))
         du = max(du, float(np.max(np.abs(u_tgt - u_ref))))
@@ -135,8 +136,8 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
                 float(np.max(art.U.A @ u_tgt - art.U.b)))
         worst = max(worst, v)
         viol += v > 1e-6
-        fallbacks += info["fallback"]
-        if info["fallback"] and first_fallback is None:
+        fallbacks += step.fallback
+        if step.fallback and first_fallback is None:
             first_fallback = k
         if first_fallback is None:
             du_before = du

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.errors import NumericalError, ToolchainError, UsageError, describe
+from apc_codegen.qp.controller import MODULES, StepResult
 
 __all__ = ["build", "GeneratedController", "BuildError", "write_trajectory", "QP_INFO_FIELDS",
            "INFO_FIELDS", "INIT_CODES", "C_TYPES", "ctypes_struct", "codegen_info"]
@@ -130,6 +131,19 @@ def codegen_info(folder: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
+def _result(u: np.ndarray, info: dict) -> StepResult:
+    """The C info struct (as a dict, with the return code ``rc``) as the controllers' result."""
+    qps = ("p_d", "p_r", "p_n")
+    return StepResult(u=u, d_hat=info["d_hat"], d_f=info["d_f"], r_f=info["r_f"],
+                      fallback=info["fallback"], no_solution=info["rc"] < 0,
+                      fallback_count=info["fallback_count"], x_s=info["x_s"], u_s=info["u_s"],
+                      iters={q: info[q]["iterations"] for q in qps},
+                      status={q: info[q]["status"] for q in qps},
+                      modules_us={m: info[f"t_{m}_us"] for m in MODULES},
+                      u_unsat=info["u_unsat"], saturated=info["saturated"],
+                      input_excess=info["input_excess"], detail=info)
+
+
 class GeneratedController:
     """A generated C controller of one design, with the interface of the Python reference.
 
@@ -218,12 +232,11 @@ class GeneratedController:
         if self.fn("apc_set_max_iter")(self._workspace(), k, int(max_iter)) != 0:
             raise ValueError(f"bad max_iter {max_iter}")
 
-    def step(self, x, r):
-        """One control step: returns ``(u, info)`` with info a dict of arrays and numbers.
+    def step(self, x, r) -> StepResult:
+        """One control step of the generated C, as a :class:`StepResult`.
 
-        ``u`` lies in U (saturated in C); ``info["u_unsat"]`` is the control law (12) before
-        the saturation, ``info["saturated"]`` and ``info["input_excess"]`` how far it was
-        outside U (see :mod:`apc_codegen.design.saturation`).
+        ``u`` lies in U (saturated in C). ``detail`` is the C info struct as a dict of arrays
+        and numbers (``rc``, one dict per QP, the module times, ...).
         """
         u = (self.real * self.nu)()
         info = self.Info()
@@ -241,7 +254,7 @@ class GeneratedController:
                 out[name] = bool(value)
             else:
                 out[name] = float(value) if kind != "int" else value
-        return np.array(u[:], float), out
+        return _result(np.array(u[:], float), out)
 
     def close(self) -> None:
         """Release this instance's workspace (idempotent)."""

@@ -7,6 +7,7 @@ cross-check each solution against DAQP through qpsolvers.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,7 +19,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.qp import problems
 
-__all__ = ["QpResult", "OsqpSolver", "solve_with_qpsolvers", "ApcController",
+__all__ = ["QpResult", "OsqpSolver", "solve_with_qpsolvers", "StepResult", "ApcController",
            "ConventionalController", "CONTROLLERS", "make_controller"]
 
 #: Settings of the reference solves: tight tolerances and polishing give vertex-accurate QPs.
@@ -102,25 +103,78 @@ def _observer_step(art: Artifact, z: np.ndarray, x: np.ndarray, u: np.ndarray) -
 MODULES = ("observer", "reference", "controller", "step")
 
 
-@dataclass
-class StepInfo:
-    """What one step of a controller reports."""
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """What one step of any controller reports: the one contract of every controller.
+
+    Every controller (:class:`ApcController`, :class:`ConventionalController`, the generated
+    C through :class:`apc_codegen.emit.binding.GeneratedController`, and what the bridge flies)
+    has ``reset(z0)`` and ``step(x, r) -> StepResult``; a step never raises for a QP that
+    fails, it reports it here.
+
+    Attributes
+    ----------
+    u : numpy.ndarray
+        The applied input, always in U (the control law (12) saturated to U).
+    d_hat, d_f, r_f : numpy.ndarray
+        Estimate (4b), its projection (P_d), the reachable reference (P_r); a baseline
+        reports y_s as ``r_f``.
+    fallback : bool
+        u comes from the shifted previous solution (A.1), or no solution exists yet.
+    no_solution : bool
+        P_N failed before any solution existed: u is zero and must not be flown.
+    infeasible : bool
+        A baseline's QP was infeasible (APC's P_N never is on a certified design).
+    fallback_count : int
+        Consecutive fallback steps.
+    x_s, u_s : numpy.ndarray or None
+        The steady target of P_N (None before any solution).
+    iters, status : dict
+        Iterations and solver status per QP.
+    modules_us : dict
+        Time of each module of :data:`MODULES` [µs] (NaN where the controller cannot tell).
+    nominal : dict
+        The decoded plan (Python controllers).
+    u_unsat, saturated, input_excess
+        The control law (12) before the saturation to U, whether it left U and by how much
+        (see :mod:`apc_codegen.design.saturation`).
+    detail : dict
+        The backend's own report (the generated C's info struct).
+    """
 
     u: np.ndarray
     d_hat: np.ndarray
     d_f: np.ndarray
     r_f: np.ndarray
-    status: dict
-    iters: dict
     fallback: bool = False
+    no_solution: bool = False
     infeasible: bool = False
+    fallback_count: int = 0
+    x_s: np.ndarray | None = None
+    u_s: np.ndarray | None = None
+    iters: dict = field(default_factory=dict)
+    status: dict = field(default_factory=dict)
+    modules_us: dict = field(default_factory=lambda: dict.fromkeys(MODULES, float("nan")))
     nominal: dict = field(default_factory=dict)
-    #: ``u`` is the applied input, always in U; ``u_unsat`` the control law before the
-    #: saturation to U, ``input_excess`` how far it lay outside U (0 inside; see
-    #: :mod:`apc_codegen.design.saturation`), ``saturated`` whether it did.
     u_unsat: np.ndarray | None = None
     saturated: bool = False
     input_excess: float = 0.0
+    detail: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """P_N was solved and its solution met the certified rows (no fallback)."""
+        return not (self.fallback or self.no_solution)
+
+    @property
+    def iterations(self) -> int:
+        """Iterations of the MPC QP (P_N, or a baseline's)."""
+        return int(self.iters.get("p_n", self.iters.get("mpc", 0)))
+
+
+def _timed(t0: float) -> dict:
+    """Module times of a Python step: only the whole step is known."""
+    return {**dict.fromkeys(MODULES, float("nan")), "step": (time.perf_counter() - t0) * 1e6}
 
 
 class ApcController:
@@ -153,9 +207,21 @@ class ApcController:
         self.solvers = {k: OsqpSolver(v, **(settings if k == "p_n" else {}))
                         for k, v in self.qps.items()}
         self.saturation = InputSaturation(art.U)
-        self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
+        self.reset(z0)
+
+    def reset(self, z0=None) -> None:
+        """Restart Algorithm 1 from the observer state z(0) = ``z0`` (zero by default)."""
+        self.z = np.zeros(self.art.nd) if z0 is None else np.asarray(z0, float)
         self.z_prev: np.ndarray | None = None
         self.last = {k: None for k in self.qps}
+        self.fallbacks = 0
+
+    def set_max_iter(self, qp: str, max_iter: int) -> None:
+        """Cap the iterations of one QP's OSQP workspace (tests force fallbacks with it)."""
+        self.solvers[qp].solver.update_settings(max_iter=int(max_iter))
+
+    def close(self) -> None:
+        """Nothing to release (the generated C's counterpart frees its workspace)."""
 
     def _solve(self, name: str, theta: np.ndarray) -> QpResult:
         res = self.solvers[name].solve(theta, warm=self.last[name])
@@ -163,8 +229,8 @@ class ApcController:
             self.last[name] = res.z
         return res
 
-    def step(self, x: np.ndarray, r: np.ndarray) -> StepInfo:
-        art = self.art
+    def step(self, x: np.ndarray, r: np.ndarray) -> StepResult:
+        art, t0 = self.art, time.perf_counter()
         x, r = np.asarray(x, float), np.asarray(r, float)
         d_hat = np.zeros(art.nd) if self.zero_estimate else self.z + art.L @ x     # (4b)
         # A failed static QP keeps its last solution (or, before any, its raw input): only an
@@ -176,24 +242,29 @@ class ApcController:
         theta = np.r_[x, d_f, r_f]
         rn = self._solve("p_n", theta)
         fallback = not rn.solved or self.certified.violation(rn.z, theta) > self.accept_tol
+        self.fallbacks = self.fallbacks + 1 if fallback else 0
+        report = dict(d_hat=d_hat, d_f=d_f, r_f=r_f, fallback=fallback,
+                      fallback_count=self.fallbacks,
+                      status={"p_d": rd.status, "p_r": rr.status, "p_n": rn.status},
+                      iters={"p_d": rd.iters, "p_r": rr.iters, "p_n": rn.iters})
+        if fallback and self.z_prev is None:    # no shifted solution (A.1) exists yet: u = 0
+            u = np.zeros(art.m)
+            self.z = _observer_step(art, self.z, x, u)
+            return StepResult(u=u, no_solution=True, u_unsat=u, modules_us=_timed(t0),
+                              **report)
         if fallback:
-            if self.z_prev is None:
-                raise RuntimeError("P_N failed at the first step: no shifted solution exists")
             zn = problems.shift(self.qps["p_n"], self.z_prev, art.K_bar)   # the candidate (A.1)
+            self.last["p_n"] = zn          # warm-start the next solve from (A.1), as the C does
         else:
             zn = rn.z
-        if fallback:
-            self.last["p_n"] = zn          # warm-start the next solve from (A.1), as the C does
         pr = problems.decode(self.qps["p_n"], zn)
         u_unsat = art.K @ (x - pr["x"][0]) + pr["u"][0]  # (12)
         u, saturated, excess = self.saturation.apply(u_unsat)
         self.z = _observer_step(art, self.z, x, u)       # (4a)
         self.z_prev = zn
-        return StepInfo(u=u, d_hat=d_hat, d_f=d_f, r_f=r_f,
-                        status={"p_d": rd.status, "p_r": rr.status, "p_n": rn.status},
-                        iters={"p_d": rd.iters, "p_r": rr.iters, "p_n": rn.iters},
-                        fallback=fallback, nominal=pr, u_unsat=u_unsat, saturated=saturated,
-                        input_excess=excess)
+        return StepResult(u=u, x_s=np.asarray(pr["x_s"]), u_s=np.asarray(pr["u_s"]), nominal=pr,
+                          u_unsat=u_unsat, saturated=saturated, input_excess=excess,
+                          modules_us=_timed(t0), **report)
 
 
 class ConventionalController:
@@ -217,11 +288,16 @@ class ConventionalController:
         self.qps = {"mpc": build(art)}
         self.solver = OsqpSolver(self.qps["mpc"], **settings)
         self.saturation = InputSaturation(art.U)
-        self.z = np.zeros(art.nd) if z0 is None else np.asarray(z0, float)
-        self.prev: tuple | None = None
+        self.reset(z0)
 
-    def step(self, x: np.ndarray, r: np.ndarray) -> StepInfo:
-        art = self.art
+    def reset(self, z0=None) -> None:
+        """Restart from the observer state z(0) = ``z0`` (zero by default)."""
+        self.z = np.zeros(self.art.nd) if z0 is None else np.asarray(z0, float)
+        self.prev: tuple | None = None
+        self.fallbacks = 0
+
+    def step(self, x: np.ndarray, r: np.ndarray) -> StepResult:
+        art, t0 = self.art, time.perf_counter()
         x, r = np.asarray(x, float), np.asarray(r, float)
         d_hat = self.z + art.L @ x
         theta = np.r_[x, d_hat, r]
@@ -240,11 +316,14 @@ class ConventionalController:
         u_unsat = u
         u, saturated, excess = self.saturation.apply(u_unsat)
         self.z = _observer_step(art, self.z, x, u)
-        y_s = nominal.get("y_s", r)
-        return StepInfo(u=u, d_hat=d_hat, d_f=d_hat, r_f=y_s, status={"mpc": res.status},
-                        iters={"mpc": res.iters}, fallback=not res.solved,
-                        infeasible=not res.solved, nominal=nominal, u_unsat=u_unsat,
-                        saturated=saturated, input_excess=excess)
+        self.fallbacks = 0 if res.solved else self.fallbacks + 1
+        return StepResult(u=u, d_hat=d_hat, d_f=d_hat, r_f=nominal.get("y_s", r),
+                          fallback=not res.solved, no_solution=self.prev is None,
+                          infeasible=not res.solved, fallback_count=self.fallbacks,
+                          x_s=nominal.get("x_s"), u_s=nominal.get("u_s"),
+                          status={"mpc": res.status}, iters={"mpc": res.iters},
+                          modules_us=_timed(t0), nominal=nominal, u_unsat=u_unsat,
+                          saturated=saturated, input_excess=excess)
 
 
 CONTROLLERS = ("apc", "conventional", "tracking-offset-free", "zero-estimate")

@@ -205,8 +205,8 @@ class _CStepper:
         self.ctrl.reset(z0)
 
     def step(self, x: np.ndarray, r: np.ndarray):
-        u, info = self.ctrl.step(x, r)
-        return u, not info["p_n"]["solved"], info["fallback"]
+        res = self.ctrl.step(x, r)
+        return res.u, not res.detail["p_n"]["solved"], res.fallback
 
 
 class _PyStepper:
