@@ -39,7 +39,7 @@ from apc_codegen.errors import CertificationError
 from apc_codegen.pipeline import load_any_design
 from apc_codegen.plots import pyplot as plt
 from apc_codegen.qp import problems
-from apc_codegen.qp.controller import make_controller
+from apc_codegen.qp.controller import CONTROLLERS, make_controller
 from apc_codegen.scale.cluster import (
     add_cluster_arguments,
     dask_client,
@@ -49,12 +49,11 @@ from apc_codegen.scale.cluster import (
 )
 from apc_codegen.sim.scenarios import Scenario
 
-__all__ = ["KINDS", "CONTROLLERS", "VIOLATION_TOL", "ESTIMATE_ERROR", "CampaignQPs", "draw_run",
+__all__ = ["KINDS", "VIOLATION_TOL", "ESTIMATE_ERROR", "CampaignQPs", "draw_run",
            "campaign", "add_parsers", "cmd_campaign"]
 
 #: Disturbance kinds, in the order of the ``kind`` codes of ``runs.npz``.
 KINDS = ("adversarial", "drift", "constant")
-CONTROLLERS = ("apc", "conventional", "tracking-offset-free")
 #: A state or input counts as a violation when it leaves X or U by more than this.
 VIOLATION_TOL = 1e-9
 #: ``d̂(0) - d(0)`` reaches this many times D_1's extent in each coordinate.
@@ -489,8 +488,8 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0,
                    help="run i draws from default_rng([seed, i]) (0)")
     p.add_argument("--controller", choices=CONTROLLERS, default="apc",
-                   help="APC, or a baseline in Python: conventional (strict target) or "
-                        "tracking-offset-free (apc)")
+                   help="APC, or in Python a baseline: conventional (strict target), "
+                        "tracking-offset-free, or zero-estimate (APC with d̂ = 0) (apc)")
     p.add_argument("--backend", choices=("daqp", "osqp"), default="daqp",
                    help="QP backend of the generated C controller")
     p.add_argument("--python", action="store_true",
