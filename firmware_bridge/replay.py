@@ -3,7 +3,7 @@
 ``apc replay build/flight.tlog --design generated/drone --json``
 ``apc replay log_12_2026-12-14.ulg --design generated/drone --reference 0 1.6``
 
-1. A tlog is read with pymavlink (``mavutil.mavlink_connection``), keeping the autopilot's
+1. A tlog is read with pymavlink (``mavutil.mavlogfile``), keeping the autopilot's
    LOCAL_POSITION_NED and ATTITUDE and the bridge's SET_ATTITUDE_TARGET in file order. A PX4
    ULog (``.ulg``, what a real vehicle's SD card holds) is read with pyulog: the topics
    ``vehicle_local_position`` and ``vehicle_attitude`` give the same state.
@@ -75,7 +75,9 @@ class Flight:
 def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
     """Read a tlog with pymavlink (the bridge's, QGroundControl's or MAVProxy's)."""
     try:
-        conn = mavutil.mavlink_connection(str(path))
+        # The sequential reader: pymavlink's mmap reader (mavlink_connection's choice for a
+        # .tlog) indexes the whole file first and raises on some garbled frames.
+        conn = mavutil.mavlogfile(str(path))
     except Exception as exc:                   # pymavlink's own errors have no common base
         raise ValueError(describe(str(path), "not a readable tlog", f"{type(exc).__name__}: "
                                   f"{short_repr(str(exc))}", "a MAVLink telemetry log")) from None

@@ -498,7 +498,7 @@ def write_tlog(path: Path, seconds=2.0, rate=30.0) -> Path:
     return path
 
 
-@pytest.mark.parametrize("content", [b"", b"1234567", os.urandom(4096),
+@pytest.mark.parametrize("content", [b"", b"1234567", np.random.default_rng(4096).bytes(4096),
                                      b"\xfe" * 300, "truncated"])
 def test_replay_of_a_log_without_a_flight_exits_2(tmp_path, capsys, paper_ts_art, content):
     log = tmp_path / "flight.tlog"
