@@ -287,7 +287,7 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
     prefix = f"{art.name}_"
     return {
         "name": art.name, "hash": art.hash, "osqp_version": osqp.__version__,
-        "prefix": prefix, "PREFIX": prefix.upper(),
+        "prefix": prefix, "PREFIX": prefix.upper(), "signals": art.signals,
         "qp_info_fields": _struct_fields(QP_INFO_FIELDS, prefix),
         "info_fields": _struct_fields(INFO_FIELDS, prefix), "init_codes": INIT_CODES,
         "backend_header": BACKEND_HEADERS[opts.backend],
