@@ -51,10 +51,52 @@ codegen: setup
 	$(BIN)/apc codegen designs/paper_example.toml --out generated/paper_example
 	$(BIN)/apc codegen designs/drone.toml --out generated/drone
 
-# Timing evidence: per-module histogram of the drone's generated C and the peers (JSON + PNG).
+# Timing evidence into build/bench/<run>/ (bench.json, histogram.png; link-bench.json), then
+# docs/benchmarks.md from that JSON alone (python -m apc_codegen.bench.markdown): the drone's C
+# with DAQP (10^4 steps; the peer solvers on 2000, 10^4 would take them minutes), with OSQP, the
+# paper example with DAQP, both designs on the Cortex-M4F under QEMU (only when
+# arm-none-eabi-gcc and qemu-system-arm are installed) and the bridge's loop under a datagram
+# flood. The other backend and the targets are generated from the design artifacts of
+# generated/ into build/bench/src/. About 10 minutes; run it on an idle machine.
+BENCH     := build/bench
+HAVE_ARM  := $(and $(shell command -v arm-none-eabi-gcc),$(shell command -v qemu-system-arm))
+B_DAQP    = $(BIN)/apc bench generated/drone --steps 10000 --out $(BENCH)/drone-daqp
+B_PEERS   = $(BIN)/apc bench generated/drone --steps 2000 --peers --out $(BENCH)/drone-peers
+B_OSQP_C  = $(BIN)/apc codegen generated/drone --backend osqp --out $(BENCH)/src/drone-osqp
+B_OSQP    = $(BIN)/apc bench $(BENCH)/src/drone-osqp --steps 10000 --out $(BENCH)/drone-osqp
+B_PAPER   = $(BIN)/apc bench generated/paper_example --steps 10000 --out $(BENCH)/paper_example-daqp
+B_M4F_C   = $(BIN)/apc codegen generated/drone --target cortex-m4f --out $(BENCH)/src/drone-m4f
+B_M4F     = $(BIN)/apc bench $(BENCH)/src/drone-m4f --steps 2000 --out $(BENCH)/drone-m4f
+B_PM4F_C  = $(BIN)/apc codegen generated/paper_example --target cortex-m4f \
+            --out $(BENCH)/src/paper_example-m4f
+B_PM4F    = $(BIN)/apc bench $(BENCH)/src/paper_example-m4f --steps 2000 \
+            --out $(BENCH)/paper_example-m4f
+B_LINK    = $(BIN)/python -m firmware_bridge.link_bench --design generated/drone --out $(BENCH)/link
+B_RUNS    = B_DAQP B_PEERS B_OSQP_C B_OSQP B_PAPER \
+            $(if $(HAVE_ARM),B_M4F_C B_M4F B_PM4F_C B_PM4F) B_LINK
+B_DIRS    = drone-daqp drone-peers drone-osqp paper_example-daqp \
+            $(if $(HAVE_ARM),drone-m4f paper_example-m4f) link
+B_FIGURES = drone-daqp drone-osqp $(if $(HAVE_ARM),drone-m4f)
+
 bench: codegen
-	$(BIN)/apc bench generated/drone --steps 10000 --peers --out build/bench
-	$(BIN)/python -m firmware_bridge.link_bench --design generated/drone --out build/link-bench
+	$(B_DAQP)
+	$(B_PEERS)
+	$(B_OSQP_C)
+	$(B_OSQP)
+	$(B_PAPER)
+ifneq ($(HAVE_ARM),)
+	$(B_M4F_C)
+	$(B_M4F)
+	$(B_PM4F_C)
+	$(B_PM4F)
+else
+	@echo "make bench: no arm-none-eabi-gcc or qemu-system-arm, the Cortex-M4F runs are skipped"
+endif
+	$(B_LINK)
+	$(BIN)/python -m apc_codegen.bench.markdown $(addprefix $(BENCH)/,$(B_DIRS)) \
+	    --out docs/benchmarks.md --command 'make codegen' \
+	    $(foreach v,$(B_RUNS),--command '$(strip $($(v)))') \
+	    $(addprefix --figure $(BENCH)/,$(B_FIGURES))
 
 # ruff first (the lint rules are in pyproject.toml). pytest exits 5 when it collected nothing;
 # that must fail, and it does (non-zero).
@@ -69,7 +111,8 @@ help:
 	@echo "               the PX4 tests skip without ../shared/px4-sitl or \$$APC_PX4_SITL)"
 	@echo "make design    certify both reference designs into build/"
 	@echo "make codegen   generate and build both controllers into generated/"
-	@echo "make bench     time the drone's generated C against the peer solvers (build/bench)"
+	@echo "make bench     time the generated C (host, peers, Cortex-M4F) and the bridge under a"
+	@echo "               flood into build/bench/, write docs/benchmarks.md (about 10 minutes)"
 	@echo "make sitl      fly against a running PX4 SITL (docs/sitl.md) into build/sitl/"
 	@echo "               MISSION=$(MISSION) (hover, wind-test, bungee-test or a file)"
 	@echo "               SCALE=$(SCALE) (factor on every hold)  SITL_ARGS= (more apc bridge options)"
