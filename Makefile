@@ -103,7 +103,7 @@ endif
 # In a loopback-only network namespace where the machine allows it (tests/isolated.sh).
 test: setup
 	$(BIN)/ruff check .
-	sh tests/isolated.sh $(BIN)/python -m pytest -q
+	sh tests/isolated.sh $(BIN)/python -m pytest -q --durations=25
 
 help:
 	@echo "make demo      venv, certify the drone design, generate its C, fly the mocked vehicle"

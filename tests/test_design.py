@@ -130,7 +130,13 @@ def test_artifact_is_byte_identical_and_hash_checked(paper_spec, tmp_path):
 
 
 @pytest.mark.parametrize("name", ["paper_example", "drone"])
-def test_cli_json_summary(name, capsys):
+def test_cli_json_summary(name, capsys, monkeypatch, request):
+    """``apc design --json``; the drone's certification is the session's (the same
+    ``pipeline.certify`` of the same file), so the suite computes it once."""
+    if name == "drone":
+        import apc_codegen.cli as cli_module
+        drone = request.getfixturevalue("drone_design")
+        monkeypatch.setattr(cli_module, "certify", lambda spec: drone)
     assert main(["design", str(DESIGNS / f"{name}.toml"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("design", "seconds", "P", "K_bar", "rho", "assumption7", "assumption17",
