@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -72,22 +72,27 @@ def load_design(path: str | Path) -> dict:
     return body
 
 
+def _set(space: str):
+    """A field of :class:`DesignSets` living in ``space``: "x", "u", "d" or "theta"."""
+    return field(metadata={"space": space})
+
+
 @dataclass(frozen=True, eq=False)
 class DesignSets:
     """Every set of a design, by its name in the paper (Sections 2.2, 3.2, 3.3; eq. numbers in
     :mod:`apc_codegen.design.sets`). Iterating gives the names, :meth:`items` the pairs."""
 
-    D_L: Polytope       #: estimation-error set of the DOB (after eq. 5)
-    D_s: Polytope       #: steady disturbance set, the range of d_f⁰ (7)
-    W_L: Polytope       #: disturbance set of the tube dynamics
-    S_K: Polytope       #: the tube: an RPI set of A_K under W_L
-    K_S_K: Polytope     #: K S_K, what the tube costs the input
-    X_bar: Polytope     #: X ⊖ S_K (16)
-    U_bar: Polytope     #: U ⊖ K S_K (16)
-    Theta: Polytope     #: invariant set for tracking in (x, x_s, u_s)
-    X_s: Polytope       #: λ X̄, the steady states
-    U_s: Polytope       #: λ Ū, the steady inputs
-    X_f0: Polytope      #: the terminal set for x_s = 0, u_s = 0
+    D_L: Polytope = _set("d")       #: estimation-error set of the DOB (after eq. 5)
+    D_s: Polytope = _set("d")       #: steady disturbance set, the range of d_f⁰ (7)
+    W_L: Polytope = _set("x")       #: disturbance set of the tube dynamics
+    S_K: Polytope = _set("x")       #: the tube: an RPI set of A_K under W_L
+    K_S_K: Polytope = _set("u")     #: K S_K, what the tube costs the input
+    X_bar: Polytope = _set("x")     #: X ⊖ S_K (16)
+    U_bar: Polytope = _set("u")     #: U ⊖ K S_K (16)
+    Theta: Polytope = _set("theta")  #: invariant set for tracking in (x, x_s, u_s)
+    X_s: Polytope = _set("x")       #: λ X̄, the steady states
+    U_s: Polytope = _set("u")       #: λ Ū, the steady inputs
+    X_f0: Polytope = _set("x")      #: the terminal set for x_s = 0, u_s = 0
 
     def __iter__(self):
         return (f.name for f in fields(self))
@@ -100,16 +105,15 @@ class DesignSets:
 
     @classmethod
     def from_dict(cls, body: dict) -> "DesignSets":
-        return cls(**{name: Polytope.from_dict(body[name]) for name in _SET_DIMS})
+        return cls(**{f.name: Polytope.from_dict(body[f.name]) for f in fields(cls)})
+
+    @staticmethod
+    def dims(n: int, m: int, nd: int) -> dict:
+        """Each set's dimension for a design of these dimensions."""
+        size = {"x": n, "u": m, "d": nd, "theta": 2 * n + m}
+        return {f.name: size[f.metadata["space"]] for f in fields(DesignSets)}
 
 
-#: The dimension of each set as a function of (n, m, n_d), for the artifact's checks.
-_SET_DIMS = {
-    "D_L": lambda n, m, nd: nd, "D_s": lambda n, m, nd: nd, "W_L": lambda n, m, nd: n,
-    "S_K": lambda n, m, nd: n, "K_S_K": lambda n, m, nd: m, "X_bar": lambda n, m, nd: n,
-    "U_bar": lambda n, m, nd: m, "Theta": lambda n, m, nd: 2 * n + m,
-    "X_s": lambda n, m, nd: n, "U_s": lambda n, m, nd: m, "X_f0": lambda n, m, nd: n,
-}
 _RESERVED = ("name", "description", "model", "constraints", "weights", "gains", "horizon", "sets",
              "qp", "signals")
 
@@ -153,8 +157,7 @@ def validate_artifact(body: dict, source: str) -> None:
         if isinstance(got, bool) or got != want:
             r.fail(f"dims.{key}", f"does not match the matrices (got {short_repr(got)}, "
                    f"want {want})")
-    for name, dim_of in _SET_DIMS.items():
-        dim = dim_of(spec.n, spec.m, spec.nd)
+    for name, dim in DesignSets.dims(spec.n, spec.m, spec.nd).items():
         val = r.get(f"sets.{name}")
         if not isinstance(val, dict) or set(val) != {"A", "b"}:
             r.fail(f"sets.{name}", f"expected an object {{A, b}} (got {short_repr(val)})")
