@@ -19,11 +19,11 @@ import sys
 import time
 from pathlib import Path
 
+from apc_codegen.qp.controller import MODULE_LABELS
+
 __all__ = ["load_result", "render", "fmt_us", "fmt_count", "machine_line", "figure_name",
            "main"]
 
-_MODULES = {"observer": "observer (DOB + P_d)", "reference": "reference (P_r)",
-            "controller": "controller (P_N + eq. 12)", "step": "whole step"}
 
 
 def load_result(folder: str | Path) -> dict:
@@ -78,6 +78,13 @@ def _yes(v) -> str:
     return "yes" if v else "**no**"
 
 
+def _iterations(st: dict) -> str:
+    """A module's iterations ``p50 / p99 / max`` ("—" for the whole step)."""
+    if st.get("iters_p50") is None:
+        return "—"
+    return " / ".join(fmt_count(st[f"iters_{q}"]) for q in ("p50", "p99", "max"))
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in rows]
@@ -129,12 +136,10 @@ def _host(result: dict, figure: str | None) -> list[str]:
     out = [f"{d['steps']:,} steps of the recorded closed loop, each figure the median over "
            f"{d['repeats_timed']} timed replays (after one warm-up), times in µs.", ""]
     rows = []
-    for key, label in _MODULES.items():
+    for key, label in MODULE_LABELS.items():
         st = mods[key]
-        its = ("—" if st.get("iters_p50") is None else
-               " / ".join(fmt_count(st[f"iters_{q}"]) for q in ("p50", "p99", "max")))
         rows.append([label, fmt_us(st["p50_us"]), fmt_us(st["p99_us"]), fmt_us(st["max_us"]),
-                     its, fmt_count(st["unsolved"])])
+                     _iterations(st), fmt_count(st["unsolved"])])
     out += _table(["module", "p50", "p99", "max", "iterations p50 / p99 / max",
                    "unsolved (step: fallbacks)"], rows)
     ctrl = mods["controller"]
@@ -170,12 +175,10 @@ def _target(result: dict, figure: str | None) -> list[str]:
            f"(`-icount shift={d['qemu']['icount_shift']}`); µs at {mhz:g} MHz with CPI "
            f"{d['cpi_assumed']:g} assumed.", ""]
     rows = []
-    for key, label in _MODULES.items():
+    for key, label in MODULE_LABELS.items():
         st = d["modules"][key]
-        its = ("—" if st.get("iters_p50") is None else
-               " / ".join(fmt_count(st[f"iters_{q}"]) for q in ("p50", "p99", "max")))
         rows.append([label] + [fmt_count(st[f"instructions_{q}"]) for q in ("p50", "p99", "max")]
-                    + [fmt_us(st["max_us"]), its, fmt_count(st["unsolved"]),
+                    + [fmt_us(st["max_us"]), _iterations(st), fmt_count(st["unsolved"]),
                        fmt_count(st.get("capped"))])
     out += _table(["module", "instructions p50", "p99", "max", "max µs",
                    "iterations p50 / p99 / max", "unsolved (step: fallbacks)", "capped"], rows)

@@ -101,6 +101,9 @@ def _observer_step(art: Artifact, z: np.ndarray, x: np.ndarray, u: np.ndarray) -
 #: The timed modules of one step (paper Fig. 15): observer = DOB + P_d, reference = P_r,
 #: controller = P_N + the control law (12), step = all of it.
 MODULES = ("observer", "reference", "controller", "step")
+#: How reports and figures name them.
+MODULE_LABELS = {"observer": "observer (DOB + P_d)", "reference": "reference (P_r)",
+                 "controller": "controller (P_N + eq. 12)", "step": "whole step"}
 
 
 @dataclass(frozen=True, eq=False)
