@@ -190,6 +190,7 @@ class GeneratedController:
         if ctypes.sizeof(self.Info) != self.fn("apc_info_size")():
             raise UsageError(f"{lib_path} is a stale build (its apc_info_t differs from this "
                              "apc's): regenerate it with `apc codegen`")
+        self._step = self.fn("apc_step")      # looked up once: step() runs at 30 Hz
         self._init(lib_path, z0)
 
     def fn(self, name: str, restype=ctypes.c_int):
@@ -240,8 +241,8 @@ class GeneratedController:
         """
         u = (self.real * self.nu)()
         info = self.Info()
-        rc = self.fn("apc_step")(self._workspace(), self._vec(x, self.nx),
-                                 self._vec(r, self.ny), u, ctypes.byref(info))
+        rc = self._step(self._workspace(), self._vec(x, self.nx), self._vec(r, self.ny), u,
+                        ctypes.byref(info))
         out = {"rc": rc}
         for name, kind, count, _ in INFO_FIELDS:
             value = getattr(info, name)
