@@ -98,5 +98,10 @@ def test_drone_float_accuracy(benched):
     # One step at a time the float controller is close to the double one; in closed loop a
     # single fallback step (A.1) puts the two trajectories apart, so the bound is checked over
     # the steps before the first fallback of either (bench_target reports both).
-    _, r = benched("drone")
+    folder, r = benched("drone")
     assert r["max_abs_du_vs_double_before_fallback"] <= 1e-2
+    # The footprint of a Crazyflie-class MCU: P_N solved as its two channels' blocks, the
+    # codegen-only H and A of the QPs out of flash, 16-bit indices.
+    assert r["flash_bytes"] <= 64 * 1024 and r["ram_bytes"] <= 16 * 1024
+    blocks = json.loads((folder / "target.json").read_text())["blocks"]
+    assert sorted(v for k, v in blocks.items() if k.startswith("pn")) == [[8, 44], [14, 103]]

@@ -140,3 +140,35 @@ def test_dropped_rows_of_the_drone_p_n_are_implied(drone_design):
         z_full = solve_with_qpsolvers(full, theta, "daqp")
         z_red = solve_with_qpsolvers(reduced, theta, "daqp")
         np.testing.assert_allclose(z_red, z_full, atol=1e-7)
+
+
+def _block_qp(qp: problems.ParametricQP, blk) -> problems.ParametricQP:
+    P, A = qp.P.tocsr()[blk.vars][:, blk.vars], qp.A.tocsr()[blk.rows][:, blk.vars]
+    return problems.ParametricQP(f"{qp.name}-block", sp.csc_matrix(P), sp.csc_matrix(A),
+                                 qp.q0[blk.vars], qp.Gq[blk.vars], qp.l0[blk.rows],
+                                 qp.Gl[blk.rows], qp.u0[blk.rows], qp.Gu[blk.rows])
+
+
+def test_the_drone_p_n_splits_into_its_channels_with_the_same_minimiser(drone_design, art):
+    """The embedded target solves P_N's independent blocks one by one (issue 16): on the drone
+    they are the lateral (14 variables) and the vertical channel (8); every variable and row is
+    in exactly one block, and the blocks' minimisers are the joint QP's. The paper example's
+    P_N and the small QPs do not split."""
+    from apc_codegen.qp.blocks import qp_blocks
+    drone = drone_design.artifact()
+    qp = problems.p_n(drone)
+    blocks = qp_blocks(qp)
+    assert sorted(len(b.vars) for b in blocks) == [8, 14]
+    for part, size in (("vars", qp.n_var), ("rows", qp.n_con)):
+        assert np.array_equal(np.sort(np.concatenate([getattr(b, part) for b in blocks])),
+                              np.arange(size))
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        theta = problems.typical_theta(drone, qp) * rng.uniform(-1, 1, qp.n_theta)
+        z = solve_with_qpsolvers(qp, theta, "daqp")
+        for blk in blocks:
+            sub = _block_qp(qp, blk)
+            np.testing.assert_allclose(solve_with_qpsolvers(sub, theta, "daqp"), z[blk.vars],
+                                       atol=1e-7)
+    assert len(qp_blocks(problems.p_n(art))) == 1
+    assert all(len(qp_blocks(f(drone))) == 1 for f in (problems.p_d, problems.p_r))

@@ -1,9 +1,10 @@
 """``apc bench`` of a target folder: QEMU runs of the harness, memory, instructions, accuracy.
 
-The trajectory is the host double build's closed loop on the linear model (as for the host
-bench, :mod:`apc_codegen.bench.host`); the harness replays it on QEMU with and without the
-iteration caps, and the same sources built for this machine replay it for the bit-identity
-check.
+The trajectory is the target build's own closed loop on the linear model (its sources built
+for this machine, beside the host double build on the same scenario as the host bench,
+:mod:`apc_codegen.bench.host`): the harness replays it on QEMU with and without the iteration
+caps, so every step on QEMU sees the state the target's controller brought the plant to, and
+the same sources built for this machine replay it for the bit-identity check.
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
         u_ref = ref.step(x_ref, sc.r[k]).u
         step = tgt.step(x_tgt, sc.r[k])
         u_tgt = step.u
-        rec["x"].append(x_ref.copy())
+        rec["x"].append(x_tgt.copy())
         rec["r"].append(np.array(sc.r[k], float))
         du = max(du, float(np.max(np.abs(u_tgt - u_ref))))
         v = max(0.0, float(np.max(art.X.A @ x_tgt - art.X.b)),
@@ -156,9 +157,10 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
                  seed: int = 1) -> dict:
     """Run a target folder's harness under QEMU; memory, instructions, identity, accuracy.
 
-    The trajectory is the host double build's closed loop on the linear model (as for the
-    host bench); the harness replays it on QEMU with the iteration caps and without them, and
-    ``host/replay`` (the same sources for this machine) replays it for the bit-identity check.
+    The trajectory is the target sources' own closed loop on the linear model (built for this
+    machine, beside the host double build); the harness replays it on QEMU with the iteration
+    caps and without them, and ``host/replay`` (the same sources for this machine) replays it
+    for the bit-identity check.
     ``max_abs_du_vs_double`` and ``violations`` come from the closed loop of the target's
     sources (built for the host: bit-identical to QEMU, which ``host_identical`` checks) beside
     the host double build.

@@ -307,9 +307,16 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
         "pn_Ap": "{" + ", ".join(map(str, A_csc.indptr)) + "}",
         "pn_Ai": "{" + ", ".join(map(str, A_csc.indices)) + "}",
         "pn_Ax": _c_array(A_csc.data), "pn_nnz": int(A_csc.nnz),
-        "pn_backoff": _c_array(problems.backoff_vector(problems.p_n(art), opts.backoff)),
+        "pn_backoff": _c_array(problems.backoff_vector(pn, opts.backoff)),
+        "index_type": _index_type(max(max(q.n_var, q.n_con, q.n_theta, q.A.nnz, q.Gq.size,
+                                          q.Gl.size, q.Gu.size) for q in qps.values())),
         **_input_set_context(sat),
     }
+
+
+def _index_type(largest: int) -> str:
+    """The C type of the sparse maps' indices: 16 bits where they fit (half the flash)."""
+    return "uint16_t" if largest < 2 ** 16 else "int32_t"
 
 
 def _struct_fields(fields, prefix: str) -> list[dict]:

@@ -26,6 +26,8 @@ import jinja2
 
 from apc_codegen.emit.binding import BuildError
 from apc_codegen.emit.codegen import (
+    PREFIXES,
+    QP_TITLES,
     CodegenOptions,
     build_qps,
     daqp_sources,
@@ -35,6 +37,7 @@ from apc_codegen.emit.codegen import (
     write_codegen_info,
 )
 from apc_codegen.errors import ToolchainError, UsageError
+from apc_codegen.qp.blocks import qp_blocks
 
 __all__ = ["Target", "TARGETS", "generate_target", "build_target", "is_target_folder",
            "toolchain", "iteration_caps", "make"]
@@ -121,18 +124,32 @@ def iteration_caps(qps, target: Target) -> list[int]:
     The static QPs P_d and P_r get n + m iterations each (more than an active set of these
     small projections ever needs); P_N gets what is left of the budget
     (``target.budget_us`` at ``target.clock_mhz``, CPI 1) after the fixed costs of
-    :data:`COST`.
+    :data:`COST`. Each block of a QP (:func:`~apc_codegen.qp.blocks.qp_blocks`) is solved with
+    its QP's cap, so the worst case is every block at the cap.
     """
     cost = COST[target.name]
     (a0, b0), (a, b) = cost["solve"], cost["iter"]
     small = [q.n_var + q.n_con for q in qps[:2]]
     left = target.budget_us * target.clock_mhz - cost["rest"]
+    per_iter = []
     for k, q in enumerate(qps):
-        nm = q.n_var * q.n_con
-        left -= a0 + b0 * nm + (small[k] * (a + b * nm) if k < 2 else 0.0)
-    pn = qps[2]
-    per_iter = COST["margin"] * (a + b * pn.n_var * pn.n_con)
-    return small + [max(1, int(left // per_iter))]
+        works = [blk.work for blk in qp_blocks(q)]
+        per_iter.append(sum(a + b * w for w in works))
+        left -= sum(a0 + b0 * w for w in works) + (small[k] * per_iter[k] if k < 2 else 0.0)
+    return small + [max(1, int(left // (COST["margin"] * per_iter[2])))]
+
+
+def _blocks_context(qps) -> tuple[list[dict], list[int]]:
+    """Every block of the QPs (in QP order) for the templates, and each QP's first block."""
+    blocks, first = [], [0]
+    for index, ((_, key), qp) in enumerate(zip(PREFIXES, qps)):
+        for i, blk in enumerate(qp_blocks(qp)):
+            blocks.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],
+                           "qp_index": index, "n": len(blk.vars), "m": len(blk.rows),
+                           "vars": "{" + ", ".join(map(str, blk.vars)) + "}",
+                           "rows": "{" + ", ".join(map(str, blk.rows)) + "}"})
+        first.append(len(blocks))
+    return blocks, first
 
 
 def generate_target(art, out_dir, target: str, **override) -> list[Path]:
@@ -170,6 +187,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
                "daqp_sources": DAQP_CORE, "daqp_features": (),
                "primal_tol": "(c_float)1e-6" if single else "1e-9",
                "caps": iteration_caps(qp_list, tgt)}
+    context["blocks"], context["block_first"] = _blocks_context(qp_list)
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True, keep_trailing_newline=True)
@@ -185,7 +203,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     # DAQP's setup (at codegen, in the target's precision) tells which of its features the
     # design reaches; only their sources are compiled in.
     render()
-    workspace = render_workspace(out)
+    workspace = render_workspace(out, context["PREFIX"])
     features = tuple(sorted(set(re.findall(r"/\* feature: (\w+) \*/", workspace.read_text()))))
     context["daqp_features"] = features
     context["daqp_sources"] = DAQP_CORE + tuple(FEATURE_SOURCES[f] for f in features)
@@ -204,6 +222,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     (out / "target.json").write_text(json.dumps(
         {"target": target, "float_type": opts.float_type, "clock_mhz": tgt.clock_mhz,
          "budget_us": tgt.budget_us, "iteration_caps": context["caps"],
+         "blocks": {b["key"]: [b["n"], b["m"]] for b in context["blocks"]},
          "daqp_features": list(features),
          "qemu_machine": tgt.qemu_machine, "icount_shift": tgt.icount_shift,
          "ticks_per_instruction": tgt.ticks_per_instruction}, indent=1) + "\n")
@@ -211,13 +230,18 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     return sorted(written)
 
 
-def render_workspace(out: Path) -> Path:
-    """Run daqp_render.c on the host (all of DAQP, in double) into apc_daqp_workspace.h."""
+def render_workspace(out: Path, prefix: str) -> Path:
+    """Run daqp_render.c on the host (all of DAQP, in double) into apc_daqp_workspace.h.
+
+    ``prefix`` is the folder's macro prefix: its ``<PREFIX>APC_SETUP_DATA`` compiles in H and A,
+    which only this setup reads (the target's flash holds the LDP it forms from them).
+    """
     csrc = daqp_sources()
     with tempfile.TemporaryDirectory() as tmp:
         exe = Path(tmp) / "daqp_render"
         # Double precision whatever the target's (see daqp_render.c).
-        cmd = ["cc", "-std=c99", "-O2", "-ffp-contract=off", f"-I{out}", f"-I{csrc / 'include'}",
+        cmd = ["cc", "-std=c99", "-O2", "-ffp-contract=off", f"-D{prefix}APC_SETUP_DATA",
+               f"-I{out}", f"-I{csrc / 'include'}",
                str(out / "daqp_render.c"), str(out / "apc_data.c"),
                *map(str, sorted((csrc / "src").glob("*.c"))), "-lm", "-o", str(exe)]
         res = subprocess.run(cmd, capture_output=True, text=True)
