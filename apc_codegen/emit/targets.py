@@ -107,14 +107,17 @@ TARGETS = {
 }
 
 #: Cost of a DAQP solve in instructions, fitted to `apc bench` runs under QEMU (the drone
-#: design's three QPs, without caps): a QP of n variables and m rows costs about
-#: a0 + b0 n m (the update of the LDP's vectors and the check) plus a + b n m per iteration
-#: (the feasibility scan over the rows dominates); the rest of a step (observer, control law)
-#: costs about `rest`. These are averages; an iteration that removes constraints or refines
-#: costs more, so the caps count each iteration `margin` times (the worst capped steps under
-#: QEMU then stay within the budget).
-COST = {"cortex-m4f": {"solve": (2200.0, 18.1), "iter": (480.0, 5.1), "rest": 4000.0},
-        "cortex-m7": {"solve": (1600.0, 16.0), "iter": (510.0, 3.9), "rest": 4000.0},
+#: design's QPs): a QP (or block) of n variables and m rows costs about a0 + b0 n m (the update
+#: of the LDP's vectors and the check) plus up to a + b n m per iteration; the rest of a step
+#: (observer, control law) costs about `rest`. The iteration term is the *worst* one seen, not
+#: the average (5.1 n m on the M4F): an iteration that adds a row to a cold working set also
+#: updates the factorization, and a block that restarts from the empty set after a failed
+#: solve (templates/target/backend_daqp_static.c.j2) takes such iterations only; the drone's
+#: lateral block (14 x 103) took up to 17.1 k instructions per iteration. The caps count each
+#: iteration `margin` times on top (the worst capped steps under QEMU then stay within the
+#: budget).
+COST = {"cortex-m4f": {"solve": (2200.0, 18.1), "iter": (480.0, 10.0), "rest": 4000.0},
+        "cortex-m7": {"solve": (1600.0, 16.0), "iter": (510.0, 7.7), "rest": 4000.0},
         "margin": 1.25}
 
 
@@ -124,8 +127,9 @@ def iteration_caps(qps, target: Target) -> list[int]:
     The static QPs P_d and P_r get n + m iterations each (more than an active set of these
     small projections ever needs); P_N gets what is left of the budget
     (``target.budget_us`` at ``target.clock_mhz``, CPI 1) after the fixed costs of
-    :data:`COST`. Each block of a QP (:func:`~apc_codegen.qp.blocks.qp_blocks`) is solved with
-    its QP's cap, so the worst case is every block at the cap.
+    :data:`COST`. The blocks of a QP (:func:`~apc_codegen.qp.blocks.qp_blocks`) share its cap,
+    so a capped solve costs every block's fixed part and at most the cap's iterations of its
+    most expensive block.
     """
     cost = COST[target.name]
     (a0, b0), (a, b) = cost["solve"], cost["iter"]
@@ -134,7 +138,7 @@ def iteration_caps(qps, target: Target) -> list[int]:
     per_iter = []
     for k, q in enumerate(qps):
         works = [blk.work for blk in qp_blocks(q)]
-        per_iter.append(sum(a + b * w for w in works))
+        per_iter.append(max(a + b * w for w in works))
         left -= sum(a0 + b0 * w for w in works) + (small[k] * per_iter[k] if k < 2 else 0.0)
     return small + [max(1, int(left // (COST["margin"] * per_iter[2])))]
 
