@@ -154,17 +154,53 @@ def test_find_channels_keeps_a_coupled_system_whole(paper_spec, paper_design):
 
 def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(paper_design):
     """Issue 15: S_K's excess over Raković's outer approximation, the largest over 2000+
-    directions, is reported; along (1, -1), which the template misses, it is larger than any
-    template row shows (support by HiGHS LPs, independent of the vertices used inside)."""
-    from apc_codegen.design.invariance import rakovic_support
+    directions, is reported, and the refined template keeps it below 3 % in every direction:
+    along (1, -1), which the plain template missed by 22 %, and on a dense independent
+    sample of 20000 directions (support by HiGHS LPs along (1, -1), independent of the
+    vertices used inside)."""
+    from apc_codegen.design.invariance import EXCESS_TARGET, rakovic_support, sample_directions
     d, spec = paper_design, paper_design.spec
+    A_K = spec.A + spec.B @ spec.K
     s_k = d.summary()["sets"]["S_K"]
     along_rows = d.info["excess_over_rakovic"]["S_K"][0] - 1.0
     assert s_k["excess_max"] >= along_rows - 1e-9
+    assert s_k["excess_max"] <= EXCESS_TARGET
     c = np.array([[1.0, -1.0]]) / np.sqrt(2.0)
-    h_r, _ = rakovic_support(spec.A + spec.B @ spec.K, d.sets.W_L, c)
+    h_r, _ = rakovic_support(A_K, d.sets.W_L, c)
     gap = float(d.sets.S_K.support_lp(c)[0] / h_r[0] - 1.0)
-    assert along_rows + 0.05 < gap <= s_k["excess_max"] + 1e-6   # (the diagonal is sampled)
+    assert gap <= s_k["excess_max"] + 1e-6     # (the diagonal is sampled)
+    D = sample_directions(2, 20000, seed=7)
+    h_R, _ = rakovic_support(A_K, d.sets.W_L, D)
+    assert float(np.max(d.sets.S_K.support(D) / h_R)) - 1.0 <= EXCESS_TARGET
+    # The template fixed point is at most the Raković sum nowhere: S_K contains the mRPI set.
+    assert float(np.min(d.sets.S_K.support(D) / h_R)) >= 1.0 - 1e-3 - 1e-9
+
+
+def test_the_drone_tube_is_tight_along_k_and_within_its_facet_budget(drone_design):
+    """Issue 15 on the drone: each channel's S_K has at most 8 facets more than the plain
+    template's set (102 lateral, 20 vertical); the vertical one is within 3 % of Raković's
+    outer approximation in every sampled direction. The lateral 5-D channel is not (about
+    67 %: 110 facets cannot follow that set in 5-D), but the images K A_K^i in its template
+    make the support along K, which sets Ū_y, follow Raković's sum to about 5 %."""
+    from apc_codegen.design.invariance import EXCESS_TARGET, rakovic_support
+    d, spec = drone_design, drone_design.spec
+    lateral, vertical = d.summary()["sets"]["S_K"]["excess_max_per_channel"]
+    assert vertical <= EXCESS_TARGET
+    assert lateral < 0.8
+    for ch, plain in zip(d.channels, (102, 20)):
+        x = list(ch.states)
+        S = d.sets.S_K.A[:, x]
+        assert np.sum(np.linalg.norm(S, axis=1) > 0.5) <= plain + 8
+    y = list(d.channels[0].states)
+    A_K = (spec.A + spec.B @ spec.K)[np.ix_(y, y)]
+    K = spec.K[np.ix_([0], y)]
+    W = d.sets.W_L
+    rows = np.abs(W.A[:, y]).sum(axis=1) > 0.5
+    from apc_codegen.design.polytope import Polytope
+    W_y = Polytope(W.A[np.ix_(rows, y)], W.b[rows])
+    h_r, _ = rakovic_support(A_K, W_y, np.vstack([K, -K]))
+    h_s = d.sets.K_S_K.support(np.array([[1.0, 0.0], [-1.0, 0.0]]))
+    assert np.all(h_s <= 1.06 * h_r)
 
 
 def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
