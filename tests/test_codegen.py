@@ -207,7 +207,7 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     if backend == "daqp":
         assert errors.max() <= 1e-6, errors.max()
     else:
-        # With the attitude loop in the lateral channel (22 variables, 147 rows) OSQP's
+        # With the attitude loop in the lateral channel (22 variables, 152 rows) OSQP's
         # chunked polish verifies on about half the steps (98 % on the 2-D channels before).
         assert polished.mean() >= 0.4, polished.mean()
         assert np.median(errors[polished]) <= 1e-6, np.median(errors[polished])

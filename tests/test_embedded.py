@@ -12,8 +12,10 @@ import subprocess
 import pytest
 
 from apc_codegen.bench.target import bench_target
+from apc_codegen.design.artifact import load_artifact
 from apc_codegen.emit import generate
 from apc_codegen.emit.targets import TARGETS, build_target, toolchain
+from apc_codegen.qp import problems
 
 pytestmark = pytest.mark.skipif(
     toolchain() is None, reason="arm-none-eabi-gcc / qemu-system-arm not installed (apt-get "
@@ -104,4 +106,6 @@ def test_drone_float_accuracy(benched):
     # codegen-only H and A of the QPs out of flash, 16-bit indices.
     assert r["flash_bytes"] <= 64 * 1024 and r["ram_bytes"] <= 16 * 1024
     blocks = json.loads((folder / "target.json").read_text())["blocks"]
-    assert sorted(v for k, v in blocks.items() if k.startswith("pn")) == [[8, 44], [14, 103]]
+    pn = sorted(v for k, v in blocks.items() if k.startswith("pn"))
+    assert [n for n, _ in pn] == [8, 14]            # the vertical and the lateral channel
+    assert sum(m for _, m in pn) == problems.p_n(load_artifact(folder)).n_con
