@@ -105,6 +105,8 @@ def test_drone_float_accuracy(benched):
     # The footprint of a Crazyflie-class MCU: P_N solved as its two channels' blocks, the
     # codegen-only H and A of the QPs out of flash, 16-bit indices.
     assert r["flash_bytes"] <= 64 * 1024 and r["ram_bytes"] <= 16 * 1024
+    # The caps hold the 2 ms budget on the steps that reach them (the cost model's worst case).
+    assert r["modules"]["step"]["instructions_max"] <= r["budget_instructions"]
     blocks = json.loads((folder / "target.json").read_text())["blocks"]
     pn = sorted(v for k, v in blocks.items() if k.startswith("pn"))
     assert [n for n, _ in pn] == [8, 14]            # the vertical and the lateral channel
