@@ -121,13 +121,14 @@ COST = {"cortex-m4f": {"solve": (2200.0, 18.1), "iter": (480.0, 10.0), "rest": 4
         "margin": 1.25}
 
 
-def iteration_caps(qps, target: Target) -> list[int]:
+def iteration_caps(qps, blocks, target: Target) -> list[int]:
     """Per QP the largest iteration count that keeps a step within the target's budget.
 
     The static QPs P_d and P_r get n + m iterations each (more than an active set of these
     small projections ever needs); P_N gets what is left of the budget
     (``target.budget_us`` at ``target.clock_mhz``, CPI 1) after the fixed costs of
-    :data:`COST`. The blocks of a QP (:func:`~apc_codegen.qp.blocks.qp_blocks`) share its cap,
+    :data:`COST`. ``blocks`` are each QP's blocks (:func:`~apc_codegen.qp.blocks.qp_blocks`),
+    which share its cap,
     so a capped solve costs every block's fixed part and at most the cap's iterations of its
     most expensive block.
     """
@@ -137,23 +138,23 @@ def iteration_caps(qps, target: Target) -> list[int]:
     left = target.budget_us * target.clock_mhz - cost["rest"]
     per_iter = []
     for k, q in enumerate(qps):
-        works = [blk.work for blk in qp_blocks(q)]
+        works = [blk.work for blk in blocks[k]]
         per_iter.append(max(a + b * w for w in works))
         left -= sum(a0 + b0 * w for w in works) + (small[k] * per_iter[k] if k < 2 else 0.0)
     return small + [max(1, int(left // (COST["margin"] * per_iter[2])))]
 
 
-def _blocks_context(qps) -> tuple[list[dict], list[int]]:
+def _blocks_context(blocks) -> tuple[list[dict], list[int]]:
     """Every block of the QPs (in QP order) for the templates, and each QP's first block."""
-    blocks, first = [], [0]
-    for index, ((_, key), qp) in enumerate(zip(PREFIXES, qps)):
-        for i, blk in enumerate(qp_blocks(qp)):
-            blocks.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],
+    out, first = [], [0]
+    for index, ((_, key), parts) in enumerate(zip(PREFIXES, blocks)):
+        for i, blk in enumerate(parts):
+            out.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],
                            "qp_index": index, "n": len(blk.vars), "m": len(blk.rows),
                            "vars": "{" + ", ".join(map(str, blk.vars)) + "}",
                            "rows": "{" + ", ".join(map(str, blk.rows)) + "}"})
-        first.append(len(blocks))
-    return blocks, first
+        first.append(len(out))
+    return out, first
 
 
 def generate_target(art, out_dir, target: str, **override) -> list[Path]:
@@ -180,6 +181,7 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     qps = build_qps(art, opts)
     single = opts.float_type == "float"
     qp_list = [qps[k] for k in ("p_d", "p_r", "p_n")]
+    blocks = [qp_blocks(q) for q in qp_list]
     context = {**template_context(art, qps, opts), "target": target,
                "backend_header": "target/backend_daqp_static.h.j2",
                "cpu_flags": tgt.cpu_flags, "qemu_machine": tgt.qemu_machine,
@@ -190,8 +192,8 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
                "ticks_per_instruction": tgt.ticks_per_instruction, "mcu": tgt.mcu,
                "daqp_sources": DAQP_CORE, "daqp_features": (),
                "primal_tol": "(c_float)1e-6" if single else "1e-9",
-               "caps": iteration_caps(qp_list, tgt)}
-    context["blocks"], context["block_first"] = _blocks_context(qp_list)
+               "caps": iteration_caps(qp_list, blocks, tgt)}
+    context["blocks"], context["block_first"] = _blocks_context(blocks)
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True, keep_trailing_newline=True)
