@@ -330,16 +330,21 @@ def _position_period_ms(client: Client, duration: float) -> float:
 
 def test_set_message_interval_changes_the_position_rate(fly):
     vehicle, client = fly(speed_factor=4.0)
+
+    def interval(us: float) -> None:
+        # A CI run once saw no ACK within 2 s (not reproduced): a longer bound, and the
+        # mock's counters (commands handled, handler errors) if it happens again.
+        ack = client.command(CMD_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, us,
+                             timeout=5.0)
+        assert ack is not None and ack.result == ACCEPTED, (ack, vehicle.stats)
+
     assert _position_period_ms(client, 0.4) == pytest.approx(33.3, abs=1.5)   # 30 Hz default
-    ack = client.command(CMD_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000)
-    assert ack.result == ACCEPTED
+    interval(100_000)
     assert _position_period_ms(client, 0.6) == pytest.approx(100.0, abs=1.5)  # 10 Hz
-    ack = client.command(CMD_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1)
-    assert ack.result == ACCEPTED
+    interval(-1)
     list(client.messages(0.05))                                             # drain
     assert client.wait("LOCAL_POSITION_NED", timeout=0.4) is None          # disabled
-    ack = client.command(CMD_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0)
-    assert ack.result == ACCEPTED
+    interval(0)
     assert _position_period_ms(client, 0.4) == pytest.approx(33.3, abs=1.5)   # default again
     assert client.command(CMD_INTERVAL, 99999, 1000).result == mavlink.MAV_RESULT_UNSUPPORTED
     assert client.command(CMD_INTERVAL, 30, -5).result == mavlink.MAV_RESULT_DENIED

@@ -292,9 +292,11 @@ def test_offboard_sequence_against_px4(hover, px4):
     assert any(armed) and not armed[-1], why
     assert {px4_main_mode(h.custom_mode) for h, a in zip(heartbeats, armed) if a} \
         == {OFFBOARD_MAIN_MODE}, why
+    # (The tlog may end before PX4's next EXTENDED_SYS_STATE after the disarm: PX4 accepts an
+    # unforced disarm only when its land detector says landed, and the fresh query below
+    # reads the landed state it reports afterwards.)
     landed = [m.landed_state for m in autopilot_messages(log, "EXTENDED_SYS_STATE")]
     assert mavlink.MAV_LANDED_STATE_IN_AIR in landed, why
-    assert landed[-1] == mavlink.MAV_LANDED_STATE_ON_GROUND, why
     # Asked afresh on the offboard link after the bridge has gone: still disarmed and on the
     # ground, and the boot parameter the launcher passed is set.
     assert px4.running, px4.log_tail()
