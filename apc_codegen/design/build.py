@@ -29,6 +29,7 @@ from apc_codegen.design.artifact import (
 from apc_codegen.design.config import DesignSpec
 from apc_codegen.design.gains import Gains, compute_gains
 from apc_codegen.design.invariance import excess_max, invariance_margin
+from apc_codegen.design.margins import hold_loop_margins
 from apc_codegen.design.polytope import LP_TOL, Polytope
 from apc_codegen.errors import (
     ApcError,
@@ -206,6 +207,7 @@ class Design:
                             "worst_vertex": a7.worst_vertex},
             "assumption17": g.assumption17,
             "sets": self._sets_summary(),
+            "hold_loop": [m.to_dict() for m in hold_loop_margins(self.artifact())],
             "verified": self.verified,
             "failures": self.failures,
         }

@@ -15,6 +15,7 @@ from matplotlib.colors import to_rgba
 from matplotlib.patches import Polygon
 
 from apc_codegen.design.build import Channel, Design, restrict
+from apc_codegen.design.margins import hold_loop_margins
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.plots import pyplot as plt
 
@@ -64,7 +65,8 @@ def write_report(design: Design, out_dir: str | Path) -> Path:
     _control_tube(design, out / "control_tube.png")
     _steady_sets(design, out / "steady_sets.png")
     _assumption7_figure(design, out / "assumption7.png")
-    sections = [_header(design), _gains_table(design), _sets_table(design),
+    sections = [_header(design), _gains_table(design), _margins_table(design),
+                _sets_table(design),
                 _checks_table(design), _rpi_facts(design), _timing(design),
                 _matrices(design), _failures(design), _figures()]
     path = out / "report.md"
@@ -244,6 +246,27 @@ def _gains_table(d: Design) -> list[str]:
         f"{100 * a7.margin:+.2f} %, worst vertex {_vector(a7.worst_vertex)}, "
         f"{a7.vertices_checked} vertices) | ≥ 1 | {_verdict(a7.holds)} |",
     ]
+    return lines
+
+
+def _margins_table(d: Design) -> list[str]:
+    """The hold loop's margins per plant input (apc_codegen.design.margins; informative)."""
+    art = d.artifact()
+    timed = art.ts is not None
+    f_unit, t_unit, t_scale = ("Hz", "ms", 1e3) if timed else ("cycles/step", "steps", 1.0)
+    db = lambda v: f"{v:.1f} dB" if np.isfinite(v) else "none"  # noqa: E731
+    lines = ["## Margins of the hold loop", "",
+             "Where no constraint is active APC is linear (u = u_s + K (x - x_s), d̂ from the "
+             "observer); its loop broken at each plant input, with the predicted states run on "
+             "the commands. Informative: the certificate does not rest on it.", "",
+             f"| Input | Phase margin | at [{f_unit}] | Delay margin [{t_unit}] | Gain margin "
+             f"| Gain reduction margin | Peak sensitivity M_s | at [{f_unit}] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for m in hold_loop_margins(art):
+        lines.append(f"| {m.input} | {m.phase_margin_deg:.1f}° | {m.crossover_hz:.3g} | "
+                     f"{t_scale * m.delay_margin_s:.3g} | {db(m.gain_margin_db)} | "
+                     f"{db(m.gain_reduction_margin_db)} | {m.peak_sensitivity:.2f} | "
+                     f"{m.peak_hz:.3g} |")
     return lines
 
 
