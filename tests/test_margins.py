@@ -11,13 +11,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from apc_codegen.design.margins import hold_loop_margins, loop_gain, sample_time
+from apc_codegen.design.margins import (
+    closed_loop_matrix,
+    hold_loop_margins,
+    loop_gain,
+    sample_time,
+)
 from apc_codegen.qp.controller import ApcController
 
 
 def measured_loop_gain(art, j: int, f: float, amplitude: float, settle: int,
-                       periods: int) -> complex:
-    """-U_j / W_j at ``f`` [Hz at the design's sample time], W_j = u_j + δ the plant input."""
+                       periods: int, late: int = 0) -> complex:
+    """-U_j / W_j at ``f`` [Hz at the design's sample time], W_j = u_j + δ the plant input;
+    the measured states reach the controller ``late`` steps late."""
     ts = sample_time(art)
     vehicle = art.extra.get("vehicle", {})
     names = vehicle.get("states", art.signals.states)
@@ -27,8 +33,9 @@ def measured_loop_gain(art, j: int, f: float, amplitude: float, settle: int,
     per = 1.0 / (f * ts)
     steps = settle + int(round(periods * per))
     u_j, delta = np.zeros(steps), np.zeros(steps)
+    history = [x.copy()] * (late + 1)
     for k in range(steps):
-        seen = x.copy()
+        seen = history[0].copy()
         seen[pred] = x_pred[pred]
         u = ctrl.step(seen, np.zeros(art.p)).u
         assert not ctrl.fallbacks
@@ -36,6 +43,7 @@ def measured_loop_gain(art, j: int, f: float, amplitude: float, settle: int,
         delta[k] = amplitude * np.sin(2 * np.pi * f * ts * k)
         w[j] += delta[k]
         x = art.A @ x + art.B @ w                  # the plant gets u plus the probe
+        history = history[1:] + [x.copy()]
         x_pred = art.A @ x_pred + art.B @ u        # the prediction, the commands only
         u_j[k] = u[j]
     k = np.arange(settle, steps)
@@ -44,19 +52,22 @@ def measured_loop_gain(art, j: int, f: float, amplitude: float, settle: int,
     return -T / (1.0 + T)
 
 
-@pytest.mark.parametrize("design, j, f", [("drone", 0, 1.5), ("drone", 0, 0.3),
-                                          ("drone", 1, 2.0), ("paper", 0, 0.1),
-                                          ("paper", 1, 0.25)])
-def test_the_loop_gain_is_the_reference_controllers(design, j, f, request):
-    art = request.getfixturevalue(f"{design}_design").artifact()
+def predicted_states(art) -> list[int]:
     vehicle = art.extra.get("vehicle", {})
     names = vehicle.get("states", art.signals.states)
-    pred = [names.index(s) for s in vehicle.get("predicted", [])]
+    return [names.index(s) for s in vehicle.get("predicted", [])]
+
+
+@pytest.mark.parametrize("design, j, f, late", [("drone", 0, 1.5, 0), ("drone", 0, 0.3, 0),
+                                                ("drone", 1, 2.0, 0), ("drone", 0, 1.2, 1),
+                                                ("paper", 0, 0.1, 0), ("paper", 1, 0.25, 0)])
+def test_the_loop_gain_is_the_reference_controllers(design, j, f, late, request):
+    art = request.getfixturevalue(f"{design}_design").artifact()
     # The probe stays small: x - x_s inside S_K and u inside Ū, so no constraint is active.
     amplitude = 2e-3 if design == "drone" else 1e-2
-    measured = measured_loop_gain(art, j, f, amplitude, settle=300, periods=12)
-    analytic = loop_gain(art.A, art.B, art.Bd, art.C, art.K, art.L, pred, np.array([f]),
-                         sample_time(art), j)[0]
+    measured = measured_loop_gain(art, j, f, amplitude, settle=300, periods=12, late=late)
+    analytic = loop_gain(art.A, art.B, art.Bd, art.C, art.K, art.L, predicted_states(art),
+                         np.array([f]), sample_time(art), j, late=late)[0]
     assert abs(measured - analytic) <= 1e-6 * abs(analytic), (measured, analytic)
 
 
@@ -70,3 +81,17 @@ def test_the_drone_lateral_loop_is_the_sensitive_one(drone_design):
     # The roll loop, through the attitude lag, is the one that peaks (the wobble PX4 shows).
     assert lateral.peak_sensitivity > vertical.peak_sensitivity
     assert 0.5 < lateral.peak_hz < 3.0
+
+
+@pytest.mark.parametrize("design", ["drone", "paper"])
+def test_the_nominal_closed_loop_separates_into_k_and_the_observer(design, request):
+    """On the model itself the hold loop's modes are A + B K's and the observer's I - L B_d
+    (eq. 4's error dynamics), plus the predicted states' copy of the attitude modes."""
+    art = request.getfixturevalue(f"{design}_design").artifact()
+    pred = predicted_states(art)
+    modes = np.linalg.eigvals(closed_loop_matrix(art.A, art.B, art.Bd, art.C, art.K, art.L,
+                                                 pred))
+    for want in np.r_[np.linalg.eigvals(art.A + art.B @ art.K),
+                      np.linalg.eigvals(np.eye(art.nd) - art.L @ art.Bd)]:
+        assert np.min(np.abs(modes - want)) < 1e-6, (want, modes)
+    assert len(modes) == art.n + len(pred) + art.nd

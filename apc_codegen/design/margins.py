@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["LoopMargins", "loop_gain", "hold_loop_margins", "sample_time"]
+__all__ = ["LoopMargins", "loop_gain", "closed_loop_matrix", "hold_loop_margins", "sample_time"]
 
 #: Frequencies [Hz] of the margin search: log-spaced from FMIN_HZ to just below Nyquist.
 FMIN_HZ = 0.005
@@ -51,6 +51,9 @@ class LoopMargins:
     peak_sensitivity, peak_hz : float
         ``M_s = max |1 / (1 + L)|`` and where: disturbances and noise there are amplified
         M_s times (a loop with ``M_s <= 2`` keeps a disk margin of 6 dB).
+    late_peak_sensitivity, late_peak_hz : float
+        The same with the measured states one step late (``inf`` and ``nan``, None in JSON: the
+        loop is then unstable).
     """
 
     input: str
@@ -61,6 +64,8 @@ class LoopMargins:
     gain_reduction_margin_db: float
     peak_sensitivity: float
     peak_hz: float
+    late_peak_sensitivity: float
+    late_peak_hz: float
 
     def to_dict(self) -> dict:
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
@@ -75,7 +80,16 @@ def _steady_map(A, B, Bd, C) -> tuple[np.ndarray, np.ndarray]:
     return F[:n], F[n:]
 
 
-def loop_gain(A, B, Bd, C, K, L, predicted, freqs_hz, ts: float, j: int) -> np.ndarray:
+def _controller(A, B, Bd, C, K, L):
+    """The hold controller's matrices: ``u = G d̂ + K x``, DOB ``z+ = Az z + Bzx x + Bzu u``,
+    ``d̂ = z + L x`` (eq. 4; the reference drops out of the loop)."""
+    F_x, F_u = _steady_map(A, B, Bd, C)
+    Az = np.eye(Bd.shape[1]) - L @ Bd
+    return F_u - K @ F_x, Az, L - L @ A - L @ Bd @ L, -L @ B
+
+
+def loop_gain(A, B, Bd, C, K, L, predicted, freqs_hz, ts: float, j: int,
+              late: int = 0) -> np.ndarray:
     """The hold loop's gain ``L(e^{iωt_s})`` at plant input ``j`` (negative-feedback sign).
 
     Parameters
@@ -93,16 +107,14 @@ def loop_gain(A, B, Bd, C, K, L, predicted, freqs_hz, ts: float, j: int) -> np.n
         Sample time [s].
     j : int
         The input where the loop is broken.
+    late : int
+        Steps by which the measured states arrive late (0: as the model assumes).
     """
     n, m = B.shape
     nd = Bd.shape[1]
     pr = np.zeros(n, bool)
     pr[list(predicted)] = True
-    F_x, F_u = _steady_map(A, B, Bd, C)
-    G = F_u - K @ F_x                       # u = G d̂ + K x (the reference drops out)
-    Az = np.eye(nd) - L @ Bd                # DOB (4a): z+ = Az z + Bzx x + Bzu u, d̂ = z + L x
-    Bzx = L - L @ A - L @ Bd @ L
-    Bzu = -L @ B
+    G, Az, Bzx, Bzu = _controller(A, B, Bd, C, K, L)
     P_meas = np.diag((~pr).astype(float))
     P_pred = np.diag(pr.astype(float))
     open_j = np.eye(m)
@@ -111,17 +123,54 @@ def loop_gain(A, B, Bd, C, K, L, predicted, freqs_hz, ts: float, j: int) -> np.n
     for i, f in enumerate(freqs_hz):
         z = np.exp(2j * np.pi * f * ts)
         T = np.linalg.solve(z * np.eye(n) - A, B)            # x per plant input (or command)
+        Tm = P_meas @ T * z ** -late                           # ... as measured
         Zi = np.linalg.inv(z * np.eye(nd) - Az)
         Hx = G @ (Zi @ Bzx + L) + K                            # u = Hx x + Hu u
         Hu = G @ Zi @ Bzu
-        # x = P_meas T w + P_pred T u, w = open_j u + e_j w_j  =>  (I - Hu - Hx X_u) u = Hx X_w e_j
-        X_u = P_meas @ T @ open_j + P_pred @ T
-        u = np.linalg.solve(np.eye(m) - Hu - Hx @ X_u, Hx @ P_meas @ T[:, j])
+        # x = Tm w + P_pred T u, w = open_j u + e_j w_j  =>  (I - Hu - Hx X_u) u = Hx Tm e_j
+        X_u = Tm @ open_j + P_pred @ T
+        u = np.linalg.solve(np.eye(m) - Hu - Hx @ X_u, Hx @ Tm[:, j])
         out[i] = -u[j]
     return out
 
 
-def _margins(name: str, f: np.ndarray, Lw: np.ndarray) -> LoopMargins:
+def closed_loop_matrix(A, B, Bd, C, K, L, predicted, late: int = 0) -> np.ndarray:
+    """The hold loop's state matrix over (x, the predicted states, the DOB's z, ``late`` steps
+    of delay line for the measured states); the loop is stable iff its spectral radius < 1."""
+    n = A.shape[0]
+    nd = Bd.shape[1]
+    pr = np.zeros(n, bool)
+    pr[list(predicted)] = True
+    p = np.flatnonzero(pr)
+    G, Az, Bzx, Bzu = _controller(A, B, Bd, C, K, L)
+    iz, ib = n + len(p), n + len(p) + nd          # where z and the delay line start
+    N = ib + late * n
+    x_c = np.zeros((n, N))                        # what the controller sees
+    src = ib + (late - 1) * n if late else 0      # the measured states, `late` steps old
+    x_c[:, src:src + n] = np.diag((~pr).astype(float))
+    x_c[p, n:iz] = np.eye(len(p))
+    u = (G @ L + K) @ x_c                         # u = G d̂ + K x_c, d̂ = z + L x_c
+    u[:, iz:ib] += G
+    M = np.zeros((N, N))
+    M[:n, :n] = A
+    M[:n] += B @ u
+    M[n:iz, n:iz] = A[np.ix_(p, p)]
+    M[n:iz] += B[p] @ u
+    M[iz:ib, iz:ib] = Az
+    M[iz:ib] += Bzx @ x_c + Bzu @ u
+    for k in range(late):                         # x(k-1), ..., x(k-late)
+        r = ib + k * n
+        M[r:r + n, (r - n if k else 0):(r if k else n)] = np.eye(n)
+    return M
+
+
+def _peak(f: np.ndarray, Lw: np.ndarray) -> tuple[float, float]:
+    S = 1.0 / np.abs(1.0 + Lw)
+    k = int(np.argmax(S))
+    return float(S[k]), float(f[k])
+
+
+def _margins(name: str, f: np.ndarray, Lw: np.ndarray, late: tuple) -> LoopMargins:
     mag = np.abs(Lw)
     cross = np.nonzero((mag[:-1] >= 1.0) != (mag[1:] >= 1.0))[0]
     pm = [(180.0 - abs(np.degrees(np.angle(Lw[i]))), f[i]) for i in cross]
@@ -129,12 +178,10 @@ def _margins(name: str, f: np.ndarray, Lw: np.ndarray) -> LoopMargins:
     phase = np.nonzero((np.sign(Lw.imag[:-1]) != np.sign(Lw.imag[1:])) & (Lw.real[:-1] < 0))[0]
     up = [-20 * np.log10(mag[i]) for i in phase if mag[i] < 1.0]
     down = [-20 * np.log10(mag[i]) for i in phase if mag[i] > 1.0]
-    S = 1.0 / np.abs(1.0 + Lw)
-    k = int(np.argmax(S))
     worst = min(pm) if pm else (np.inf, np.inf)
     return LoopMargins(name, float(worst[1]), float(worst[0]), float(min(dm, default=np.inf)),
                        float(min(up, default=np.inf)), float(max(down, default=-np.inf)),
-                       float(S[k]), float(f[k]))
+                       *_peak(f, Lw), *late)
 
 
 def sample_time(art) -> float:
@@ -161,6 +208,10 @@ def hold_loop_margins(art) -> list[LoopMargins]:
     predicted = [names.index(s) for s in vehicle.get("predicted", [])]
     ts = sample_time(art)
     f = np.geomspace(FMIN_HZ * ts, 0.499, POINTS) / ts
-    return [_margins(name, f, loop_gain(art.A, art.B, art.Bd, art.C, art.K, art.L, predicted,
-                                        f, ts, j))
-            for j, name in enumerate(art.signals.inputs)]
+    model = (art.A, art.B, art.Bd, art.C, art.K, art.L, predicted)
+    late_stable = max(abs(np.linalg.eigvals(closed_loop_matrix(*model, late=1)))) < 1.0
+    out = []
+    for j, name in enumerate(art.signals.inputs):
+        late = _peak(f, loop_gain(*model, f, ts, j, late=1)) if late_stable else (np.inf, np.nan)
+        out.append(_margins(name, f, loop_gain(*model, f, ts, j), late))
+    return out

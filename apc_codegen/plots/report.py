@@ -255,18 +255,22 @@ def _margins_table(d: Design) -> list[str]:
     timed = art.ts is not None
     f_unit, t_unit, t_scale = ("Hz", "ms", 1e3) if timed else ("cycles/step", "steps", 1.0)
     db = lambda v: f"{v:.1f} dB" if np.isfinite(v) else "none"  # noqa: E731
+    late = lambda m: (f"{m.late_peak_sensitivity:.2f} | {m.late_peak_hz:.3g}"  # noqa: E731
+                      if np.isfinite(m.late_peak_sensitivity) else "unstable | —")
     lines = ["## Margins of the hold loop", "",
              "Where no constraint is active APC is linear (u = u_s + K (x - x_s), d̂ from the "
              "observer); its loop broken at each plant input, with the predicted states run on "
-             "the commands. Informative: the certificate does not rest on it.", "",
+             "the commands; and M_s once more with the measured states one step late (an "
+             "autopilot's extra lag). Informative: the certificate does not rest on it.", "",
              f"| Input | Phase margin | at [{f_unit}] | Delay margin [{t_unit}] | Gain margin "
-             f"| Gain reduction margin | Peak sensitivity M_s | at [{f_unit}] |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"| Gain reduction margin | Peak sensitivity M_s | at [{f_unit}] "
+             f"| M_s, state one step late | at [{f_unit}] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for m in hold_loop_margins(art):
         lines.append(f"| {m.input} | {m.phase_margin_deg:.1f}° | {m.crossover_hz:.3g} | "
                      f"{t_scale * m.delay_margin_s:.3g} | {db(m.gain_margin_db)} | "
                      f"{db(m.gain_reduction_margin_db)} | {m.peak_sensitivity:.2f} | "
-                     f"{m.peak_hz:.3g} |")
+                     f"{m.peak_hz:.3g} | {late(m)} |")
     return lines
 
 
