@@ -16,8 +16,11 @@ import traceback
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 from apc_codegen.design.build import Design
 from apc_codegen.design.config import load_design_file
+from apc_codegen.design.margins import hold_loop_margins
 from apc_codegen.errors import EXIT_CODES, ApcError, CertificationError, describe
 from apc_codegen.pipeline import certify, load_any_design
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
@@ -51,8 +54,13 @@ def print_design_table(d: Design, out=sys.stdout) -> None:
       f"[{_fmt_status(g.assumption17)}]\n")
     w(f"  {'Assumption 7':<14}-B_d D_s covered up to scale {a7.scale:.4f} "
       f"(margin {100 * a7.margin:+.1f} %, {a7.vertices_checked} vertices)  "
-      f"[{_fmt_status(a7.holds)}]\n\n")
-    w(f"  {'set':<11}{'dim':>4}{'facets':>8}  check\n")
+      f"[{_fmt_status(a7.holds)}]\n")
+    for m in hold_loop_margins(d.artifact()):
+        late = (f"{m.late_peak_sensitivity:.2f}" if np.isfinite(m.late_peak_sensitivity)
+                else "unstable")
+        w(f"  {'hold loop':<14}{m.input}: phase margin {m.phase_margin_deg:.1f}°, M_s "
+          f"{m.peak_sensitivity:.2f} ({late} with the state one step late)  [info]\n")
+    w(f"\n  {'set':<11}{'dim':>4}{'facets':>8}  check\n")
     status = d.set_status()
     for name, st in status.items():
         w(f"  {name:<11}{st['dim']:>4}{st['facets']:>8}  {_fmt_status(st['verified'])}\n")

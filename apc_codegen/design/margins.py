@@ -22,6 +22,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from apc_codegen.design.gains import steady_matrix
+
 __all__ = ["LoopMargins", "loop_gain", "closed_loop_matrix", "hold_loop_margins", "sample_time"]
 
 #: Frequencies [Hz] of the margin search: log-spaced from FMIN_HZ to just below Nyquist.
@@ -74,9 +76,9 @@ class LoopMargins:
 
 def _steady_map(A, B, Bd, C) -> tuple[np.ndarray, np.ndarray]:
     """``(F_x, F_u)``: ``x_s = F_x d``, ``u_s = F_u d`` at a fixed reference (eq. 14e)."""
-    n, m = B.shape
-    M = np.block([[A - np.eye(n), B], [C, np.zeros((C.shape[0], m))]])
-    F = np.linalg.solve(M, np.vstack([-Bd, np.zeros((C.shape[0], Bd.shape[1]))]))
+    n = A.shape[0]
+    F = np.linalg.solve(steady_matrix(A, B, C), np.vstack([-Bd, np.zeros((C.shape[0],
+                                                                          Bd.shape[1]))]))
     return F[:n], F[n:]
 
 
@@ -201,8 +203,12 @@ def hold_loop_margins(art) -> list[LoopMargins]:
     Returns
     -------
     list of LoopMargins
-        One per input, in input order.
+        One per input, in input order; none where Assumption 17 fails (no unique steady
+        state, so no hold controller to speak of).
     """
+    n, m, p = art.A.shape[0], art.B.shape[1], art.C.shape[0]
+    if p != m or np.linalg.matrix_rank(steady_matrix(art.A, art.B, art.C)) < n + m:
+        return []
     vehicle = art.extra.get("vehicle", {})
     names = vehicle.get("states", art.signals.states)
     predicted = [names.index(s) for s in vehicle.get("predicted", [])]

@@ -266,7 +266,10 @@ def _margins_table(d: Design) -> list[str]:
              f"| Gain reduction margin | Peak sensitivity M_s | at [{f_unit}] "
              f"| M_s, state one step late | at [{f_unit}] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for m in hold_loop_margins(art):
+    margins = hold_loop_margins(art)
+    if not margins:
+        return lines[:2] + ["None: Assumption 17 fails, so the steady state is not unique."]
+    for m in margins:
         lines.append(f"| {m.input} | {m.phase_margin_deg:.1f}° | {m.crossover_hz:.3g} | "
                      f"{t_scale * m.delay_margin_s:.3g} | {db(m.gain_margin_db)} | "
                      f"{db(m.gain_reduction_margin_db)} | {m.peak_sensitivity:.2f} | "
