@@ -52,7 +52,7 @@ class LoopMargins:
         integral action of the observer; negative).
     peak_sensitivity, peak_hz : float
         ``M_s = max |1 / (1 + L)|`` and where: disturbances and noise there are amplified
-        M_s times (a loop with ``M_s <= 2`` keeps a disk margin of 6 dB).
+        M_s times (``M_s <= 2`` guarantees a gain margin of 6 dB and a phase margin of 29°).
     late_peak_sensitivity, late_peak_hz : float
         The same with the measured states one step late (``inf`` and ``nan``, None in JSON: the
         loop is then unstable).
@@ -160,9 +160,11 @@ def closed_loop_matrix(A, B, Bd, C, K, L, predicted, late: int = 0) -> np.ndarra
     M[n:iz] += B[p] @ u
     M[iz:ib, iz:ib] = Az
     M[iz:ib] += Bzx @ x_c + Bzu @ u
-    for k in range(late):                         # x(k-1), ..., x(k-late)
+    if late:
+        M[ib:ib + n, :n] = np.eye(n)              # the line holds x(k-1), ..., x(k-late)
+    for k in range(1, late):
         r = ib + k * n
-        M[r:r + n, (r - n if k else 0):(r if k else n)] = np.eye(n)
+        M[r:r + n, r - n:r] = np.eye(n)
     return M
 
 
@@ -197,8 +199,8 @@ def hold_loop_margins(art) -> list[LoopMargins]:
 
     Parameters
     ----------
-    art : Artifact or DesignSpec
-        Anything with A, B, Bd, C, K, L, ts, extra and signals like a design artifact.
+    art : Artifact
+        The design (its model, K, L, t_s, signal names and ``[vehicle] predicted``).
 
     Returns
     -------
