@@ -16,11 +16,8 @@ import traceback
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 from apc_codegen.design.build import Design
 from apc_codegen.design.config import load_design_file
-from apc_codegen.design.margins import hold_loop_margins
 from apc_codegen.errors import EXIT_CODES, ApcError, CertificationError, describe
 from apc_codegen.pipeline import certify, load_any_design
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
@@ -55,9 +52,8 @@ def print_design_table(d: Design, out=sys.stdout) -> None:
     w(f"  {'Assumption 7':<14}-B_d D_s covered up to scale {a7.scale:.4f} "
       f"(margin {100 * a7.margin:+.1f} %, {a7.vertices_checked} vertices)  "
       f"[{_fmt_status(a7.holds)}]\n")
-    for m in hold_loop_margins(d.artifact()):
-        late = (f"{m.late_peak_sensitivity:.2f}" if np.isfinite(m.late_peak_sensitivity)
-                else "unstable")
+    for m in d.hold_loop:
+        late = f"{m.late_peak_sensitivity:.2f}" if m.late_stable else "unstable"
         w(f"  {'hold loop':<14}{m.input}: phase margin {m.phase_margin_deg:.1f}°, M_s "
           f"{m.peak_sensitivity:.2f} ({late} with the state one step late)  [info]\n")
     w(f"\n  {'set':<11}{'dim':>4}{'facets':>8}  check\n")

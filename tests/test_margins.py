@@ -15,6 +15,7 @@ from apc_codegen.design.margins import (
     closed_loop_matrix,
     hold_loop_margins,
     loop_gain,
+    predicted_states,
     sample_time,
 )
 from apc_codegen.qp.controller import ApcController
@@ -25,9 +26,7 @@ def measured_loop_gain(art, j: int, f: float, amplitude: float, settle: int,
     """-U_j / W_j at ``f`` [Hz at the design's sample time], W_j = u_j + δ the plant input;
     the measured states reach the controller ``late`` steps late."""
     ts = sample_time(art)
-    vehicle = art.extra.get("vehicle", {})
-    names = vehicle.get("states", art.signals.states)
-    pred = [names.index(s) for s in vehicle.get("predicted", [])]
+    pred = predicted_states(art)
     ctrl = ApcController(art)
     x, x_pred = np.zeros(art.n), np.zeros(art.n)
     per = 1.0 / (f * ts)
@@ -50,12 +49,6 @@ def measured_loop_gain(art, j: int, f: float, amplitude: float, settle: int,
     basis = np.exp(-2j * np.pi * f * ts * k)
     T = (u_j[k] @ basis) / (delta[k] @ basis)      # U_j / Δ = -L / (1 + L)
     return -T / (1.0 + T)
-
-
-def predicted_states(art) -> list[int]:
-    vehicle = art.extra.get("vehicle", {})
-    names = vehicle.get("states", art.signals.states)
-    return [names.index(s) for s in vehicle.get("predicted", [])]
 
 
 @pytest.mark.parametrize("design, j, f, late", [("drone", 0, 1.5, 0), ("drone", 0, 0.3, 0),

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -178,6 +179,12 @@ class Design:
                        f"{self.gains.riccati_residual:.3g} > 0")
         return out
 
+    @cached_property
+    def hold_loop(self) -> list:
+        """The hold loop's margins per input (:func:`margins.hold_loop_margins`), computed
+        once for the summary, the report and the CLI."""
+        return hold_loop_margins(self.artifact())
+
     def set_status(self) -> dict:
         """Per set: facet count and whether all its checks passed (None: derived, no check)."""
         out = {}
@@ -207,7 +214,7 @@ class Design:
                             "worst_vertex": a7.worst_vertex},
             "assumption17": g.assumption17,
             "sets": self._sets_summary(),
-            "hold_loop": [m.to_dict() for m in hold_loop_margins(self.artifact())],
+            "hold_loop": [m.to_dict() for m in self.hold_loop],
             "verified": self.verified,
             "failures": self.failures,
         }

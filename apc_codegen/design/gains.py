@@ -11,7 +11,8 @@ from apc_codegen.design.config import DesignSpec
 from apc_codegen.design.invariance import spectral_radius
 from apc_codegen.errors import CertificationError
 
-__all__ = ["Gains", "dare_gain", "riccati_residual", "steady_matrix", "compute_gains"]
+__all__ = ["Gains", "dare_gain", "riccati_residual", "steady_matrix", "steady_map",
+           "compute_gains"]
 
 
 def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
@@ -32,6 +33,13 @@ def steady_matrix(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     """``[[A - I, B], [C, 0]]`` of eq. (14e); Assumption 17 asks it to be nonsingular."""
     n, m, p = A.shape[0], B.shape[1], C.shape[0]
     return np.block([[A - np.eye(n), B], [C, np.zeros((p, m))]])
+
+
+def steady_map(A, B, Bd, C) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, G)`` with ``(x_s, u_s) = F d_s + G y_s`` (Remark 19, from eq. 14e)."""
+    n = A.shape[0]
+    Minv = np.linalg.inv(steady_matrix(A, B, C))
+    return Minv[:, :n] @ (-Bd), Minv[:, n:]
 
 
 @dataclass(frozen=True, eq=False)

@@ -22,9 +22,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from apc_codegen.design.gains import steady_matrix
+from apc_codegen.design.gains import steady_map, steady_matrix
 
-__all__ = ["LoopMargins", "loop_gain", "closed_loop_matrix", "hold_loop_margins", "sample_time"]
+__all__ = ["LoopMargins", "loop_gain", "closed_loop_matrix", "hold_loop_margins",
+           "predicted_states", "sample_time"]
 
 #: Frequencies [Hz] of the margin search: log-spaced from FMIN_HZ to just below Nyquist.
 FMIN_HZ = 0.005
@@ -69,23 +70,22 @@ class LoopMargins:
     late_peak_sensitivity: float
     late_peak_hz: float
 
+    @property
+    def late_stable(self) -> bool:
+        """The loop stays stable with the measured states one step late."""
+        return bool(np.isfinite(self.late_peak_sensitivity))
+
     def to_dict(self) -> dict:
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
                 for k, v in asdict(self).items()}
 
 
-def _steady_map(A, B, Bd, C) -> tuple[np.ndarray, np.ndarray]:
-    """``(F_x, F_u)``: ``x_s = F_x d``, ``u_s = F_u d`` at a fixed reference (eq. 14e)."""
-    n = A.shape[0]
-    F = np.linalg.solve(steady_matrix(A, B, C), np.vstack([-Bd, np.zeros((C.shape[0],
-                                                                          Bd.shape[1]))]))
-    return F[:n], F[n:]
-
-
 def _controller(A, B, Bd, C, K, L):
     """The hold controller's matrices: ``u = G d̂ + K x``, DOB ``z+ = Az z + Bzx x + Bzu u``,
     ``d̂ = z + L x`` (eq. 4; the reference drops out of the loop)."""
-    F_x, F_u = _steady_map(A, B, Bd, C)
+    n = A.shape[0]
+    F, _ = steady_map(A, B, Bd, C)
+    F_x, F_u = F[:n], F[n:]
     Az = np.eye(Bd.shape[1]) - L @ Bd
     return F_u - K @ F_x, Az, L - L @ A - L @ Bd @ L, -L @ B
 
@@ -194,6 +194,13 @@ def sample_time(art) -> float:
     return 1.0 if art.ts is None else float(art.ts)
 
 
+def predicted_states(art) -> list[int]:
+    """Indices of the states the vehicle predicts from its commands (``[vehicle] predicted``)."""
+    vehicle = art.extra.get("vehicle", {})
+    names = vehicle.get("states", art.signals.states)
+    return [names.index(s) for s in vehicle.get("predicted", [])]
+
+
 def hold_loop_margins(art) -> list[LoopMargins]:
     """The margins of the hold loop at each plant input of a design (see the module doc).
 
@@ -211,12 +218,9 @@ def hold_loop_margins(art) -> list[LoopMargins]:
     n, m, p = art.A.shape[0], art.B.shape[1], art.C.shape[0]
     if p != m or np.linalg.matrix_rank(steady_matrix(art.A, art.B, art.C)) < n + m:
         return []
-    vehicle = art.extra.get("vehicle", {})
-    names = vehicle.get("states", art.signals.states)
-    predicted = [names.index(s) for s in vehicle.get("predicted", [])]
     ts = sample_time(art)
     f = np.geomspace(FMIN_HZ * ts, 0.499, POINTS) / ts
-    model = (art.A, art.B, art.Bd, art.C, art.K, art.L, predicted)
+    model = (art.A, art.B, art.Bd, art.C, art.K, art.L, predicted_states(art))
     late_stable = max(abs(np.linalg.eigvals(closed_loop_matrix(*model, late=1)))) < 1.0
     out = []
     for j, name in enumerate(art.signals.inputs):

@@ -15,7 +15,6 @@ from matplotlib.colors import to_rgba
 from matplotlib.patches import Polygon
 
 from apc_codegen.design.build import Channel, Design, restrict
-from apc_codegen.design.margins import hold_loop_margins
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.plots import pyplot as plt
 
@@ -251,12 +250,11 @@ def _gains_table(d: Design) -> list[str]:
 
 def _margins_table(d: Design) -> list[str]:
     """The hold loop's margins per plant input (apc_codegen.design.margins; informative)."""
-    art = d.artifact()
-    timed = art.ts is not None
+    timed = d.spec.ts is not None
     f_unit, t_unit, t_scale = ("Hz", "ms", 1e3) if timed else ("cycles/step", "steps", 1.0)
     db = lambda v: f"{v:.1f} dB" if np.isfinite(v) else "none"  # noqa: E731
     late = lambda m: (f"{m.late_peak_sensitivity:.2f} | {m.late_peak_hz:.3g}"  # noqa: E731
-                      if np.isfinite(m.late_peak_sensitivity) else "unstable | —")
+                      if m.late_stable else "unstable | —")
     lines = ["## Margins of the hold loop", "",
              "Where no constraint is active APC is linear (u = u_s + K (x - x_s), d̂ from the "
              "observer); its loop broken at each plant input, with the predicted states run on "
@@ -266,10 +264,9 @@ def _margins_table(d: Design) -> list[str]:
              f"| Gain reduction margin | Peak sensitivity M_s | at [{f_unit}] "
              f"| M_s, state one step late | at [{f_unit}] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    margins = hold_loop_margins(art)
-    if not margins:
+    if not d.hold_loop:
         return lines[:2] + ["None: Assumption 17 fails, so the steady state is not unique."]
-    for m in margins:
+    for m in d.hold_loop:
         lines.append(f"| {m.input} | {m.phase_margin_deg:.1f}° | {m.crossover_hz:.3g} | "
                      f"{t_scale * m.delay_margin_s:.3g} | {db(m.gain_margin_db)} | "
                      f"{db(m.gain_reduction_margin_db)} | {m.peak_sensitivity:.2f} | "

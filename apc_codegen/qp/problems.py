@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
+from apc_codegen.design import gains
 from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.polytope import LP_TOL, Polytope, lp_max
 from apc_codegen.errors import DesignFileError, UnsupportedDesignError
@@ -146,11 +147,8 @@ def _qp(name, H, q0, Gq, rows, theta_dim, z_parts, theta_parts, maps=None) -> Pa
 
 
 def steady_map(art: Artifact) -> tuple[np.ndarray, np.ndarray]:
-    """``(F, G)`` with ``(x_s, u_s) = F d_s + G y_s`` (Remark 19, from eq. 14e)."""
-    n, m, p = art.n, art.m, art.p
-    M = np.block([[art.A - np.eye(n), art.B], [art.C, np.zeros((p, m))]])
-    Minv = np.linalg.inv(M)
-    return Minv[:, :n] @ (-art.Bd), Minv[:, n:]
+    """``(F, G)`` with ``(x_s, u_s) = F d_s + G y_s`` of a design (:func:`gains.steady_map`)."""
+    return gains.steady_map(art.A, art.B, art.Bd, art.C)
 
 
 def p_d(art: Artifact, D_s: Polytope | None = None) -> ParametricQP:
