@@ -199,6 +199,9 @@ def _bench_target(args) -> int:
     print(f"  host_identical {result['host_identical']}, max |du| vs double "
           f"{result['max_abs_du_vs_double']:.3g}, violations {result['violations']}, "
           f"fallbacks {result['fallback_steps']}")
+    if result["double_same_caps_fallback_steps"] is not None:
+        print(f"  fallbacks of the same build in double (same blocks and caps) "
+              f"{result['double_same_caps_fallback_steps']}")
     print(f"  figures: {', '.join(result['figures'])}")
     return 0
 

@@ -91,6 +91,7 @@ def test_runs_under_qemu_bit_identical_without_heap(benched, design):
 def test_paper_example_float_accuracy_and_budget(benched):
     _, r = benched("paper_example")
     assert r["max_abs_du_vs_double"] <= 1e-2
+    assert r["double_same_caps_fallback_steps"] == 0
     assert r["fallback_steps"] == 0 and r["capped_steps"] == 0
     assert r["modules"]["step"]["instructions_max"] <= r["budget_instructions"]
     assert r["flash_bytes"] <= 64 * 1024 and r["ram_bytes"] <= 16 * 1024
@@ -102,6 +103,10 @@ def test_drone_float_accuracy(benched):
     # the steps before the first fallback of either (bench_target reports both).
     folder, r = benched("drone")
     assert r["max_abs_du_vs_double_before_fallback"] <= 1e-2
+    # Its fallbacks are the iteration caps' (the 2 ms budget) more than the precision's: the
+    # same blocks under the same caps in double fall back nearly as often (40 against 50 of
+    # 2000; with no weight on the attitude states in Q, float fell back on 488).
+    assert r["fallback_steps"] <= 1.5 * r["double_same_caps_fallback_steps"]
     # The footprint of a Crazyflie-class MCU: P_N solved as its two channels' blocks, the
     # codegen-only H and A of the QPs out of flash, 16-bit indices.
     assert r["flash_bytes"] <= 64 * 1024 and r["ram_bytes"] <= 16 * 1024

@@ -201,6 +201,9 @@ def _target(result: dict, figure: str | None) -> list[str]:
         ("first fallback step", "none" if d["first_fallback_step"] is None
          else f"{d['first_fallback_step']:,}"),
         ("fallback steps (certified shifted solution)", fmt_count(d["fallback_steps"])),
+        ("fallback steps of the same build in double (same blocks and caps)",
+         "—" if d.get("double_same_caps_fallback_steps") is None
+         else fmt_count(d["double_same_caps_fallback_steps"])),
         ("constraint violations (max)",
          f"{d['violations']:,} ({_fmt_g(d['max_constraint_violation'])})"),
     ]

@@ -124,10 +124,12 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
     tgt = GeneratedController(target_folder, sc.z0)
     x_ref, x_tgt = sc.x0.astype(float).copy(), sc.x0.astype(float).copy()
     rec = {"x": [], "r": []}
-    du, viol, worst, fallbacks = 0.0, 0, 0.0, 0
+    du, viol, worst, fallbacks, ref_fallbacks = 0.0, 0, 0.0, 0, 0
     du_before, first_fallback = 0.0, None
     for k in range(steps):
-        u_ref = ref.step(x_ref, sc.r[k]).u
+        ref_step = ref.step(x_ref, sc.r[k])
+        u_ref = ref_step.u
+        ref_fallbacks += ref_step.fallback
         step = tgt.step(x_tgt, sc.r[k])
         u_tgt = step.u
         rec["x"].append(x_tgt.copy())
@@ -149,8 +151,34 @@ def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed
     return {"z0": sc.z0, "x": np.array(rec["x"]), "r": np.array(rec["r"]),
             "max_abs_du_vs_double": du, "violations": int(viol),
             "max_constraint_violation": worst, "fallback_steps": int(fallbacks),
+            "reference_fallback_steps": int(ref_fallbacks),
             "max_abs_du_vs_double_before_fallback": du_before,
             "first_fallback_step": first_fallback}
+
+
+def _stale(folder: Path, art) -> bool:
+    """Whether ``folder`` lacks a host build of ``art`` (by its design hash)."""
+    lib = folder / "host" / "libapc.so" if (folder / "target.json").exists() else \
+        folder / "libapc.so"
+    return not lib.exists() or \
+        json.loads((folder / "design.json").read_text())["hash"] != art.hash
+
+
+def _same_caps_fallbacks(art, tgt: Target, folder: Path, out: Path, steps: int,
+                         seed: int) -> int:
+    """Fallback steps of the same target build in double, in its own loop on the scenario.
+
+    The float build falls back where an iteration cap ends a solve as well as where its
+    precision does; the same blocks under the same caps in double fall back on the cap's
+    share alone. (The closed-loop |Δu| against it says no more than against the host build:
+    a step that one build caps and the other does not parts the two loops.)
+    """
+    twin = out / "target-double"
+    if _stale(twin, art):
+        generate(art, twin, target=tgt.name, float_type="double")
+        make(twin, "host/libapc.so")
+    return _closed_loop(art, twin / "host", folder / "host", steps, seed)[
+        "reference_fallback_steps"]
 
 
 def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | None = None,
@@ -173,12 +201,14 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
     out = Path(out_dir) if out_dir else folder / "bench_out"
     out.mkdir(parents=True, exist_ok=True)
     double = out / "host-double"
-    if not (double / "libapc.so").exists() or \
-            json.loads((double / "design.json").read_text())["hash"] != art.hash:
+    if _stale(double, art):
         generate(art, double, backend="daqp", float_type="double")
         build(double)
     make(folder, "host/libapc.so")
     loop = _closed_loop(art, double, folder / "host", steps, seed)
+    twin_fallbacks = None
+    if meta["float_type"] == "float":
+        twin_fallbacks = _same_caps_fallbacks(art, tgt, folder, out, steps, seed)
     write_trajectory_header(folder / "trajectory.h", loop["z0"], loop["x"], loop["r"])
     make(folder, "all", "harness", "host/replay")
     nu = art.m
@@ -216,6 +246,7 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
         # follow different, both certified, trajectories.
         "max_abs_du_vs_double_before_fallback": loop["max_abs_du_vs_double_before_fallback"],
         "first_fallback_step": loop["first_fallback_step"],
+        "double_same_caps_fallback_steps": twin_fallbacks,
         "violations": loop["violations"],
         "max_constraint_violation": loop["max_constraint_violation"],
         "fallback_steps": loop["fallback_steps"],
