@@ -100,9 +100,12 @@ endif
 
 # ruff first (the lint rules are in pyproject.toml). pytest exits 5 when it collected nothing;
 # that must fail, and it does (non-zero).
-# In a loopback-only network namespace where the machine allows it (tests/isolated.sh).
+# In a loopback-only network namespace where the machine allows it (tests/isolated.sh). DAQP's
+# C sources come from its PyPI source distribution into ~/.cache/apc; inside the namespace the
+# registry is out of reach, so a machine with an empty cache fetches them first, here.
 test: setup
 	$(BIN)/ruff check .
+	$(BIN)/python -c 'from apc_codegen.emit.codegen import daqp_sources; daqp_sources()'
 	sh tests/isolated.sh $(BIN)/python -m pytest -q --durations=25
 
 help:
