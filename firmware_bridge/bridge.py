@@ -923,6 +923,11 @@ def _print_summary(s: dict, out=sys.stdout) -> None:
         if h.get("reached"):
             out.write(f"  hold {h['reference']}: |y - r| = {100 * h['error_m']:.1f} cm, "
                       f"throttle {h['throttle']:.3f}\n")
+    env = s.get("disturbance_outside_d1", {})
+    if env.get("outside"):
+        out.write(f"  disturbance outside D_1 (the certificate's premise) on {env['outside']} of "
+                  f"{env['steps']} steps, up to {env['scale']['max']:.3g} times its bound; "
+                  f"most often {env['rows'][0]['row']}\n")
     for f in s["failsafes"]:
         out.write(f"  failsafe t={f['t']:.2f} {f['kind']}: {f['action']}\n")
 

@@ -21,7 +21,8 @@ import numpy as np
 
 from firmware_bridge.controllers import MODULES
 
-__all__ = ["TlogWriter", "StepLog", "columns", "summarize", "companion_paths", "load_steps"]
+__all__ = ["TlogWriter", "StepLog", "columns", "summarize", "disturbance_envelope",
+           "companion_paths", "load_steps"]
 
 #: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
 #: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
@@ -215,6 +216,49 @@ def _max_excess(values) -> float:
     return float(max(0.0, v.max())) if v.size else 0.0
 
 
+def disturbance_envelope(a: dict, art) -> dict:
+    """How far the disturbance the vehicle showed lay outside the certified D_1.
+
+    The certificate (recursive feasibility of P_N, Assumption 7) holds for every disturbance
+    in D_1. Over each pair of consecutive APC steps the disturbance that the model (1) needs,
+    ``d(k)`` with ``B_d d(k) = x(k+1) - A x(k) - B u(k)`` (least squares; ``x`` the state the
+    controller saw, so an estimator's corrections count), is checked against D_1's rows
+    ``H d <= h``. Its *scale* is ``max_i H_i d / h_i``: 1 on D_1's boundary, the factor by
+    which D_1 would have to grow to contain it.
+
+    Returns
+    -------
+    dict
+        ``steps`` (pairs checked), ``outside`` (pairs with scale > 1), ``scale`` (p50, p99,
+        max), ``unmatched_max`` (the largest residual component that B_d cannot produce; 0
+        when B_d is invertible) and ``rows``: each row of D_1 that was ever exceeded, as
+        text, with its count of steps outside and its largest scale, most often first.
+    """
+    s = (a["stepped"] == 1) & (a["apc"] == 1)
+    pair = s[:-1] & s[1:] & (np.diff(a["k"]) == 1) & (a["reset"][1:] != 1)
+    w = (a["x"][1:] - a["x"][:-1] @ art.A.T - a["u"][:-1] @ art.B.T)[pair]
+    w = w[np.all(np.isfinite(w), axis=1)]
+    H, h = art.D1.A, art.D1.b                     # a C-set: h > 0 (the origin is interior)
+    d = np.linalg.lstsq(art.Bd, w.T, rcond=None)[0].T if w.size else np.zeros((0, art.nd))
+    ratio = d @ H.T / h
+    scale = ratio.max(axis=1) if w.size else np.zeros(0)
+    names = art.signals.disturbances
+    rows = [{"row": _row_text(H[i], h[i], names), "outside": int(n),
+             "scale_max": float(ratio[:, i].max())}
+            for i, n in enumerate((ratio > 1.0).sum(axis=0)) if n]
+    return {"steps": int(len(w)), "outside": int((scale > 1.0).sum()), "scale": _stats(scale),
+            "unmatched_max": float(np.abs(w - d @ art.Bd.T).max()) if w.size else 0.0,
+            "rows": sorted(rows, key=lambda r: -r["outside"])}
+
+
+def _row_text(coef: np.ndarray, bound: float, names) -> str:
+    """One row of a polytope as ``d_p_y - 0.01667 d_v_y <= 5e-05``."""
+    terms = [(c, n) for c, n in zip(coef, names) if abs(c) > 1e-12]
+    text = " ".join(f"{'-' if c < 0 else '+'} {'' if abs(c) == 1 else f'{abs(c):.4g} '}{n}"
+                    for c, n in terms)
+    return f"{text.removeprefix('+ ').replace('- ', '-', text.startswith('-'))} <= {bound:.4g}"
+
+
 def summarize(a: dict, art, mission, curve, run: dict) -> dict:
     """The summary JSON of a flight.
 
@@ -236,11 +280,12 @@ def summarize(a: dict, art, mission, curve, run: dict) -> dict:
     dict
         ``mission, steps, period_ms, overruns, modules_us, fallback_steps, failsafes,
         tracking_error_end_of_each_hold, max_constraint_violation, saturated_steps,
-        max_input_excess`` and the run facts. ``saturated_steps`` counts the controller
-        steps whose input was saturated to U, ``max_input_excess`` is the largest distance
-        by which an unsaturated input lay outside U (0 when it never left U); the inputs
-        flown are the saturated ones, so ``max_constraint_violation`` is about X alone
-        unless an input left U after all.
+        max_input_excess, disturbance_outside_d1`` and the run facts. ``saturated_steps``
+        counts the controller steps whose input was saturated to U, ``max_input_excess`` is
+        the largest distance by which an unsaturated input lay outside U (0 when it never
+        left U); the inputs flown are the saturated ones, so ``max_constraint_violation`` is
+        about X alone unless an input left U after all. ``disturbance_outside_d1`` is
+        :func:`disturbance_envelope`.
     """
     hover = art.extra.get("vehicle", {}).get("hover_altitude", 0.0)
     stepped = a["stepped"] == 1
@@ -256,4 +301,5 @@ def summarize(a: dict, art, mission, curve, run: dict) -> dict:
             "max_constraint_violation": _violation(a, art),
             "saturated_steps": int(np.nansum(a["saturated"][stepped])),
             "max_input_excess": _max_excess(a["input_excess"][stepped]),
+            "disturbance_outside_d1": disturbance_envelope(a, art),
             **{k: v for k, v in run.items() if k not in ("overruns", "failsafes")}}

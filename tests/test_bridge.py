@@ -219,7 +219,7 @@ def test_full_sequence_arms_enters_offboard_flies_and_lands(middle):
     s = f.summary
     for key in ("mission", "steps", "period_ms", "overruns", "modules_us", "fallback_steps",
                 "failsafes", "tracking_error_end_of_each_hold", "max_constraint_violation",
-                "saturated_steps", "max_input_excess"):
+                "saturated_steps", "max_input_excess", "disturbance_outside_d1"):
         assert key in s
     assert set(s["modules_us"]) == {"observer", "reference", "controller", "step"}
     assert s["max_constraint_violation"] == 0.0
@@ -802,6 +802,10 @@ def test_wind_test_is_offset_free(generated, tmp_path_factory, wind):
     errors = [h["error_m"] for h in holds]
     assert max(errors) <= TOL, errors
     assert f.summary["max_constraint_violation"] == 0.0
+    # The fan is sized inside D_1's lateral |a_y| <= 0.5 m/s²: no step needed more.
+    env = f.summary["disturbance_outside_d1"]
+    assert env["steps"] > 1000 and env["unmatched_max"] == 0.0
+    assert not [r for r in env["rows"] if r["row"].lstrip("-").startswith("d_v_y ")], env
 
 
 def test_zero_estimate_keeps_an_offset_under_the_middle_wind(generated, tmp_path_factory):
@@ -847,3 +851,9 @@ def test_bungee_test_holds_at_the_limit_then_tracks(generated, tmp_path_factory)
     assert abs(d["distance_from_origin_m"] - limit) < 0.03
     assert last["error_m"] <= TOL
     assert s["result"] == "completed"
+    # At D and E the band pulls a_max down, beyond D_1's 1.5 m/s² (d_v_z <= 1.5 t_s): the
+    # summary names that row as the one exceeded most often, by at least a_max / 1.5.
+    env = s["disturbance_outside_d1"]
+    pull = env["rows"][0]
+    assert a_max > 1.5 and pull["row"] == "d_v_z <= 0.05", env["rows"]
+    assert pull["outside"] > env["steps"] / 3 and pull["scale_max"] >= 0.95 * a_max / 1.5
