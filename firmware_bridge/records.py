@@ -253,10 +253,12 @@ def disturbance_envelope(a: dict, art) -> dict:
 
 def _row_text(coef: np.ndarray, bound: float, names) -> str:
     """One row of a polytope as ``d_p_y - 0.01667 d_v_y <= 5e-05``."""
-    terms = [(c, n) for c, n in zip(coef, names) if abs(c) > 1e-12]
-    text = " ".join(f"{'-' if c < 0 else '+'} {'' if abs(c) == 1 else f'{abs(c):.4g} '}{n}"
-                    for c, n in terms)
-    return f"{text.removeprefix('+ ').replace('- ', '-', text.startswith('-'))} <= {bound:.4g}"
+    text = ""
+    for c, name in zip(coef, names):
+        if abs(c) > 1e-12:
+            sign = ("-" if c < 0 else "") if not text else (" - " if c < 0 else " + ")
+            text += f"{sign}{'' if abs(c) == 1 else f'{abs(c):.4g} '}{name}"
+    return f"{text} <= {bound:.4g}"
 
 
 def summarize(a: dict, art, mission, curve, run: dict) -> dict:
