@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.plots import pyplot as plt
-from firmware_bridge.records import companion_paths, load_steps
+from firmware_bridge.records import companion_paths, flight_path, load_steps
 
 __all__ = ["write_flight_plots", "write_comparison"]
 
@@ -33,10 +33,10 @@ def _load(log) -> tuple[dict, list[str], dict]:
 def _phase_plane(ax, a: dict, meta: dict, label: str | None = None, color=None) -> None:
     hover = meta["hover_altitude"]
     apc = a["stepped"] == 1
-    alt = -a["p_ned"][:, 2]
-    ax.plot(a["p_ned"][:, 1], alt, lw=0.6, color=color or "0.6")
-    y, z = np.where(apc, a["p_ned"][:, 1], np.nan), np.where(apc, alt, np.nan)
-    ax.plot(y, z, lw=1.6, color=color, label=label)
+    y, alt = flight_path(a, hover)
+    ax.plot(y, alt, lw=0.6, color=color or "0.6")
+    ax.plot(np.where(apc, y, np.nan), np.where(apc, alt, np.nan), lw=1.6, color=color,
+            label=label)
     rf = a["r_f"]
     ax.plot(rf[:, 0], hover - rf[:, 1], ls=":", lw=1.0, color=color or "C3")
 

@@ -22,7 +22,7 @@ import numpy as np
 from firmware_bridge.controllers import MODULES
 
 __all__ = ["TlogWriter", "StepLog", "columns", "summarize", "disturbance_envelope",
-           "companion_paths", "load_steps"]
+           "flight_path", "companion_paths", "load_steps"]
 
 #: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
 #: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
@@ -159,6 +159,17 @@ def load_steps(path: str | Path) -> tuple[dict[str, np.ndarray], list[str], dict
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files if k not in ("phase_names", "meta")}
         return arrays, [str(p) for p in f["phase_names"]], json.loads(str(f["meta"]))
+
+
+def flight_path(a: dict, hover_altitude: float) -> tuple[np.ndarray, np.ndarray]:
+    """(p_y, altitude) of every step in the mission's frame: the altitude over the ground the
+    vehicle was armed on, as the bridge measured it (PX4's local origin need not be on the
+    ground: PX4 SIH's is up to 0.6 m off it); NaN up to the step that set that ground (its
+    state was built before)."""
+    ground_set = np.nan_to_num(a["ground_set"])
+    armed = np.cumsum(ground_set) - ground_set > 0
+    return (np.where(armed, a["x_raw"][:, 0], np.nan),
+            np.where(armed, hover_altitude - a["x_raw"][:, 1], np.nan))
 
 
 def _stats(values) -> dict:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import socket
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -28,6 +29,7 @@ from firmware_bridge.identify import (
     read_flight,
 )
 from firmware_bridge.px4_sitl import Px4Sitl, available
+from firmware_bridge.records import flight_path, load_steps
 
 OFFBOARD_PORT = "udpin:127.0.0.1:14540"
 HOLD_TOL = 0.10                                   # |y - r| at the end of a hold [m]
@@ -77,6 +79,14 @@ def test_wind_test_mission_against_px4_at_the_papers_durations(generated, tmp_pa
     s = fly(generated, tmp_path, "wind-test")
     assert len(s["tracking_error_end_of_each_hold"]) == 3
     assert_safe_and_tracking(s)
+    # The figures' path is in the mission's frame, though PX4's local origin is off the ground:
+    # at the end of each hold it is at the reference.
+    a, _, meta = load_steps(tmp_path / "wind-test.steps.npz")
+    y, altitude = flight_path(a, meta["hover_altitude"])
+    for i, h in enumerate(s["tracking_error_end_of_each_hold"]):
+        j = np.flatnonzero(a["hold"] == i)[-1]
+        ry, ra = h["reference"]
+        assert np.hypot(y[j] - ry, altitude[j] - ra) <= HOLD_TOL, (i, y[j], altitude[j])
 
 
 class _Spoofer:
