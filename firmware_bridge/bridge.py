@@ -97,6 +97,10 @@ _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _OFFBOARD = (_CUSTOM, OFFBOARD_MAIN_MODE, 0)
 _AUTO_LAND = (_CUSTOM, 4, 6)
 _FLYING_OFFBOARD = VehicleReport(armed=True, offboard=True)   # what ARMING/REENGAGE confirmed
+#: LANDING's touchdown by thrust (:meth:`Bridge._held_up`): the hold commanded less than 0.7 m g
+#: for 2 s. Airborne, 0.3 g of deficit sinks a vehicle from X's highest altitude (3 m above
+#: the ground) to the ground in 1.4 s.
+GROUND_THRUST_RATIO, GROUND_THRUST_S = 0.7, 2.0
 
 
 #: Process exit status per result (README: exit codes).
@@ -755,12 +759,25 @@ class Bridge:
             return self._state_lost(now, st)
         if land is None:
             land = self.scratch.land = {"t0": now, "y": st.p_ned[1], "alt0": st.altitude,
-                                        "t_touch": None}
-        if st.altitude > 0.05 and not self.telemetry.on_ground:
+                                        "t_touch": None, "low_since": None}
+        if st.altitude > 0.05 and not self.telemetry.on_ground and not self._held_up(now, land):
             alt_ref = max(-0.5, land["alt0"] - self.config.descent_rate * (now - land["t0"]))
-            return self._hold_setpoint((land["y"], alt_ref), st)
+            sp = self._hold_setpoint((land["y"], alt_ref), st)
+            low = self.curve.ratio(sp.throttle) < GROUND_THRUST_RATIO
+            land["low_since"] = (land["low_since"] or now) if low else None
+            return sp
         land["t_touch"], land["ratio"] = now, min(self.steady_ratio, 1.0)
         return self._ramp_down(now, land, st)
+
+    def _held_up(self, now: float, land: dict) -> bool:
+        """Touchdown told by the thrust: below GROUND_THRUST_RATIO for GROUND_THRUST_S, which
+        no airborne vehicle keeps up (it would sink ever faster), so the ground holds it. The
+        other two signs can both fail: PX4's altitude can drift by a few tenths of a metre
+        over a flight, and after a touchdown at an estimated 0.13 m on PX4 SIH (2026-12-22)
+        EKF2's altitude wandered up to 1.2 m while the vehicle stood on the ground with 0.45
+        m g of thrust, so its land detector never said ON_GROUND either (the landing timed
+        out after 60 s)."""
+        return land["low_since"] is not None and now - land["low_since"] >= GROUND_THRUST_S
 
     def _ramp_down(self, now: float, land: dict, st) -> Setpoint:
         """After touchdown: level, thrust ramped to zero (PX4's land detector), then disarm."""

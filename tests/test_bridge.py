@@ -529,6 +529,27 @@ class _FullDisk:
         raise OSError(28, "No space left on device")
 
 
+def test_a_touchdown_the_altitude_and_land_detector_miss_is_told_by_the_thrust(generated,
+                                                                              tmp_path):
+    """PX4 SIH, 2026-12-22: after a touchdown at an estimated 0.13 m, EKF2's altitude wandered
+    up and PX4 never said ON_GROUND; the landing timed out. Here the mock's altitude reads
+    0.3 m high from mid-mission on and it never reports ON_GROUND: the bridge tells the
+    touchdown by its thrust command (below 0.7 m g for 2 s) and lands, disarms, completes."""
+    def drift(ctx):
+        vehicle, measure = ctx.vehicle, ctx.vehicle.sensor.measure
+        vehicle.sensor.measure = lambda quad: dataclasses.replace(
+            measure(quad), p=measure(quad).p - np.array([0.0, 0.0, 0.3]))
+        vehicle._landed_state = lambda: mavlink.MAV_LANDED_STATE_IN_AIR
+    f = fly(generated, tmp_path, actions={10: drift}, landing_timeout_s=30.0)
+    assert f.summary["result"] == "completed" and f.events() == []
+    landing = f.rows(Phase.LANDING)
+    touch = landing[np.flatnonzero(f.steps["sp_throttle"][landing] == 0.0)[0]]
+    assert f.steps["x_raw"][touch, 1] < 1.6 - 0.2                 # an estimate 0.2+ m up
+    ratio = [f.bridge.curve.ratio(v) for v in f.steps["sp_throttle"][landing]]
+    assert min(ratio[:np.flatnonzero(np.asarray(ratio) == 0.0)[0]]) < 0.7
+    assert landed_and_disarmed(f)
+
+
 def test_a_tlog_that_cannot_be_written_never_stops_control(generated, tmp_path):
     """The disk fills mid-flight (issue 12, defect 3): the tlog ends, the flight does not."""
     def fill(c: Ctx) -> None:
