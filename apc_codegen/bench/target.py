@@ -117,41 +117,43 @@ def _module_stats(rows: list[dict], tgt: Target, caps: list[int]) -> dict:
     return out
 
 
-def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed: int) -> dict:
-    """Both controllers on the linear model, each in its own closed loop, the same scenario."""
+def _closed_loop(art, double_folder: Path, target_folder: Path, steps: int, seed: int,
+                 twin_folder: Path | None = None) -> dict:
+    """Both controllers on the linear model, each in its own closed loop, the same scenario;
+    the same target build in double (``twin_folder``, if given) in a third, for its fallback
+    count (:func:`_double_twin`)."""
     sc = random_scenario(art, steps, seed)
-    ref = GeneratedController(double_folder, sc.z0)
-    tgt = GeneratedController(target_folder, sc.z0)
-    x_ref, x_tgt = sc.x0.astype(float).copy(), sc.x0.astype(float).copy()
+    folders = {"ref": double_folder, "tgt": target_folder, "twin": twin_folder}
+    ctrl = {k: GeneratedController(f, sc.z0) for k, f in folders.items() if f is not None}
+    x = {k: sc.x0.astype(float).copy() for k in ctrl}
     rec = {"x": [], "r": []}
-    du, viol, worst, fallbacks, ref_fallbacks = 0.0, 0, 0.0, 0, 0
-    du_before, first_fallback = 0.0, None
+    du, viol, worst, twin_fallbacks = 0.0, 0, 0.0, 0
+    fallbacks, du_before, first_fallback = 0, 0.0, None
     for k in range(steps):
-        ref_step = ref.step(x_ref, sc.r[k])
-        u_ref = ref_step.u
-        ref_fallbacks += ref_step.fallback
-        step = tgt.step(x_tgt, sc.r[k])
-        u_tgt = step.u
-        rec["x"].append(x_tgt.copy())
+        rec["x"].append(x["tgt"].copy())
         rec["r"].append(np.array(sc.r[k], float))
-        du = max(du, float(np.max(np.abs(u_tgt - u_ref))))
-        v = max(0.0, float(np.max(art.X.A @ x_tgt - art.X.b)),
+        steps_k = {name: c.step(x[name], sc.r[k]) for name, c in ctrl.items()}
+        step, u_tgt = steps_k["tgt"], steps_k["tgt"].u
+        du = max(du, float(np.max(np.abs(u_tgt - steps_k["ref"].u))))
+        v = max(0.0, float(np.max(art.X.A @ x["tgt"] - art.X.b)),
                 float(np.max(art.U.A @ u_tgt - art.U.b)))
         worst = max(worst, v)
         viol += v > 1e-6
         fallbacks += step.fallback
+        if "twin" in steps_k:
+            twin_fallbacks += steps_k["twin"].fallback
         if step.fallback and first_fallback is None:
             first_fallback = k
         if first_fallback is None:
             du_before = du
-        x_ref = art.A @ x_ref + art.B @ u_ref + art.Bd @ sc.d[k]
-        x_tgt = art.A @ x_tgt + art.B @ u_tgt + art.Bd @ sc.d[k]
-    ref.close()
-    tgt.close()
+        for name, st in steps_k.items():
+            x[name] = art.A @ x[name] + art.B @ st.u + art.Bd @ sc.d[k]
+    for c in ctrl.values():
+        c.close()
     return {"z0": sc.z0, "x": np.array(rec["x"]), "r": np.array(rec["r"]),
             "max_abs_du_vs_double": du, "violations": int(viol),
             "max_constraint_violation": worst, "fallback_steps": int(fallbacks),
-            "reference_fallback_steps": int(ref_fallbacks),
+            "twin_fallback_steps": int(twin_fallbacks) if twin_folder else None,
             "max_abs_du_vs_double_before_fallback": du_before,
             "first_fallback_step": first_fallback}
 
@@ -164,21 +166,19 @@ def _stale(folder: Path, art) -> bool:
         json.loads((folder / "design.json").read_text())["hash"] != art.hash
 
 
-def _same_caps_fallbacks(art, tgt: Target, folder: Path, out: Path, steps: int,
-                         seed: int) -> int:
-    """Fallback steps of the same target build in double, in its own loop on the scenario.
+def _double_twin(art, tgt: Target, out: Path) -> Path:
+    """The host build of the same target build generated in double (same blocks and caps).
 
     The float build falls back where an iteration cap ends a solve as well as where its
-    precision does; the same blocks under the same caps in double fall back on the cap's
-    share alone. (The closed-loop |Δu| against it says no more than against the host build:
-    a step that one build caps and the other does not parts the two loops.)
+    precision does; the twin falls back on the cap's share alone. (The closed-loop |Δu|
+    against it says no more than against the host build: a step that one build caps and the
+    other does not parts the two loops.)
     """
     twin = out / "target-double"
     if _stale(twin, art):
         generate(art, twin, target=tgt.name, float_type="double")
         make(twin, "host/libapc.so")
-    return _closed_loop(art, twin / "host", folder / "host", steps, seed)[
-        "reference_fallback_steps"]
+    return twin / "host"
 
 
 def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | None = None,
@@ -205,10 +205,8 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
         generate(art, double, backend="daqp", float_type="double")
         build(double)
     make(folder, "host/libapc.so")
-    loop = _closed_loop(art, double, folder / "host", steps, seed)
-    twin_fallbacks = None
-    if meta["float_type"] == "float":
-        twin_fallbacks = _same_caps_fallbacks(art, tgt, folder, out, steps, seed)
+    twin = _double_twin(art, tgt, out) if meta["float_type"] == "float" else None
+    loop = _closed_loop(art, double, folder / "host", steps, seed, twin)
     write_trajectory_header(folder / "trajectory.h", loop["z0"], loop["x"], loop["r"])
     make(folder, "all", "harness", "host/replay")
     nu = art.m
@@ -246,7 +244,7 @@ def bench_target(folder: str | Path, steps: int = 2000, out_dir: str | Path | No
         # follow different, both certified, trajectories.
         "max_abs_du_vs_double_before_fallback": loop["max_abs_du_vs_double_before_fallback"],
         "first_fallback_step": loop["first_fallback_step"],
-        "double_same_caps_fallback_steps": twin_fallbacks,
+        "double_same_caps_fallback_steps": loop["twin_fallback_steps"],
         "violations": loop["violations"],
         "max_constraint_violation": loop["max_constraint_violation"],
         "fallback_steps": loop["fallback_steps"],
