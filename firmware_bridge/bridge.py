@@ -763,8 +763,10 @@ class Bridge:
         if st.altitude > 0.05 and not self.telemetry.on_ground and not self._held_up(now, land):
             alt_ref = max(-0.5, land["alt0"] - self.config.descent_rate * (now - land["t0"]))
             sp = self._hold_setpoint((land["y"], alt_ref), st)
-            low = self.curve.ratio(sp.throttle) < GROUND_THRUST_RATIO
-            land["low_since"] = (land["low_since"] or now) if low else None
+            if self.curve.ratio(sp.throttle) >= GROUND_THRUST_RATIO:
+                land["low_since"] = None
+            elif land["low_since"] is None:
+                land["low_since"] = now
             return sp
         land["t_touch"], land["ratio"] = now, min(self.steady_ratio, 1.0)
         return self._ramp_down(now, land, st)

@@ -537,8 +537,11 @@ def test_a_touchdown_the_altitude_and_land_detector_miss_is_told_by_the_thrust(g
     touchdown by its thrust command (below 0.7 m g for 2 s) and lands, disarms, completes."""
     def drift(ctx):
         vehicle, measure = ctx.vehicle, ctx.vehicle.sensor.measure
-        vehicle.sensor.measure = lambda quad: dataclasses.replace(
-            measure(quad), p=measure(quad).p - np.array([0.0, 0.0, 0.3]))
+
+        def high(quad):
+            m = measure(quad)                       # once: a noisy sensor draws per call
+            return dataclasses.replace(m, p=m.p - np.array([0.0, 0.0, 0.3]))
+        vehicle.sensor.measure = high
         vehicle._landed_state = lambda: mavlink.MAV_LANDED_STATE_IN_AIR
     f = fly(generated, tmp_path, actions={10: drift}, landing_timeout_s=30.0)
     assert f.summary["result"] == "completed" and f.events() == []
