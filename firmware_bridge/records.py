@@ -181,8 +181,15 @@ def _stats(values) -> dict:
             "max": float(np.max(v))}
 
 
+#: The window at the end of a hold over which its offset is averaged [s].
+OFFSET_WINDOW_S = 1.0
+
+
 def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
-    """Tracking error at the last mission step of each hold."""
+    """Tracking error at the last mission step of each hold (``error_m``), and over its last
+    :data:`OFFSET_WINDOW_S`: ``offset_m``, the norm of the mean of y - r there (the hold's
+    offset, which APC makes zero, without the noise of one sample), and ``rms_m``, the rms
+    of |y - r| there."""
     out = []
     for i, hold in enumerate(mission.holds):
         idx = np.flatnonzero(a["hold"] == i)
@@ -192,8 +199,12 @@ def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
         j = idx[-1]
         r = hold.reference(hover_altitude)
         y = a["x_raw"][j, :2]
+        window = idx[a["t"][idx] > a["t"][j] - OFFSET_WINDOW_S]
+        e = a["x_raw"][window, :2] - r
         out.append({"reference": [hold.p_y, hold.altitude], "reached": True,
                     "t": float(a["t"][j]), "error_m": float(np.linalg.norm(y - r)),
+                    "offset_m": float(np.linalg.norm(e.mean(axis=0))),
+                    "rms_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
                     "error_y_m": float(y[0] - r[0]), "error_altitude_m": float(r[1] - y[1]),
                     "position": [float(y[0]), float(hover_altitude - y[1])],
                     "distance_from_origin_m": float(np.linalg.norm(a["p_ned"][j])),

@@ -816,6 +816,37 @@ def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
 
 # -- the paper's results against the mock -------------------------------------------------------
 
+def test_a_holds_offset_is_the_mean_error_of_its_last_second():
+    """The summary's ``offset_m`` and ``rms_m`` of a hold, on a log made up for it: hold 0
+    ends on 1 s of lateral noise of ±2 cm about a 1 cm offset (its last sample +3 cm), after
+    a 10 cm error earlier in the hold that the window leaves out; hold 1 sits 2 cm low."""
+    from firmware_bridge.guidance import ThrustCurve
+    from firmware_bridge.missions import Hold, Mission
+    from firmware_bridge.records import OFFSET_WINDOW_S, _holds
+    mission = Mission("made-up", (Hold(0.0, 1.6, 3.0), Hold(1.0, 1.0, 2.0)))
+    hover, dt = 1.6, 1.0 / 30.0
+    t = np.arange(150) * dt
+    hold = np.where(t < 3.0, 0, 1)
+    x_raw = np.zeros((t.size, 7))
+    x_raw[:, 0] = np.where(t < 3.0, 0.0, 1.0)
+    x_raw[:, 1] = np.where(t < 3.0, 0.0, 0.6 + 0.02)        # 2 cm low: p_z is down
+    last = np.flatnonzero((hold == 0) & (t > t[hold == 0][-1] - OFFSET_WINDOW_S))
+    x_raw[:last[0], 0] = 0.10
+    x_raw[last, 0] = 0.01 + 0.02 * (-1.0) ** (last[-1] - last)
+    n = t.size
+    a = {"hold": hold, "t": t, "x_raw": x_raw, "p_ned": np.zeros((n, 3)),
+         "sp_throttle": np.full(n, 0.49), "u": np.zeros((n, 2)), "r_f": np.zeros((n, 2)),
+         "d_hat": np.zeros((n, 7))}
+    h0, h1 = _holds(a, mission, hover, ThrustCurve(0.49))
+    assert len(last) == 30
+    assert h0["error_m"] == pytest.approx(0.03)
+    assert h0["offset_m"] == pytest.approx(0.01)
+    assert h0["rms_m"] == pytest.approx(np.sqrt(0.01 ** 2 + 0.02 ** 2))
+    for key in ("error_m", "offset_m", "rms_m"):
+        assert h1[key] == pytest.approx(0.02), key
+    assert h1["error_altitude_m"] == pytest.approx(-0.02)
+
+
 @pytest.mark.parametrize("wind", ["none", "small", "middle", "large"])
 def test_wind_test_is_offset_free(generated, tmp_path_factory, wind):
     """Section 4.2.1: |y - r| <= 5 cm at the end of each hold, for each wind level."""

@@ -54,9 +54,12 @@ def fly(generated, tmp_path: Path, mission: str, scale: float = 1.0, on_step=Non
                            duration_scale=scale, log=str(tmp_path / f"{mission}.tlog"),
                            max_wall_s=120.0 * scale + 120.0)
         summary = Bridge(cfg, on_step=on_step).run()
-    holds = [round(100 * h["error_m"], 2) for h in summary["tracking_error_end_of_each_hold"]]
+    ends = summary["tracking_error_end_of_each_hold"]
+    holds = [round(100 * h["error_m"], 2) for h in ends]
+    offsets = [round(100 * h["offset_m"], 2) for h in ends if h["reached"]]
     env = summary["disturbance_outside_d1"]
-    print(f"\n{mission} x {scale} against PX4: {summary['result']}, holds {holds} cm, "
+    print(f"\n{mission} x {scale} against PX4: {summary['result']}, holds {holds} cm "
+          f"(offsets over their last second {offsets} cm), "
           f"fallbacks {summary['fallback_steps']}, failsafes {summary['failsafes']}, "
           f"period p99 {summary['period_ms']['p99']:.2f} ms, disturbance outside D_1 on "
           f"{env['outside']} of {env['steps']} steps (scale p50 {env['scale']['p50']})")
