@@ -4,7 +4,10 @@
   references r_f and the flown path (take-off and landing thin, APC bold);
 - ``<stem>_signals.png``: (a) outputs with references and r_f, (b) inputs (roll and throttle,
   with U and the throttle bound of U_s), (c) disturbance estimates d̂ and d_f as accelerations,
-  with the true disturbance of the mock when its record is given.
+  with the true disturbance of the mock when its record is given;
+- ``<stem>_timing.png``: the controller's module times on each of its steps in the flight
+  (observer, reference, controller, whole step), like the paper's Fig. 15, against the sample
+  time.
 
 :func:`write_comparison` puts several flights into one phase plane (e.g. the wind levels and
 the zero-estimate variant, as in Fig. 10).
@@ -18,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots.bench import flight_histogram
+from firmware_bridge.controllers import MODULES
 from firmware_bridge.records import companion_paths, flight_path, load_steps
 
 __all__ = ["write_flight_plots", "write_comparison"]
@@ -132,7 +137,7 @@ def write_flight_plots(log: str | Path, truth: dict | None = None,
     Returns
     -------
     list of Path
-        The two figures.
+        The three figures.
     """
     a, _, meta = _load(log)
     paths = companion_paths(log)
@@ -151,7 +156,16 @@ def write_flight_plots(log: str | Path, truth: dict | None = None,
     plt.close(fig)
     signals = _signals(a, meta, title, truth, stem.with_name(stem.name + "_signals.png"),
                        u_s_throttle)
-    return [phase, signals]
+    timing = _timing(a, meta, title, stem.with_name(stem.name + "_timing.png"))
+    return [phase, signals, timing]
+
+
+def _timing(a: dict, meta: dict, title: str, path: Path) -> Path:
+    """The module times of the controller's steps (``<stem>_timing.png``)."""
+    stepped = a["stepped"] == 1
+    times = {m: np.asarray(a[f"t_{m}_us"][stepped], float) for m in MODULES}
+    return flight_histogram(times, f"{title} — controller times in flight, "
+                                   f"{int(stepped.sum())} steps", path, 1e6 * meta["period"])
 
 
 def write_comparison(logs: dict[str, str | Path], out: str | Path) -> Path:

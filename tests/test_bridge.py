@@ -322,7 +322,8 @@ def test_demo_flies_and_draws_the_figures(generated, tmp_path):
     out = tmp_path / "demo"
     summary, figures = run_demo(str(generated), str(out), "middle", 0.1, lockstep=True)
     assert summary["result"] == "completed"
-    assert [p.name for p in figures] == ["flight_phase.png", "flight_signals.png"]
+    assert [p.name for p in figures] == ["flight_phase.png", "flight_signals.png",
+                                         "flight_timing.png"]
     assert all(p.stat().st_size > 10_000 for p in figures)
     for name in ("flight.tlog", "flight.steps.npz", "flight.summary.json", "truth.npz"):
         assert (out / name).exists(), name

@@ -10,7 +10,7 @@ from apc_codegen.emit.targets import Target
 from apc_codegen.plots import pyplot as plt
 from apc_codegen.qp.controller import MODULE_LABELS, MODULES
 
-__all__ = ["write_histograms", "target_histogram"]
+__all__ = ["write_histograms", "target_histogram", "flight_histogram"]
 
 
 def _panels(data: dict, floor: float, top: float, budget: float, titles: dict):
@@ -50,6 +50,23 @@ def write_histograms(rows: list[dict], result: dict, out: Path, columns: dict,
     axes[-1].set_xlabel("time per step [µs] (dashed: the 33.33 ms sample time)")
     return _save(fig, f"{result['design']} — {result['backend']} — {len(times['step'])} steps",
                  out)
+
+
+def flight_histogram(times: dict, title: str, path: Path, budget_us: float) -> Path:
+    """Fig. 15 of a flight: one panel per module (``times``: module -> its measured µs on each
+    controller step of the flight, non-finite values left out), p50/p99/max in its title, the
+    sample time ``budget_us`` dashed; written to ``path``."""
+    data = {m: v[np.isfinite(v)] for m, v in times.items()}
+    titles = {m: f"{MODULE_LABELS[m]}: p50 {np.percentile(v, 50):.1f} µs, p99 "
+                 f"{np.percentile(v, 99):.1f} µs, max {v.max():.1f} µs" for m, v in data.items()}
+    fig, axes = _panels(data, 0.1, budget_us * 1.5, budget_us, titles)
+    axes[-1].set_xlabel(f"time per step [µs], as measured in flight (dashed: the "
+                        f"{budget_us / 1e3:.2f} ms sample time)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def target_histogram(rows: list[dict], result: dict, tgt: Target, out: Path) -> list[Path]:

@@ -4,8 +4,9 @@ Needs a generated controller (``make codegen`` writes ``generated/drone``). Star
 vehicle as a subprocess (middle wind, real time, on loopback ports chosen free), flies the wind
 test at half its durations through the bridge over UDP (about 80 s), stops the mock, and writes
 into ``build/demo/``: ``flight.tlog``, ``flight.steps.npz``, ``flight.summary.json``,
-``flight_phase.png`` (Fig. 10 style) and ``flight_signals.png`` (Fig. 11 style, with the true
-disturbance of the mock), ``truth.npz`` (the mock's ground truth) and ``mock.log``.
+``flight_phase.png`` (Fig. 10 style), ``flight_signals.png`` (Fig. 11 style, with the true
+disturbance of the mock) and ``flight_timing.png`` (Fig. 15 style: the generated C's module
+times on every step of the flight), ``truth.npz`` (the mock's ground truth) and ``mock.log``.
 """
 
 from __future__ import annotations
