@@ -940,9 +940,10 @@ def _print_summary(s: dict, out=sys.stdout) -> None:
               f"apc bridge {s['mission']}: {s['result']}\n")
     for h in s["tracking_error_end_of_each_hold"]:
         if h.get("reached"):
-            out.write(f"  hold {h['reference']}: |y - r| = {100 * h['error_m']:.1f} cm "
-                      f"(last second: offset {100 * h['offset_m']:.1f} cm, rms "
-                      f"{100 * h['rms_m']:.1f} cm), throttle {h['throttle']:.3f}\n")
+            last = (f" (last second: offset {100 * h['offset_m']:.1f} cm, rms "
+                    f"{100 * h['rms_m']:.1f} cm)" if h["offset_m"] is not None else "")
+            out.write(f"  hold {h['reference']}: |y - r| = {100 * h['error_m']:.1f} cm{last}, "
+                      f"throttle {h['throttle']:.3f}\n")
     env = s.get("disturbance_outside_d1", {})
     if env.get("outside"):
         out.write(f"  disturbance outside D_1 (the certificate's premise) on {env['outside']} of "

@@ -137,7 +137,7 @@ def write_flight_plots(log: str | Path, truth: dict | None = None,
     Returns
     -------
     list of Path
-        The three figures.
+        The figures: phase plane, signals and, if the controller stepped, its times.
     """
     a, _, meta = _load(log)
     paths = companion_paths(log)
@@ -157,13 +157,16 @@ def write_flight_plots(log: str | Path, truth: dict | None = None,
     signals = _signals(a, meta, title, truth, stem.with_name(stem.name + "_signals.png"),
                        u_s_throttle)
     timing = _timing(a, meta, title, stem.with_name(stem.name + "_timing.png"))
-    return [phase, signals, timing]
+    return [phase, signals] + ([timing] if timing else [])
 
 
-def _timing(a: dict, meta: dict, title: str, path: Path) -> Path:
-    """The module times of the controller's steps (``<stem>_timing.png``)."""
+def _timing(a: dict, meta: dict, title: str, path: Path) -> Path | None:
+    """The module times of the controller's steps (``<stem>_timing.png``); None (no figure)
+    when the controller never stepped."""
     stepped = a["stepped"] == 1
     times = {m: np.asarray(a[f"t_{m}_us"][stepped], float) for m in MODULES}
+    if not all(np.isfinite(v).any() for v in times.values()):
+        return None
     return flight_histogram(times, f"{title} — controller times in flight, "
                                    f"{int(stepped.sum())} steps", path, 1e6 * meta["period"])
 

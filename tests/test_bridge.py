@@ -820,7 +820,8 @@ def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
 def test_a_holds_offset_is_the_mean_error_of_its_last_second():
     """The summary's ``offset_m`` and ``rms_m`` of a hold, on a log made up for it: hold 0
     ends on 1 s of lateral noise of ±2 cm about a 1 cm offset (its last sample +3 cm), after
-    a 10 cm error earlier in the hold that the window leaves out; hold 1 sits 2 cm low."""
+    a 10 cm error earlier in the hold that the window leaves out; hold 1 sits 2 cm low, with
+    one step of its last second without a state."""
     from firmware_bridge.guidance import ThrustCurve
     from firmware_bridge.missions import Hold, Mission
     from firmware_bridge.records import OFFSET_WINDOW_S, _holds
@@ -834,6 +835,7 @@ def test_a_holds_offset_is_the_mean_error_of_its_last_second():
     last = np.flatnonzero((hold == 0) & (t > t[hold == 0][-1] - OFFSET_WINDOW_S))
     x_raw[:last[0], 0] = 0.10
     x_raw[last, 0] = 0.01 + 0.02 * (-1.0) ** (last[-1] - last)
+    x_raw[-5] = np.nan
     n = t.size
     a = {"hold": hold, "t": t, "x_raw": x_raw, "p_ned": np.zeros((n, 3)),
          "sp_throttle": np.full(n, 0.49), "u": np.zeros((n, 2)), "r_f": np.zeros((n, 2)),

@@ -56,7 +56,7 @@ def fly(generated, tmp_path: Path, mission: str, scale: float = 1.0, on_step=Non
         summary = Bridge(cfg, on_step=on_step).run()
     ends = summary["tracking_error_end_of_each_hold"]
     holds = [round(100 * h["error_m"], 2) for h in ends]
-    offsets = [round(100 * h["offset_m"], 2) for h in ends if h["reached"]]
+    offsets = [round(100 * h["offset_m"], 2) for h in ends if h.get("offset_m") is not None]
     env = summary["disturbance_outside_d1"]
     print(f"\n{mission} x {scale} against PX4: {summary['result']}, holds {holds} cm "
           f"(offsets over their last second {offsets} cm), "
