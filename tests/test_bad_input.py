@@ -282,6 +282,8 @@ def test_array_nested_20000_deep(tmp_path, capsys):
     ("N = 3", "N = 1e300", "horizon.N: out of range"),
     ("template_facets = 24", "template_facets = inf", "sets.template_facets: not a finite"),
     ("template_facets = 24", "template_facets = nan", "sets.template_facets: not a finite"),
+    ("template_facets = 24", 'template_facets = 24\ntube_template = "tight"',
+     "sets.tube_template: unknown template (got 'tight', want one of ['refined', 'compact'])"),
     ("A  = [[0.5, 1.0], [1.0, 1.0]]", "A  = [[0.5, 1e300], [1.0, 1.0]]",
      "model.A[0][1]: out of range (got 1e+300, want |value| <= 1e+08)"),
     ("Q  = { diag = [1.0, 1.0] }", "Q  = { diag = [1e300, 1.0] }",

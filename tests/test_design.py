@@ -203,6 +203,34 @@ def test_the_drone_tube_is_tight_along_k_and_within_its_facet_budget(drone_desig
     assert np.all(h_s <= 1.06 * h_r)
 
 
+def test_a_compact_tube_template_halves_the_lateral_tube_and_keeps_u_bar(drone_design):
+    """``[sets] tube_template = "compact"``: the drone's 5-D lateral S_K is the compact
+    template's own set (axes, modal normals, the images K A_K^i), without the refinement
+    towards every direction: half the facets, so fewer rows in P_N, with Ū and the tube's
+    reach along the position and velocity axes within a few per cent of the refined set's,
+    and the vertical (2-D) channel as before. Every check still holds."""
+    from dataclasses import replace
+
+    from apc_codegen.pipeline import certify
+    refined = drone_design
+    compact = certify(replace(refined.spec, tube_template="compact"))
+    assert compact.verified, compact.failures
+    y, z = (list(ch.states) for ch in compact.channels)
+    facets = [[int(np.sum(np.linalg.norm(d.sets.S_K.A[:, c], axis=1) > 0.5)) for c in (y, z)]
+              for d in (refined, compact)]
+    assert facets[1][0] <= 0.6 * facets[0][0] and facets[1][1] == facets[0][1], facets
+    assert len(compact.p_n_rows) < len(refined.p_n_rows)
+    U_ref, U_cmp = refined.sets.U_bar, compact.sets.U_bar
+    assert np.array_equal(U_ref.A, U_cmp.A) and np.all(U_cmp.b >= 0.99 * U_ref.b)
+    # X̄'s position and velocity rows within 2 %; its attitude rows (which the predicted
+    # attitude never comes near) may lose more.
+    X_ref, X_cmp = refined.sets.X_bar, compact.sets.X_bar
+    assert np.array_equal(X_ref.A, X_cmp.A)
+    kinematic = np.abs(X_ref.A[:, 4:]).sum(axis=1) == 0
+    assert np.all(X_cmp.b[kinematic] >= 0.98 * X_ref.b[kinematic]), (X_ref.b, X_cmp.b)
+    assert compact.summary()["sets"]["S_K"]["excess_max_per_channel"][1] <= 0.03
+
+
 def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
     """``[signals]`` (issue 14): the names reach the artifact; a wrong count, a name that is
     not a C identifier, a repeat, or states that differ from ``[vehicle] states`` are errors."""

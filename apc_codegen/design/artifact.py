@@ -144,7 +144,9 @@ def validate_artifact(body: dict, source: str) -> None:
         "constraints": body["constraints"], "weights": body["weights"],
         "gains": {k: g[k] for k in ("K", "L", "P", "K_bar") if k in g},
         "horizon": {"N": body["dims"].get("N"), "lambda": body["lambda"]},
-        "sets": {"template_facets": body["template_facets"]},
+        # Artifacts written before tube_template existed used the refined one.
+        "sets": {"template_facets": body["template_facets"],
+                 "tube_template": body.get("tube_template", "refined")},
         "signals": body["signals"],
         **extra,
     }

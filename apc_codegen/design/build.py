@@ -246,6 +246,7 @@ class Design:
                       "K_bar": g.K_bar.tolist(), "P_source": g.P_source},
             "lambda": s.lam,
             "template_facets": s.template_facets,
+            "tube_template": s.tube_template,
             "rho": g.rho,
             "riccati_residual": g.riccati_residual,
             "assumption17": {"holds": g.assumption17, "rank": g.steady_rank,
@@ -299,7 +300,7 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
     D_L = S.estimation_error_set(L, Bd, D2, f)
     D_s = S.steady_disturbance_set(D1, D_L.set)
     W_L = S.tube_disturbance_set(Bd, D1, D_L.set)
-    S_K = S.tube_set(A, B, K, W_L, f)
+    S_K = S.tube_set(A, B, K, W_L, f, spec.tube_template)
     S_K_excess = excess_max(A + B @ K, W_L, S_K.set)
     X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
     Theta, steps = S.invariant_set_for_tracking(A, B, Kb, X_bar, U_bar, spec.lam,

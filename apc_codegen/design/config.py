@@ -111,10 +111,19 @@ class DesignSpec(Dimensions):
     K_bar: np.ndarray | None = None
     ts: float | None = None
     template_facets: int = 24
+    #: S_K's template in channels of more than two dimensions (:data:`TUBE_TEMPLATES`).
+    tube_template: str = "refined"
     #: Free-form tables passed through to later stages ([vehicle], [codegen], [scenarios]).
     extra: dict = field(default_factory=dict)
     #: The names of x, u, y and d (``[signals]``).
     signals: Signals | None = None
+
+
+#: S_K's templates in more than two dimensions: ``refined`` (the compact one, then refined
+#: towards Raković's set in every sampled direction) or ``compact`` (axes, modal directions and
+#: the images K A_K^i alone: fewer facets, so a smaller P_N, the same Ū); see
+#: :func:`~apc_codegen.design.invariance.rpi_set`.
+TUBE_TEMPLATES = ("refined", "compact")
 
 
 class _Reader:
@@ -357,7 +366,7 @@ _SCHEMA = {
     "weights": {"Q", "R", "Py", "Pd"},
     "gains": {"K", "L", "P", "K_bar"},
     "horizon": {"N", "lambda"},
-    "sets": {"template_facets"},
+    "sets": {"template_facets", "tube_template"},
     "signals": set(_SIGNAL_PREFIX),
 }
 
@@ -403,7 +412,11 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
         ts=None if ts is None else r.number("model.ts", lo=0.0, hi=3600.0,
                                             open_interval=True),
         template_facets=r.number("sets.template_facets", 24, kind=int, lo=4, hi=256),
+        tube_template=r.get("sets.tube_template", "refined"),
     )
+    if spec["tube_template"] not in TUBE_TEMPLATES:
+        r.fail("sets.tube_template", f"unknown template (got {short_repr(spec['tube_template'])}"
+               f", want one of {list(TUBE_TEMPLATES)})")
     if spec["ts"] is not None and spec["ts"] >= 3600.0:
         r.fail("model.ts", f"out of range (got {spec['ts']:g}, want 0 < ts < 3600 s)")
     for key in ("Q", "R", "Py", "Pd"):

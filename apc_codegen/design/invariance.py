@@ -195,7 +195,7 @@ class RpiResult:
 def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
             alpha: float = 1e-3, directions: np.ndarray | None = None,
             descent_steps: int = 40, extra_facets: int = 0,
-            target: float = EXCESS_TARGET) -> RpiResult:
+            target: float = EXCESS_TARGET, compact: bool = False) -> RpiResult:
     """A robust positively invariant polytope ``A S ⊕ W ⊆ S`` with a template of facets.
 
     The template is :func:`template_directions` plus ``±directions`` (the rows of K, so that
@@ -211,7 +211,10 @@ def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
     dimensions the refinement starts instead from a compact template (axes, 8 modal normals
     per rotating pair and the images ``c A^i`` of ``directions``, so that the support along
     them follows Raković's sum; see :func:`_images`), which leaves room for the added
-    directions; the first set is kept if the refined one is not better.
+    directions; the first set is kept if the refined one is not better. With ``compact`` (and
+    ``directions``) the set in more than two dimensions is the compact template's own, not
+    refined: fewer facets, as tight along ``directions`` and nearly so along the axes, looser
+    in directions that neither give.
 
     If the template LP is unbounded (a template that is not contractive in more than two
     dimensions, when ``A`` has a slow mode beside a rotating pair), the modal rows alone
@@ -231,13 +234,16 @@ def rpi_set(A: np.ndarray, W: Polytope, facets: int = 24, refinements: int = 8,
     best = _fixed_point_set(A, W, C)
     if best is None:
         best = _descent_set(A, W, C, facets, refinements, alpha, descent_steps)
-    if extra_facets > 0:
-        start = best.A
-        if n > 2:
-            images = _images(A, W, directions, alpha) if extra is not None else np.zeros((0, n))
-            start = _unique_rows(np.vstack([box_dirs, _unit_rows(modal_directions(A, 8)),
-                                            images]))
-        best = _refine(A, W, start, best, best.n_facets + extra_facets, target, alpha)
+    if n > 2 and (extra_facets > 0 or compact):
+        images = _images(A, W, directions, alpha) if extra is not None else np.zeros((0, n))
+        start = _unique_rows(np.vstack([box_dirs, _unit_rows(modal_directions(A, 8)), images]))
+        if compact:
+            compact_set = _fixed_point_set(A, W, start)
+            best = best if compact_set is None else compact_set
+        else:
+            best = _refine(A, W, start, best, best.n_facets + extra_facets, target, alpha)
+    elif extra_facets > 0:
+        best = _refine(A, W, best.A, best, best.n_facets + extra_facets, target, alpha)
     best = _verified_scaling(A, W, best)
     h_ref, _ = rakovic_support(A, W, best.A, alpha)
     return RpiResult(best, s, float(np.max(best.b / h_ref)), invariance_margin(A, best, W))

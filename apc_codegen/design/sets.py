@@ -42,17 +42,20 @@ def tube_disturbance_set(Bd: np.ndarray, D1: Polytope, D_L: Polytope) -> Polytop
 TUBE_EXTRA_FACETS = 8
 
 
-def tube_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, W_L: Polytope, facets: int) -> RpiResult:
+def tube_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, W_L: Polytope, facets: int,
+             template: str = "refined") -> RpiResult:
     """``S_K``: RPI set of ``e+ = A_K e + w``, ``w ∈ W_L`` (eq. 15), ``A_K = A + B K``.
 
     The rows of K are facet normals of the template, so that ``K S_K``, which tightens U into
     Ū, is as small as the template allows (in more than two dimensions with their images
     ``K A_K^i``, which make the support along K follow Raković's sum). The template is then
     refined by up to :data:`TUBE_EXTRA_FACETS` facets towards an excess of at most 3 % over
-    Raković's outer approximation in every direction (:func:`rpi_set`).
+    Raković's outer approximation in every direction (:func:`rpi_set`). With ``template``
+    "compact" a channel of more than two dimensions keeps the compact template's set, without
+    that refinement (``[sets] tube_template``).
     """
     return rpi_set(A + B @ K, W_L, facets=facets, directions=K,
-                   extra_facets=TUBE_EXTRA_FACETS)
+                   extra_facets=TUBE_EXTRA_FACETS, compact=template == "compact")
 
 
 def tightened_sets(X: Polytope, U: Polytope, S_K: Polytope, K: np.ndarray):
