@@ -9,6 +9,7 @@ def test_report_names_every_set_and_writes_every_figure(paper_design, tmp_path):
     text = path.read_text()
     for name in paper_design.sets:
         assert f"| {name} |" in text, name
+    assert "template in channels of more than two dimensions: `refined`" in text
     for figure in FIGURES:
         assert f"]({figure})" in text
         assert (tmp_path / figure).stat().st_size > 0, figure

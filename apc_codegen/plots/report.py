@@ -297,7 +297,9 @@ def _rpi_facts(d: Design) -> list[str]:
     lines = ["## RPI sets", "",
              "Excess: the set's support over that of Raković's outer approximation of the "
              "minimal RPI set, minus one; along the template's own rows, and the largest "
-             "over 2000 random unit directions plus the facet normals and axes (S_K).", "",
+             "over 2000 random unit directions plus the facet normals and axes (S_K). "
+             f"S_K's template in channels of more than two dimensions: "
+             f"`{d.spec.tube_template}` (`[sets] tube_template`).", "",
              "| Channel | Set | Raković terms | Excess along the template | Largest excess |",
              "|---|---|---|---|---|"]
     largest = info.get("excess_max", {})
