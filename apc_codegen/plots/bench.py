@@ -28,13 +28,17 @@ def _panels(data: dict, floor: float, top: float, budget: float, titles: dict):
     return fig, axes
 
 
-def _save(fig, title: str, out: Path) -> list[Path]:
+def _time_title(module: str, p50: float, p99: float, top: float) -> str:
+    """A time panel's title: the module and its p50, p99 and max in µs."""
+    return f"{MODULE_LABELS[module]}: p50 {p50:.1f} µs, p99 {p99:.1f} µs, max {top:.1f} µs"
+
+
+def _save(fig, title: str, path: Path) -> Path:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path = out / "histogram.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return [path]
+    return path
 
 
 def write_histograms(rows: list[dict], result: dict, out: Path, columns: dict,
@@ -44,12 +48,12 @@ def write_histograms(rows: list[dict], result: dict, out: Path, columns: dict,
     last = max(r["repeat"] for r in rows)
     times = {m: np.array([r[c] for r in rows if r["repeat"] == last]) for m, c in columns.items()}
     st = result["modules"]
-    titles = {m: f"{MODULE_LABELS[m]}: p50 {st[m]['p50_us']:.1f} µs, p99 {st[m]['p99_us']:.1f} "
-                 f"µs, max {st[m]['max_us']:.1f} µs" for m in times}
+    titles = {m: _time_title(m, st[m]["p50_us"], st[m]["p99_us"], st[m]["max_us"])
+              for m in times}
     fig, axes = _panels(times, 0.1, budget_us * 1.5, budget_us, titles)
     axes[-1].set_xlabel("time per step [µs] (dashed: the 33.33 ms sample time)")
-    return _save(fig, f"{result['design']} — {result['backend']} — {len(times['step'])} steps",
-                 out)
+    return [_save(fig, f"{result['design']} — {result['backend']} — {len(times['step'])} steps",
+                  out / "histogram.png")]
 
 
 def flight_histogram(times: dict, title: str, path: Path, budget_us: float) -> Path:
@@ -57,16 +61,11 @@ def flight_histogram(times: dict, title: str, path: Path, budget_us: float) -> P
     controller step of the flight, non-finite values left out), p50/p99/max in its title, the
     sample time ``budget_us`` dashed; written to ``path``."""
     data = {m: v[np.isfinite(v)] for m, v in times.items()}
-    titles = {m: f"{MODULE_LABELS[m]}: p50 {np.percentile(v, 50):.1f} µs, p99 "
-                 f"{np.percentile(v, 99):.1f} µs, max {v.max():.1f} µs" for m, v in data.items()}
+    titles = {m: _time_title(m, *np.percentile(v, [50, 99]), v.max()) for m, v in data.items()}
     fig, axes = _panels(data, 0.1, budget_us * 1.5, budget_us, titles)
     axes[-1].set_xlabel(f"time per step [µs], as measured in flight (dashed: the "
                         f"{budget_us / 1e3:.2f} ms sample time)")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, title, path)
 
 
 def target_histogram(rows: list[dict], result: dict, tgt: Target, out: Path) -> list[Path]:
@@ -84,5 +83,5 @@ def target_histogram(rows: list[dict], result: dict, tgt: Target, out: Path) -> 
     secondary.set_xlabel(f"µs at {tgt.clock_mhz:g} MHz, CPI 1.0 assumed", fontsize=8)
     axes[-1].set_xlabel(f"instructions per step under QEMU {tgt.qemu_machine} (dashed: the "
                         f"budget, {tgt.budget_us:g} µs)")
-    return _save(fig, f"{result['design']} on {tgt.name} ({result['float_type']}) — "
-                      f"{len(rows)} steps", out)
+    return [_save(fig, f"{result['design']} on {tgt.name} ({result['float_type']}) — "
+                       f"{len(rows)} steps", out / "histogram.png")]
