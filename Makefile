@@ -26,8 +26,8 @@ demo: setup
 # Fly the drone controller against a PX4 SITL that is already running (docs/sitl.md says how to
 # start one; only one PX4 per machine): PX4's offboard link, UDP 14540 on loopback. Writes
 # build/sitl/flight.tlog and beside it flight.steps.npz, flight.summary.json, flight_phase.png,
-# flight_signals.png and flight_timing.png. The C controller is regenerated only when it is older than the
-# design file, the code generator, its templates or the virtualenv ($(DRONE_LIB)).
+# flight_signals.png and flight_timing.png. The C controller is regenerated only when it is
+# older than the design file, the code generator, its templates or the virtualenv ($(DRONE_LIB)).
 #   make sitl MISSION=hover SCALE=0.5 SITL_ARGS="--controller zero-estimate -v"
 MISSION   ?= wind-test
 SCALE     ?= 1

@@ -202,10 +202,11 @@ def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
         window = idx[a["t"][idx] > a["t"][j] - OFFSET_WINDOW_S]
         e = a["x_raw"][window, :2] - r
         e = e[np.all(np.isfinite(e), axis=1)]          # steps without a state say nothing
+        offset, rms = ((float(np.linalg.norm(e.mean(axis=0))),
+                        float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))) if len(e) else (None, None))
         out.append({"reference": [hold.p_y, hold.altitude], "reached": True,
                     "t": float(a["t"][j]), "error_m": float(np.linalg.norm(y - r)),
-                    "offset_m": float(np.linalg.norm(e.mean(axis=0))) if len(e) else None,
-                    "rms_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) if len(e) else None,
+                    "offset_m": offset, "rms_m": rms,
                     "error_y_m": float(y[0] - r[0]), "error_altitude_m": float(r[1] - y[1]),
                     "position": [float(y[0]), float(hover_altitude - y[1])],
                     "distance_from_origin_m": float(np.linalg.norm(a["p_ned"][j])),

@@ -144,9 +144,8 @@ def validate_artifact(body: dict, source: str) -> None:
         "constraints": body["constraints"], "weights": body["weights"],
         "gains": {k: g[k] for k in ("K", "L", "P", "K_bar") if k in g},
         "horizon": {"N": body["dims"].get("N"), "lambda": body["lambda"]},
-        # Artifacts written before tube_template existed used the refined one.
-        "sets": {"template_facets": body["template_facets"],
-                 "tube_template": body.get("tube_template", "refined")},
+        # An artifact written before tube_template existed takes the design file's default.
+        "sets": {k: body[k] for k in ("template_facets", "tube_template") if k in body},
         "signals": body["signals"],
         **extra,
     }
