@@ -202,8 +202,10 @@ def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
         window = idx[a["t"][idx] > a["t"][j] - OFFSET_WINDOW_S]
         e = a["x_raw"][window, :2] - r
         e = e[np.all(np.isfinite(e), axis=1)]          # steps without a state say nothing
-        offset, rms = ((float(np.linalg.norm(e.mean(axis=0))),
-                        float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))) if len(e) else (None, None))
+        offset = rms = None
+        if len(e):
+            offset = float(np.linalg.norm(e.mean(axis=0)))
+            rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
         out.append({"reference": [hold.p_y, hold.altitude], "reached": True,
                     "t": float(a["t"][j]), "error_m": float(np.linalg.norm(y - r)),
                     "offset_m": offset, "rms_m": rms,
