@@ -76,9 +76,17 @@ from apc_codegen.sim.scenarios import acceleration_disturbance
 from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
 from firmware_bridge.controllers import CONTROLLER_KINDS, StepResult, make_controller
+from firmware_bridge.estimator import MOCAP_FILTER, FilterConfig
 from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
 from firmware_bridge.link import Endpoint, UdpPort
 from firmware_bridge.missions import load_mission
+from firmware_bridge.mocap import (
+    GroundTruth,
+    MocapSpec,
+    TiltCorrection,
+    make_mocap,
+    odometry_message,
+)
 from firmware_bridge.records import StepLog, TlogWriter, companion_paths, summarize
 from firmware_bridge.shared import parse_signing_key
 from firmware_bridge.state import StateConfig, StateMap, VehicleState
@@ -102,6 +110,9 @@ _FLYING_OFFBOARD = VehicleReport(armed=True, offboard=True)   # what ARMING/REEN
 #: the ground) to the ground in 1.4 s.
 GROUND_THRUST_RATIO, GROUND_THRUST_S = 0.7, 2.0
 
+
+#: Where the state's position and velocity can come from (BridgeConfig.state_source).
+STATE_SOURCES = ("auto", "mocap", "autopilot")
 
 #: Process exit status per result (README: exit codes).
 EXIT_CODES = {"completed": 0, "stopped": 0, "landed-after-failsafe": 5, "autopilot-landed": 5,
@@ -171,6 +182,21 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         Take-off climb and landing descent [m/s]; thrust ramp-down after touchdown [s].
     max_wall_s : float, optional
         Wall-clock guard: stop (land) after this long, abort at 1.5 times it.
+    mocap : str, optional
+        A motion-capture source (:class:`.mocap.MocapSpec`: ``sih`` or a lab system): its
+        poses are forwarded to the autopilot as ODOMETRY (external vision for EKF2).
+    state_source : str
+        Where the state's position and velocity come from: ``mocap`` (the poses, filtered),
+        ``autopilot`` (LOCAL_POSITION_NED, filtered) or ``auto`` (mocap when there is one).
+    truth : bool
+        Ask the autopilot for SIH's ground truth (HIL_STATE_QUATERNION; PX4 SITL only) and
+        report the flight on it (implied by ``mocap="sih"``).
+    mocap_wait_s : float
+        Longest wait in STREAMING for the first pose (and, with ``sih``, the first truth).
+    tilt_correction : bool
+        With the state from the mocap: add the autopilot's attitude-estimation error, as the
+        mocap measures it, to the roll and pitch sent (:class:`.mocap.TiltCorrection`), so
+        that the vehicle's true attitude follows the input.
     """
 
     connect: str = "udpin:127.0.0.1:14540"
@@ -209,6 +235,11 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
     descent_rate: float = 0.4
     landing_ramp_s: float = 1.0
     max_wall_s: float | None = None
+    mocap: str | None = None
+    state_source: str = "auto"
+    truth: bool = False
+    mocap_wait_s: float = 10.0
+    tilt_correction: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "signing_key", parse_signing_key(self.signing_key))
@@ -234,6 +265,19 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         if self.max_wall_s is not None and not (math.isfinite(self.max_wall_s)
                                                 and self.max_wall_s > 0):
             raise ValueError(f"max_wall_s must be finite and positive (got {self.max_wall_s!r})")
+        if self.state_source not in STATE_SOURCES:
+            raise ValueError(f"--state {self.state_source!r}: want one of "
+                             f"{', '.join(STATE_SOURCES)}")
+        if self.mocap is not None:
+            MocapSpec.parse(self.mocap)                  # a ValueError names what is wrong
+            if self.lockstep:
+                raise ValueError("--mocap runs on the wall clock; it cannot be combined with "
+                                 "--lockstep")
+        elif self.state_source == "mocap":
+            raise ValueError("--state mocap needs a --mocap source")
+        if not (math.isfinite(self.mocap_wait_s) and self.mocap_wait_s > 0):
+            raise ValueError(f"mocap_wait_s must be finite and positive (got "
+                             f"{self.mocap_wait_s!r})")
 
     def describe(self) -> dict:
         """JSON-friendly view (the signing key is reduced to whether there is one)."""
@@ -253,6 +297,8 @@ class _PhaseData:
     land: dict | None = None                 # LANDING: start, touchdown, thrust ratio
     hold_at: tuple | None = None             # REENGAGE, YIELDED, AUTOPILOT_LAND: (p_y, altitude)
     mode_asked: bool = False                 # AUTOPILOT_LAND: AUTO.LAND confirmed
+    origin_sent: int = 0                     # STREAMING: SET_GPS_GLOBAL_ORIGIN sent so often
+    origin_t: float = -math.inf              # ... last at
 
 
 @dataclass
@@ -303,7 +349,9 @@ class Bridge:
         self.clock = LockstepClock(self.period) if config.lockstep else RealTimeClock(self.period)
         self.commander = Commander(self.port, self.telemetry, config.autopilot)
         self.curve = ThrustCurve(config.hover_thrust, config.thrust_model_factor)
-        self.state_map = StateMap(StateConfig.from_artifact(self.art))
+        self._open_mocap(config)
+        self.state_map = StateMap(StateConfig.from_artifact(
+            self.art, MOCAP_FILTER if self.use_mocap else FilterConfig()))
         self.guide = PositionHold(self.curve, self.g)
         self.steps = StepLog(self.art.n, self.art.nd)
         self.sup = Supervisor({})
@@ -313,6 +361,7 @@ class Bridge:
         self.steady_roll, self.steady_ratio = 0.0, 1.0
         self.last_d_f = np.zeros(self.art.nd)
         self._u_s_box = _box(self.art.sets.U_s, self.art.m)
+        self._u_box = _box(self.art.U, self.art.m)
         self._u_saturation = InputSaturation(self.art.U)
         self._last_own_hb, self._wall0, self._clips = -math.inf, time.monotonic(), 0
 
@@ -374,6 +423,17 @@ class Bridge:
                           summary["records_error"])
         return summary
 
+    def _open_mocap(self, config: BridgeConfig) -> None:
+        """The mocap source and the ground truth the configuration asks for."""
+        spec = MocapSpec.parse(config.mocap) if config.mocap else None
+        sih = spec is not None and spec.kind == "sih"
+        self.truth = GroundTruth(spec.origin if sih else None) if (config.truth or sih) \
+            else None
+        self.mocap = make_mocap(spec, self.truth) if spec is not None else None
+        self.use_mocap = self.mocap is not None and config.state_source != "autopilot"
+        self.pose = None                                  # the newest pose forwarded
+        self.tilt = TiltCorrection() if self.use_mocap and config.tilt_correction else None
+
     # -- loop ---------------------------------------------------------------------------------
     def _pump(self, timeout: float) -> list:
         msgs = self.port.receive(timeout)
@@ -382,8 +442,33 @@ class Bridge:
             t = self.clock.stamp(msg)
             tel.update(msg, t)
             if tel.position is not None and tel.position.msg is msg:   # the autopilot's
-                self.state_map.observe(msg, tel.attitude.msg if tel.attitude else None)
+                if not self.use_mocap:
+                    self.state_map.observe(msg, tel.attitude.msg if tel.attitude else None)
+            elif self.truth is not None or self.mocap is not None:
+                self._mocap_message(msg, t)
+        if self.mocap is not None:
+            self._forward_poses()
         return msgs
+
+    def _mocap_message(self, msg, t: float) -> None:
+        """SIH's ground truth (and the mocap frames made from it); PX4's TIMESYNC requests
+        answered, so that it can convert the poses' capture times to its own clock."""
+        kind = msg.get_type()
+        if kind == "HIL_STATE_QUATERNION" and self.truth is not None:
+            sample = self.truth.feed(msg, t)
+            if sample is not None and self.mocap is not None:
+                self.mocap.frame(sample, time.monotonic())
+        elif kind == "TIMESYNC" and msg.tc1 == 0 and self.mocap is not None:
+            self.port.send(self.port.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+
+    def _forward_poses(self) -> None:
+        """Every pose the source has released goes to the autopilot as ODOMETRY; the newest
+        is the state's (with ``use_mocap``)."""
+        for pose in self.mocap.poll(time.monotonic()):
+            self.port.send(odometry_message(self.port.mav, pose))
+            self.pose = pose
+            if self.use_mocap:
+                self.state_map.observe_pose(pose)
 
     def _tick(self) -> None:
         """One step: the state, the supervisor's events, the phase's setpoint, the record."""
@@ -470,16 +555,27 @@ class Bridge:
     def _state(self, now: float) -> VehicleState | None:
         """The state of this step, or None (``self.state_problem`` says why)."""
         tel = self.telemetry
-        if tel.position is None or tel.attitude is None:
+        self._record_truth()
+        source = self.pose if self.use_mocap else tel.position
+        if source is None or tel.attitude is None:
             self.state_problem = "no-state"
             return None
         # The filter predicts its newest sample to this step by the time since it arrived
-        # (PX4 SITL's clock runs about 2 % slower than the wall clock: no common time axis).
-        st = self.state_map.build(tel.position.msg, tel.attitude.msg, now - tel.position.t)
+        # (PX4 SITL's clock runs about 2 % slower than the wall clock: no common time axis);
+        # a pose carries its capture time on the monotonic clock.
+        if self.use_mocap:
+            age = time.monotonic() - self.pose.t
+            st = self.state_map.build_mocap(self.pose, tel.attitude.msg, age)
+            if self.tilt is not None:
+                self.tilt.update(tel.attitude.msg.roll, tel.attitude.msg.pitch, self.pose,
+                                 time.monotonic())
+        else:
+            age = now - tel.position.t
+            st = self.state_map.build(tel.position.msg, tel.attitude.msg, age)
         self.row.update(stamp_ms=st.stamp_ms, p_ned=st.p_ned, v_ned=st.v_ned, att=st.att,
                         x_raw=st.x_raw, x=st.x, model_gap=st.model_gap, lead_s=st.lead_s)
         limit = self.config.stale_periods * self.period + 1e-6
-        if now - tel.position.t > limit or now - tel.attitude.t > limit:
+        if age > limit or now - tel.attitude.t > limit:
             self.state_problem = "stale-state"
             return None
         if not (st.finite and np.all(np.isfinite(st.x))):
@@ -488,13 +584,33 @@ class Bridge:
         self.state_problem = None
         return st
 
+    def _record_truth(self) -> None:
+        """The ground truth and the mocap pose of this step, as received (for the records)."""
+        if self.truth is not None and self.truth.latest is not None:
+            tr = self.truth.latest
+            self.row.update(truth_p=tr.p, truth_v=tr.v, truth_age=self.clock.now() - tr.t)
+        if self.pose is not None:
+            self.row.update(mocap_p=self.pose.p, mocap_age=time.monotonic() - self.pose.t)
+
     def _send_setpoint(self, sp: Setpoint, st: VehicleState | None, now: float) -> None:
         stamp = st.stamp_ms if st is not None else int(round(now * 1000.0))
-        self.port.send(attitude_setpoint(self.port.mav, self.config.autopilot, sp, stamp))
+        sent = self._in_autopilot_frame(sp)
+        self.port.send(attitude_setpoint(self.port.mav, self.config.autopilot, sent, stamp))
         self.clock.sent_setpoint()
         self.state_map.advance((sp.roll, 1.0 - self.curve.ratio(sp.throttle)))
-        self.row.update(sent=1, sp_roll=sp.roll, sp_pitch=sp.pitch, sp_yaw=sp.yaw,
-                        sp_throttle=sp.throttle, sp_time_boot_ms=stamp)
+        self.row.update(sent=1, sp_roll=sent.roll, sp_pitch=sent.pitch, sp_yaw=sent.yaw,
+                        sp_throttle=sent.throttle, sp_time_boot_ms=stamp,
+                        tilt_offset=(sent.roll - sp.roll, sent.pitch - sp.pitch))
+
+    def _in_autopilot_frame(self, sp: Setpoint) -> Setpoint:
+        """The setpoint as the autopilot must fly it: with the tilt correction, the attitude
+        in its estimated frame (the roll kept inside U's bounds); else ``sp`` itself."""
+        if self.tilt is None:
+            return sp
+        d_roll, d_pitch = self.tilt.offset
+        lo, hi = self._u_box
+        return dataclasses.replace(sp, roll=float(np.clip(sp.roll + d_roll, lo[0], hi[0])),
+                                   pitch=sp.pitch + d_pitch)
 
     def _own_heartbeat(self, now: float) -> None:
         if now - self._last_own_hb >= 1.0:
@@ -523,8 +639,10 @@ class Bridge:
     def _on_takeoff(self, now: float, before: Phase) -> None:
         if before is Phase.ARMING:
             self.watch.believe(_FLYING_OFFBOARD)
-            if self.telemetry.position is not None:        # still on the ground: altitude 0
-                self.state_map.set_ground(self.telemetry.position.msg.z)
+            ground = self.pose.p[2] if self.use_mocap and self.pose is not None else (
+                self.telemetry.position.msg.z if self.telemetry.position is not None else None)
+            if ground is not None:                         # still on the ground: altitude 0
+                self.state_map.set_ground(ground)
                 self.row["ground_set"] = 1
         self._back_from(before)
 
@@ -566,6 +684,8 @@ class Bridge:
         position_rate = 1.0 / self.period if self.config.lockstep else self.config.position_rate_hz
         rates = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate),
                  (mavlink.MAVLINK_MSG_ID_ATTITUDE, self.config.attitude_rate_hz))
+        if self.truth is not None:
+            rates += tuple(GroundTruth.messages.items())
         s = self.scratch
         if s.intervals_done < len(rates):
             msg_id, rate = rates[s.intervals_done]
@@ -573,10 +693,43 @@ class Bridge:
             if status is Status.FAILED:
                 self._dispatch(Event.REFUSED, now, self.commander.last_error)
             s.intervals_done += status is Status.ACCEPTED
+        elif self.mocap is not None and not self._mocap_ready(now):
+            pass
         elif (self.telemetry.prearm_ok
               and now - self.sup.t0 >= self.config.stream_before_offboard_s):
             self._dispatch(Event.READY, now)
         return self._idle()
+
+    def _mocap_ready(self, now: float) -> bool:
+        """STREAMING with a mocap source: poses flow (else, after ``mocap_wait_s``, the flight
+        fails with what is missing) and the autopilot was given the mocap frame's global
+        origin (SET_GPS_GLOBAL_ORIGIN, three times a second apart: EKF2 needs an origin to
+        give PX4 a global position without GPS)."""
+        s, origin = self.scratch, self.mocap.origin
+        if self.pose is None or origin is None:
+            if now - self.sup.t0 > self.config.mocap_wait_s:
+                self._dispatch(Event.REFUSED, now, self._mocap_missing())
+            return False
+        if s.origin_sent < 3 and now - s.origin_t >= 1.0:
+            lat, lon, alt = origin
+            self.port.send(self.port.mav.set_gps_global_origin_encode(
+                self.config.autopilot[0], int(round(lat * 1e7)), int(round(lon * 1e7)),
+                int(round(alt * 1e3)), int(time.time() * 1e6)))
+            s.origin_sent, s.origin_t = s.origin_sent + 1, now
+        return s.origin_sent >= 1
+
+    def _mocap_missing(self) -> str:
+        """Why no pose came within ``mocap_wait_s``."""
+        if self.mocap.error:
+            return f"motion capture: {self.mocap.error}"
+        if self.truth is not None and self.truth.count == 0:
+            return (f"no ground truth (HIL_STATE_QUATERNION) from the autopilot within "
+                    f"{self.config.mocap_wait_s:g} s: --mocap sih needs PX4 SITL with SIH")
+        if self.pose is None:
+            return (f"no pose from {self.mocap.spec.describe()} within "
+                    f"{self.config.mocap_wait_s:g} s")
+        return ("no origin for the mocap frame: give --mocap ...,origin=LAT/LON/ALT (PX4 "
+                "needs a global position to arm without GPS)")
 
     def _offboard(self, now: float, st) -> Setpoint:
         event = self._confirm(now, _CMD_MODE, _OFFBOARD, lambda: self.telemetry.offboard)
@@ -904,6 +1057,17 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key: 64 hex digits or a passphrase (sha256)")
     p.add_argument("--max-fallback-steps", type=int, default=d.max_fallback_steps,
                    help="consecutive controller fallbacks that start a landing")
+    p.add_argument("--mocap", default=None, metavar="SOURCE",
+                   help="motion capture forwarded to the autopilot as ODOMETRY: sih (PX4 SIH's "
+                        "ground truth, e.g. sih:noise=0.0005,latency=0.005,rate=100,seed=1) or "
+                        "vicon|optitrack|qualisys|vrpn|nokov|fzmotion:host=H,body=NAME"
+                        "[,frame=nwu|enu|ned][,origin=LAT/LON/ALT] (docs/sitl.md)")
+    p.add_argument("--state", dest="state_source", choices=STATE_SOURCES, default="auto",
+                   help="position/velocity from the mocap or the autopilot's estimate "
+                        "(default: the mocap when there is one)")
+    p.add_argument("--truth", action="store_true",
+                   help="also ask PX4 SITL for SIH's ground truth and report the flight on it "
+                        "(implied by --mocap sih)")
     p.add_argument("--no-plots", action="store_true", help="do not draw the figures")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="log phase changes")
@@ -927,7 +1091,8 @@ def _config(args) -> BridgeConfig:
                         lockstep=args.lockstep,
                         autopilot=(args.target_system, args.target_component),
                         signing_key=args.signing_key,
-                        max_fallback_steps=args.max_fallback_steps)
+                        max_fallback_steps=args.max_fallback_steps, mocap=args.mocap,
+                        state_source=args.state_source, truth=args.truth)
 
 
 def _print_summary(s: dict, out=sys.stdout) -> None:

@@ -25,9 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FilterConfig", "KinematicFilter"]
+__all__ = ["FilterConfig", "KinematicFilter", "MOCAP_FILTER"]
 
 _E3 = np.array([0.0, 0.0, 1.0])
+_H_PV = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])      # position and velocity measured
+_H_P = np.array([[1.0, 0.0, 0.0]])                       # position alone
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,8 @@ class FilterConfig:
         Of the autopilot's position [m] and velocity [m/s].
     max_lead_s : float
         Longest prediction from the newest sample to the control step [s].
+    drag : float
+        Linear drag [1/s] of the vehicle (``v' = a + b - drag v``), 0 for none.
     """
 
     accel_noise: float = 0.1
@@ -51,12 +55,32 @@ class FilterConfig:
     position_noise: float = 0.01
     velocity_noise: float = 2.0
     max_lead_s: float = 0.1
+    drag: float = 0.0
 
     def __post_init__(self):
         values = (self.accel_noise, self.bias_walk, self.position_noise, self.velocity_noise,
                   self.max_lead_s)
         if not all(math.isfinite(v) and v > 0 for v in values):
             raise ValueError("filter noise levels and max_lead_s must be positive and finite")
+        if not (math.isfinite(self.drag) and self.drag >= 0):
+            raise ValueError(f"the filter's drag must be finite and >= 0 (got {self.drag!r})")
+
+
+#: The filter over a motion-capture system's poses (position alone). PX4 SIH's ground truth,
+#: the rig's mocap in SITL, is quantised to 0.75 cm east and 1.1 cm north (2.6-3.1 mm rms).
+MOCAP_FILTER = FilterConfig(accel_noise=0.003, bias_walk=0.01, position_noise=0.003)
+
+
+def _kinematics(dt: float, drag: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact transition ``F`` of (p, v, b) over ``dt`` and input vector ``G`` of a held
+    acceleration, for ``p' = v``, ``v' = a + b - drag v``, ``b' = 0``."""
+    if drag * dt < 1e-9:
+        return (np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]),
+                np.array([dt * dt / 2, dt, 0.0]))
+    e = math.exp(-drag * dt)
+    i1 = (1.0 - e) / drag                     # ∫ e^{-c s} ds over [0, dt]
+    i2 = (dt - i1) / drag                     # ∫∫
+    return np.array([[1.0, i1, i2], [0.0, e, i1], [0.0, 0.0, 1.0]]), np.array([i2, i1, 0.0])
 
 
 def _specific_force(att, thrust_ratio: float, g: float) -> np.ndarray:
@@ -96,36 +120,39 @@ class KinematicFilter:
         self.t = None
 
     def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        F = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        G = np.array([dt * dt / 2, dt, 0.0])
+        F, G = _kinematics(dt, self.config.drag)
         c = self.config
         Q = np.diag([0.0, c.accel_noise ** 2 * dt, c.bias_walk ** 2 * dt])
         return F, G, Q
 
     def update(self, t: float, p, v, att, thrust_ratio: float) -> None:
-        """Take the autopilot's position ``p`` and velocity ``v`` (NED) sampled at its time
-        ``t`` [s]; ``att`` and ``thrust_ratio`` (T/(m g)) give the specific force from now on."""
-        p, v = np.asarray(p, float), np.asarray(v, float)
-        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        """Take a position ``p`` and velocity ``v`` (NED; ``v`` None for a position alone, as
+        a motion-capture system gives) sampled at the source's time ``t`` [s]; ``att`` and
+        ``thrust_ratio`` (T/(m g)) give the specific force from now on."""
+        p = np.asarray(p, float)
+        v = None if v is None else np.asarray(v, float)
+        if not (math.isfinite(t) and np.all(np.isfinite(p))
+                and (v is None or np.all(np.isfinite(v)))):
             return
         c = self.config
         if self.t is None or not 0.0 < t - self.t <= 1.0:
             if self.t is not None and t <= self.t:
                 return                         # a repeated or older sample
             self.t = t
-            self.x = np.column_stack([p, v, np.zeros(3)])
+            self.x = np.column_stack([p, np.zeros(3) if v is None else v, np.zeros(3)])
             self.P = np.tile(np.diag([c.position_noise ** 2, c.velocity_noise ** 2, 1.0]),
                              (3, 1, 1))
         else:
             F, G, Q = self._transition(t - self.t)
-            H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-            R = np.diag([c.position_noise ** 2, c.velocity_noise ** 2])
+            H, R = (_H_PV, np.diag([c.position_noise ** 2, c.velocity_noise ** 2])) \
+                if v is not None else (_H_P, np.array([[c.position_noise ** 2]]))
             for i in range(3):
                 x = F @ self.x[i] + G * self._a[i]
                 P = F @ self.P[i] @ F.T + Q
                 S = H @ P @ H.T + R
                 K = P @ H.T @ np.linalg.inv(S)
-                self.x[i] = x + K @ (np.array([p[i], v[i]]) - H @ x)
+                z = np.array([p[i]] if v is None else [p[i], v[i]])
+                self.x[i] = x + K @ (z - H @ x)
                 self.P[i] = (np.eye(3) - K @ H) @ P
             self.t = t
         if np.all(np.isfinite(att)) and math.isfinite(thrust_ratio):
@@ -135,6 +162,6 @@ class KinematicFilter:
         """(p, v) predicted to the autopilot time ``t`` and the lead used [s] (clipped to
         [0, max_lead_s])."""
         lead = min(max(0.0, t - self.t), self.config.max_lead_s)
-        a = self._a + self.x[:, 2]
-        p = self.x[:, 0] + self.x[:, 1] * lead + a * lead * lead / 2
-        return p, self.x[:, 1] + a * lead, lead
+        F, G = _kinematics(lead, self.config.drag)
+        x = self.x @ F.T + np.outer(self._a, G)
+        return x[:, 0], x[:, 1], lead

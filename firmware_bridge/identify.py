@@ -37,8 +37,8 @@ from apc_codegen.errors import ApcError, UsageError
 from firmware_bridge.state import StateConfig
 
 __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",
-           "fit_hover_throttle", "attitude_model", "lateral_model", "drone_model",
-           "DRONE_STATES", "load_identified", "add_parsers"]
+           "fit_hover_throttle", "attitude_model", "lateral_model", "vertical_model",
+           "drone_model", "DRONE_STATES", "load_identified", "load_drag", "add_parsers"]
 
 
 class IdentifyError(UsageError):
@@ -125,18 +125,20 @@ def attitude_model(loop: AttitudeLoop, ts: float) -> tuple[np.ndarray, np.ndarra
     return A[2:, 2:], B[2:]
 
 
-def lateral_model(loop: AttitudeLoop, ts: float, g: float) -> tuple[np.ndarray, np.ndarray]:
+def lateral_model(loop: AttitudeLoop, ts: float, g: float,
+                  drag: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """The lateral channel ``(p, v, φ, φ', φ_c(k-1))`` sampled every ``ts`` (exact ZOH).
 
-    ``p' = v``, ``v' = g φ`` and the attitude loop of ``loop``, whose command acts after its
-    dead time (see :func:`attitude_model`). Returns ``(A, B)`` (5 x 5, 5 x 1).
+    ``p' = v``, ``v' = g φ - c v`` (``c = drag``, a linear drag [1/s]) and the attitude loop
+    of ``loop``, whose command acts after its dead time (see :func:`attitude_model`).
+    Returns ``(A, B)`` (5 x 5, 5 x 1).
     """
     if not 0.0 <= loop.delay <= ts:
         raise IdentifyError(f"the dead time {loop.delay:.4f} s must lie in [0, t_s = {ts:.4f}] s "
                             "for the one-step input memory of the design model")
     Ac_att, Bc_att = _continuous(loop)
     Ac = np.zeros((4, 4))
-    Ac[0, 1], Ac[1, 2] = 1.0, g
+    Ac[0, 1], Ac[1, 1], Ac[1, 2] = 1.0, -drag, g
     Ac[2:, 2:] = Ac_att
     Bc = np.vstack([np.zeros((2, 1)), Bc_att])
     Phi, _ = _zoh(Ac, Bc, ts)
@@ -155,16 +157,23 @@ def lateral_model(loop: AttitudeLoop, ts: float, g: float) -> tuple[np.ndarray, 
 DRONE_STATES = ("p_y", "p_z", "v_y", "v_z", "roll", "roll_rate", "roll_cmd_prev")
 
 
-def drone_model(loop: AttitudeLoop, ts: float, g: float):
+def vertical_model(ts: float, g: float, drag: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The vertical channel ``(p_z, v_z)`` (z down) sampled every ``ts`` (exact ZOH):
+    ``p' = v``, ``v' = g (1 - T/(m g)) - c v`` with input ``1 - T/(m g)`` and a linear drag
+    ``c = drag`` [1/s]; with no drag, the paper's double integrator with its ``t_s² g / 2``."""
+    return _zoh(np.array([[0.0, 1.0], [0.0, -drag]]), np.array([[0.0], [g]]), ts)
+
+
+def drone_model(loop: AttitudeLoop, ts: float, g: float, drag: float = 0.0):
     """``(A, B, C)`` of the drone design: the lateral channel of :func:`lateral_model` and the
-    vertical double integrator (input ``1 - T/(m g)``, z down), states :data:`DRONE_STATES`."""
-    Ay, By = lateral_model(loop, ts, g)
+    vertical one of :func:`vertical_model` (input ``1 - T/(m g)``, z down), both with the
+    linear drag ``drag`` [1/s], states :data:`DRONE_STATES`."""
+    Ay, By = lateral_model(loop, ts, g, drag)
     y = [0, 2, 4, 5, 6]
     z = [1, 3]
     A, B = np.zeros((7, 7)), np.zeros((7, 2))
     A[np.ix_(y, y)], B[y, 0] = Ay, By[:, 0]
-    A[np.ix_(z, z)] = [[1.0, ts], [0.0, 1.0]]
-    B[z, 1] = [ts * ts / 2 * g, ts * g]
+    A[np.ix_(z, z)], B[z, 1:] = vertical_model(ts, g, drag)
     C = np.zeros((2, 7))
     C[0, 0] = C[1, 1] = 1.0
     return A, B, C
@@ -443,10 +452,28 @@ def write_identified(out: Path, loop: AttitudeLoop, hover: float, facts: dict,
 
 def load_identified(path: str | Path) -> tuple[AttitudeLoop, float]:
     """(attitude loop, hover throttle) from an ``identified.toml``."""
+    body = _read_identified(path)
     try:
-        body = tomllib.loads(Path(path).read_text())
         return AttitudeLoop(**body["attitude"]), float(body["thrust"]["hover_throttle"])
-    except (OSError, KeyError, TypeError, ValueError, tomllib.TOMLDecodeError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
+        raise IdentifyError(f"{path}: not an identified model ({exc})") from None
+
+
+def load_drag(path: str | Path) -> float:
+    """The linear drag [1/s] of an ``identified.toml`` (``[drag] coefficient``; 0 without)."""
+    try:
+        drag = float(_read_identified(path).get("drag", {}).get("coefficient", 0.0))
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise IdentifyError(f"{path}: [drag] coefficient is not a number ({exc})") from None
+    if not (math.isfinite(drag) and drag >= 0):
+        raise IdentifyError(f"{path}: [drag] coefficient must be finite and >= 0 (got {drag})")
+    return drag
+
+
+def _read_identified(path: str | Path) -> dict:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise IdentifyError(f"{path}: not an identified model ({exc})") from None
 
 
@@ -493,7 +520,15 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--tlog", help="fit a recorded excitation flight (a bridge tlog)")
     src.add_argument("--connect", help="fly the excitation first (udpin:127.0.0.1:14540)")
-    p.add_argument("--design", default="generated/drone", help="generated controller folder")
+    src.add_argument("--sets", nargs="+", metavar="STEPS",
+                     help="identify D_1, D_2 and E from flights' step logs (*.steps.npz) for "
+                          "the design file --design; writes the sets file --out")
+    p.add_argument("--design", default="generated/drone",
+                   help="generated controller folder (with --sets: the design file)")
+    p.add_argument("--coverage", type=float, default=0.999,
+                   help="--sets: quantile of each row's offset (default %(default)s)")
+    p.add_argument("--beta", type=float, default=1e-6,
+                   help="--sets: confidence parameter of the violation bound (%(default)g)")
     p.add_argument("--hover-thrust", type=float, default=0.5,
                    help="throttle assumed during take-off (default %(default)s)")
     p.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
@@ -507,7 +542,10 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
 
 
 def cmd_identify(args) -> int:
-    """Fly (optionally), fit, write ``identified.toml``, the JSON and the figure."""
+    """Fly (optionally), fit, write ``identified.toml``, the JSON and the figure; or, with
+    ``--sets``, identify the design's disturbance sets from flights."""
+    if args.sets:
+        return _cmd_sets(args)
     out = Path(args.out)
     tlog = args.tlog
     if args.connect:
@@ -546,3 +584,35 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _cmd_sets(args) -> int:
+    """``apc identify --sets``: the sets file of :mod:`firmware_bridge.disturbance_sets`."""
+    from apc_codegen.design.config import parse_design, read_text_file
+    from firmware_bridge import disturbance_sets as ds
+    design = Path(args.design)
+    if design.suffix != ".toml":
+        raise UsageError(f"--design {design}: --sets needs the design file (TOML) whose "
+                         "model and D_1 rows the sets are identified for")
+    try:
+        data = tomllib.loads(read_text_file(design, "design file"))
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{design}: malformed TOML: {exc}") from None
+    data.get("constraints", {}).pop("identified", None)    # the declared sets, not the last
+    spec = parse_design(data, str(design))
+    try:
+        res = ds.residuals(args.sets, spec.A, spec.B, spec.Bd, list(spec.signals.states))
+        ident = ds.identify_sets(res, spec.D1.A, args.coverage, args.beta)
+    except ValueError as exc:
+        raise IdentifyError(str(exc)) from None
+    out = Path(args.out) / f"{spec.name}.sets.toml"
+    command = "apc identify --sets " + " ".join(Path(f).name for f in args.sets) + \
+        f" --design {design} --coverage {args.coverage:g} --beta {args.beta:g}"
+    path = ds.write_sets_file(out, ident, spec.name, command)
+    print(f"apc identify --sets: {ident.samples} steps of {len(res.flights)} flights; joint "
+          f"coverage {100 * ident.stats['joint_coverage']:.2f} % ({ident.discarded} outside); "
+          f"P(outside D_1) <= {ident.bound:.3g} (independent steps) and "
+          f"{ident.bound_decorrelated:.3g} (one per {ident.lag} steps) at confidence "
+          f"1 - {ident.beta:g}; E from {ident.truth_samples} steps with a truth")
+    print(f"  wrote {path}")
+    return 0

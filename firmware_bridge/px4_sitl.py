@@ -45,8 +45,8 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["Px4Sitl", "Px4SitlError", "available", "find_build", "DEFAULT_LOCK", "ENV_VAR",
-           "READY_TEXT", "PX4_SOCKET"]
+__all__ = ["Px4Sitl", "Px4SitlError", "available", "find_build", "load_params", "DEFAULT_LOCK",
+           "ENV_VAR", "READY_TEXT", "STARTED_TEXT", "PX4_SOCKET", "MOCAP_RIG_PARAMS"]
 
 #: Environment variable that overrides the location of the build.
 ENV_VAR = "APC_PX4_SITL"
@@ -54,6 +54,12 @@ ENV_VAR = "APC_PX4_SITL"
 DEFAULT_LOCK = "/tmp/apc-px4-sitl.lock"
 #: What PX4 prints when it can be armed.
 READY_TEXT = "Ready for takeoff"
+#: What PX4 prints when its startup script is done (its MAVLink links are up). A PX4 that
+#: navigates on external vision is ready for takeoff only once poses arrive, so a start for
+#: the mocap rig waits for this instead.
+STARTED_TEXT = "Startup script returned successfully"
+#: The parameters of the motion-capture rig (EKF2 on external vision).
+MOCAP_RIG_PARAMS = Path(__file__).resolve().parents[1] / "designs" / "px4-mocap-rig.params"
 #: PX4's client/server socket of instance 0 (one instance per machine).
 PX4_SOCKET = "/tmp/px4-sock-0"
 _FOREIGN_TEXT = b"PX4 server already running"
@@ -124,6 +130,36 @@ def available(root: str | os.PathLike | None = None) -> tuple[bool, str]:
     return True, f"PX4 SITL build at {build}"
 
 
+def load_params(path: str | os.PathLike) -> dict:
+    """A PX4 parameter file: one ``NAME VALUE`` per line, ``#`` comments, blank lines.
+
+    Raises
+    ------
+    ValueError
+        Naming the file and line of a malformed entry (a bad name, no value, a value that is
+        not a number, a name given twice).
+    """
+    out: dict = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        parts = text.split()
+        where = f"{path}:{n}"
+        if len(parts) != 2 or not _PARAM_NAME.match(parts[0]):
+            raise ValueError(f"{where}: expected 'NAME VALUE' with a PX4 parameter name "
+                             f"(got {text!r})")
+        name, value = parts
+        try:
+            number = int(value) if re.fullmatch(r"[-+]?\d+", value) else float(value)
+        except ValueError:
+            raise ValueError(f"{where}: {name}'s value {value!r} is not a number") from None
+        if name in out:
+            raise ValueError(f"{where}: {name} is given twice")
+        out[name] = number
+    return out
+
+
 def _socket_live(path: str = PX4_SOCKET) -> bool:
     """True if some PX4 server accepts connections on ``path`` (a stale file is not live)."""
     if not os.path.exists(path):
@@ -177,6 +213,9 @@ class Px4Sitl:
     socket_path : str
         PX4's server socket, probed for a PX4 started without the lock (default
         :data:`PX4_SOCKET`).
+    ready_text : str
+        What PX4 prints when the start is done (default :data:`READY_TEXT`;
+        :data:`STARTED_TEXT` for a PX4 that waits for external vision).
 
     Attributes
     ----------
@@ -197,7 +236,7 @@ class Px4Sitl:
     def __init__(self, root=None, params: dict | None = None, ready_timeout_s: float = 90.0,
                  lock_timeout_s: float = 900.0, stop_timeout_s: float = 15.0,
                  lock_path=DEFAULT_LOCK, keep: bool = False, tmp_base=None,
-                 socket_path: str = PX4_SOCKET):
+                 socket_path: str = PX4_SOCKET, ready_text: str = READY_TEXT):
         self.build = find_build(root)
         self.params = {}
         for name, value in (params or {}).items():
@@ -208,6 +247,7 @@ class Px4Sitl:
         self.stop_timeout_s = float(stop_timeout_s)
         self.lock_path, self.keep, self.tmp_base = Path(lock_path), keep, tmp_base
         self.socket_path = socket_path
+        self.ready_text = ready_text
         self.proc: subprocess.Popen | None = None
         self.last_pid: int | None = None
         self.root_tmp: Path | None = None
@@ -394,7 +434,7 @@ class Px4Sitl:
 
     def _wait_ready(self) -> None:
         t0 = time.monotonic()
-        ready = READY_TEXT.encode()
+        ready = self.ready_text.encode()
         while True:
             if ready in self.log_path.read_bytes():
                 self.boot_s = time.monotonic() - t0
@@ -404,9 +444,9 @@ class Px4Sitl:
                 raise _ForeignServer()
             if code is not None:
                 raise Px4SitlError(f"PX4 SITL exited with status {code} before "
-                                   f"'{READY_TEXT}'; {self.log_path}:\n{self.log_tail()}")
+                                   f"'{self.ready_text}'; {self.log_path}:\n{self.log_tail()}")
             if time.monotonic() - t0 > self.ready_timeout_s:
-                raise Px4SitlError(f"PX4 SITL not '{READY_TEXT}' within "
+                raise Px4SitlError(f"PX4 SITL not '{self.ready_text}' within "
                                    f"{self.ready_timeout_s:.0f} s; {self.log_path}:\n"
                                    f"{self.log_tail()}")
             time.sleep(0.1)

@@ -22,7 +22,8 @@ import numpy as np
 from firmware_bridge.controllers import MODULES
 
 __all__ = ["TlogWriter", "StepLog", "columns", "summarize", "disturbance_envelope",
-           "flight_path", "companion_paths", "load_steps"]
+           "flight_path", "truth_path", "hold_window_figures", "estimation_error",
+           "companion_paths", "load_steps"]
 
 #: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
 #: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
@@ -44,6 +45,8 @@ _COLUMNS = {
     "r_f": 2, "u_s": 2,
     "t_observer_us": 1, "t_reference_us": 1, "t_controller_us": 1, "t_step_us": 1,
     "sp_roll": 1, "sp_pitch": 1, "sp_yaw": 1, "sp_throttle": 1, "sp_time_boot_ms": 1,
+    "truth_p": 3, "truth_v": 3, "truth_age": 1, "mocap_p": 3, "mocap_age": 1,
+    "tilt_offset": 2,
 }
 
 
@@ -183,6 +186,45 @@ def _stats(values) -> dict:
 
 #: The window at the end of a hold over which its offset is averaged [s].
 OFFSET_WINDOW_S = 1.0
+#: The window at the end of a hold over which its mean error is judged [s].
+MEAN_WINDOW_S = 10.0
+
+
+def truth_path(a: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(p_y, altitude) of the ground truth at every step, in the mission's frame: lateral as
+    the truth's frame has it (its origin is where the vehicle stood at boot, as the mocap's
+    is), the altitude over the truth's own height at the step that set the ground (NaN
+    before it, or everywhere without a truth)."""
+    tp = a.get("truth_p")
+    n = len(a["t"])
+    if tp is None or "ground_set" not in a or not np.isfinite(tp).any():
+        return np.full(n, np.nan), np.full(n, np.nan)
+    # The newest truth sample of a step is up to one stream period old: carried to the step
+    # by its velocity, as the state is.
+    tp = tp + a["truth_v"] * np.nan_to_num(a["truth_age"])[:, None]
+    ground = np.flatnonzero(np.nan_to_num(a["ground_set"]) == 1)
+    z0 = tp[ground[0], 2] if ground.size else np.nan
+    armed = np.arange(n) >= (ground[0] if ground.size else n)
+    return np.where(armed, tp[:, 1], np.nan), np.where(armed, -(tp[:, 2] - z0), np.nan)
+
+
+def hold_window_figures(t: np.ndarray, y: np.ndarray, alt: np.ndarray, idx: np.ndarray,
+                        reference) -> dict | None:
+    """The hold's figures on one position (truth or estimate): the mean of y - r over its last
+    :data:`MEAN_WINDOW_S` (per axis, and its norm) and the rms of |y - r| over its second
+    half (and per axis); None without a finite sample in either window."""
+    ry, ralt = reference
+    e = np.column_stack([y[idx] - ry, alt[idx] - ralt])
+    ti = t[idx]
+    last = (ti > ti[-1] - MEAN_WINDOW_S) & np.all(np.isfinite(e), axis=1)
+    half = (ti >= ti[0] + (ti[-1] - ti[0]) / 2) & np.all(np.isfinite(e), axis=1)
+    if not (last.any() and half.any()):
+        return None
+    mean = e[last].mean(axis=0)
+    rms_axes = np.sqrt(np.mean(e[half] ** 2, axis=0))
+    return {"mean_last_10s_m": mean.tolist(), "offset_last_10s_m": float(np.linalg.norm(mean)),
+            "rms_second_half_m": float(np.sqrt(np.sum(rms_axes ** 2))),
+            "rms_second_half_axes_m": rms_axes.tolist(), "samples": int(half.sum())}
 
 
 def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
@@ -191,6 +233,8 @@ def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
     offset, which APC makes zero, without the noise of one sample), and ``rms_m``, the rms
     of |y - r| there."""
     out = []
+    est_y, est_alt = a["x_raw"][:, 0], hover_altitude - a["x_raw"][:, 1]
+    true_y, true_alt = truth_path(a)
     for i, hold in enumerate(mission.holds):
         idx = np.flatnonzero(a["hold"] == i)
         if idx.size == 0:
@@ -215,8 +259,32 @@ def _holds(a: dict, mission, hover_altitude: float, curve) -> list[dict]:
                     "throttle": float(a["sp_throttle"][j]),
                     "thrust_ratio": float(curve.ratio(a["sp_throttle"][j])),
                     "u": a["u"][j].tolist(), "r_f": a["r_f"][j].tolist(),
-                    "d_hat_accel": (a["d_hat"][j, 2:4] / _period(a)).tolist()})
+                    "d_hat_accel": (a["d_hat"][j, 2:4] / _period(a)).tolist(),
+                    "estimate": hold_window_figures(a["t"], est_y, est_alt, idx,
+                                                    (hold.p_y, hold.altitude)),
+                    "truth": hold_window_figures(a["t"], true_y, true_alt, idx,
+                                                 (hold.p_y, hold.altitude))})
     return out
+
+
+def estimation_error(a: dict, hover_altitude: float) -> dict | None:
+    """How far the state the controller saw lay from the ground truth over APC's steps:
+    mean, rms and the extreme of (state - truth) per axis, position (p_y, altitude) and
+    velocity (v_y, v_z; the truth's in NED, quantised to 1 cm/s). None without a truth."""
+    ty, talt = truth_path(a)
+    apc = (a["apc"] == 1) & np.isfinite(ty)
+    if not apc.any():
+        return None
+    e = np.column_stack([a["x"][apc, 0] - ty[apc],
+                         (hover_altitude - a["x"][apc, 1]) - talt[apc],
+                         a["x"][apc, 2] - a["truth_v"][apc, 1],
+                         a["x"][apc, 3] - a["truth_v"][apc, 2]])
+    e = e[np.all(np.isfinite(e), axis=1)]
+    return {"axes": ["p_y", "altitude", "v_y", "v_z"], "steps": int(len(e)),
+            "mean": e.mean(axis=0).tolist(), "rms": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),
+            "p0.5": np.percentile(e, 0.5, axis=0).tolist(),
+            "p99.5": np.percentile(e, 99.5, axis=0).tolist(),
+            "max_abs": np.abs(e).max(axis=0).tolist()} if len(e) else None
 
 
 def _period(a: dict) -> float:
@@ -330,4 +398,5 @@ def summarize(a: dict, art, mission, curve, run: dict) -> dict:
             "saturated_steps": int(np.nansum(a["saturated"][stepped])),
             "max_input_excess": _max_excess(a["input_excess"][stepped]),
             "disturbance_outside_d1": disturbance_envelope(a, art),
+            "estimation_error": estimation_error(a, hover),
             **{k: v for k, v in run.items() if k not in ("overruns", "failsafes")}}

@@ -28,6 +28,7 @@ A design without names is the paper's drone: (p_y, p_z, v_y, v_z), nothing predi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -96,12 +97,15 @@ class StateConfig:
 
     @classmethod
     def from_artifact(cls, art, filter: FilterConfig | None = FilterConfig()) -> "StateConfig":
-        """The configuration a design artifact asks for (its ``[vehicle]`` table)."""
+        """The configuration a design artifact asks for (its ``[vehicle]`` table; the
+        filter takes the vehicle's linear ``drag``)."""
         vehicle = art.extra.get("vehicle", {})
         names = tuple(vehicle.get("states") or DEFAULT_STATES)
         if len(names) != art.n:
             raise ValueError(f"design {art.name!r} has {art.n} states but [vehicle] names "
                              f"{len(names)}: {list(names)}")
+        if filter is not None:
+            filter = dataclasses.replace(filter, drag=float(vehicle.get("drag", 0.0)))
         return cls(float(vehicle.get("hover_altitude", 0.0)), names,
                    tuple(vehicle.get("predicted") or ()), art.A, art.B,
                    float(vehicle.get("g", 9.8)), filter)
@@ -149,6 +153,10 @@ class VehicleState:
         """All received numbers are finite."""
         return bool(np.all(np.isfinite(self.p_ned)) and np.all(np.isfinite(self.v_ned))
                     and np.all(np.isfinite(self.att)) and np.all(np.isfinite(self.rates)))
+
+
+def _rates(attitude) -> np.ndarray:
+    return np.array([attitude.rollspeed, attitude.pitchspeed, attitude.yawspeed], float)
 
 
 class StateMap:
@@ -202,6 +210,15 @@ class StateMap:
                 "roll": att[0], "roll_rate": rates[0],
                 "roll_cmd_prev": 0.0 if self._last_u is None else self._last_u[0]}
 
+    def observe_pose(self, pose) -> None:
+        """Take one motion-capture pose (:class:`~firmware_bridge.mocap.Pose`) into the
+        filter: a position alone at its capture time, with its attitude for the specific
+        force."""
+        if self.filter is None:
+            return
+        ratio = 1.0 - self._last_u[1] if self._last_u is not None else 0.0
+        self.filter.update(pose.t, pose.p, None, pose.euler, ratio)
+
     def build(self, position, attitude, lead: float = 0.0) -> VehicleState:
         """The state from the newest LOCAL_POSITION_NED and ATTITUDE; position and velocity
         from the filter, predicted ``lead`` seconds past its newest sample (the time since
@@ -209,7 +226,22 @@ class StateMap:
         p = np.array([position.x, position.y, position.z], float)
         v = np.array([position.vx, position.vy, position.vz], float)
         att = np.array([attitude.roll, attitude.pitch, attitude.yaw], float)
-        rates = np.array([attitude.rollspeed, attitude.pitchspeed, attitude.yawspeed], float)
+        return self._compose(int(position.time_boot_ms), p, v, att, _rates(attitude), lead)
+
+    def build_mocap(self, pose, attitude, lead: float = 0.0) -> VehicleState:
+        """The state from the newest motion-capture pose: its position (and yaw), the
+        filter's velocity (a mocap measures none), the autopilot's roll and rates (what its
+        attitude loop tracks, and what the predicted roll is compared with); position and
+        velocity handed on from the filter, predicted ``lead`` seconds past the pose's
+        capture."""
+        v = self.filter.x[:, 1].copy() if self.filter is not None and self.filter.ready \
+            else np.full(3, np.nan)
+        att = np.array([attitude.roll, attitude.pitch, pose.euler[2]], float)
+        return self._compose(int(attitude.time_boot_ms), np.asarray(pose.p, float), v, att,
+                             _rates(attitude), lead)
+
+    def _compose(self, stamp_ms: int, p: np.ndarray, v: np.ndarray, att: np.ndarray,
+                 rates: np.ndarray, lead: float) -> VehicleState:
         measured = self._values(p, v, att, rates)
         x_raw = np.array([measured[s] for s in self.config.names])
         x = x_raw.copy()
@@ -226,7 +258,7 @@ class StateMap:
             if "roll" in self.config.predicted:
                 i = self.config.names.index("roll")
                 gap = float(x_raw[i] - x[i])
-        return VehicleState(int(position.time_boot_ms), p, v, att, rates, measured["v_body"],
+        return VehicleState(stamp_ms, p, v, att, rates, measured["v_body"],
                             -(p[2] - self.ground_z), x_raw, x, gap, lead)
 
     def advance(self, u) -> None:

@@ -145,7 +145,9 @@ def validate_artifact(body: dict, source: str) -> None:
         "gains": {k: g[k] for k in ("K", "L", "P", "K_bar") if k in g},
         "horizon": {"N": body["dims"].get("N"), "lambda": body["lambda"]},
         # An artifact written before tube_template existed takes the design file's default.
-        "sets": {k: body[k] for k in ("template_facets", "tube_template") if k in body},
+        "sets": {**{k: body[k] for k in ("template_facets", "tube_template") if k in body},
+                 **({"D_s": body["steady_disturbance"]} if "steady_disturbance" in body
+                    else {})},
         "signals": body["signals"],
         **extra,
     }

@@ -247,6 +247,7 @@ class Design:
             "lambda": s.lam,
             "template_facets": s.template_facets,
             "tube_template": s.tube_template,
+            "steady_disturbance": s.steady_disturbance,
             "rho": g.rho,
             "riccati_residual": g.riccati_residual,
             "assumption17": {"holds": g.assumption17, "rank": g.steady_rank,
@@ -298,8 +299,9 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
     f = spec.template_facets
 
     D_L = S.estimation_error_set(L, Bd, D2, f)
-    D_s = S.steady_disturbance_set(D1, D_L.set)
-    W_L = S.tube_disturbance_set(Bd, D1, D_L.set)
+    convex = spec.steady_disturbance == "D1"
+    D_s = D1 if convex else S.steady_disturbance_set(D1, D_L.set)
+    W_L = S.tube_disturbance_set(Bd, D1, None if convex else D_L.set)
     S_K = S.tube_set(A, B, K, W_L, f, spec.tube_template)
     S_K_excess = excess_max(A + B @ K, W_L, S_K.set)
     X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
@@ -405,11 +407,7 @@ def _verify(spec: DesignSpec, gains: Gains, sets: DesignSets) -> list[SetCheck]:
     checks = [
         _check("D_L", "A_L D_L ⊕ D_2 ⊆ D_L (RPI, eq. 5)",
                invariance_margin(A_L, sets.D_L, spec.D2)),
-        _check("D_s", "D_s = D_1 ⊕ (-D_L) (eq. 6)",
-               S.minkowski_margin(sets.D_s, [spec.D1, sets.D_L], [I_d, -I_d])),
-        _check("W_L", "W_L = B_d (D_1 ⊕ -D_1 ⊕ D_L)",
-               S.minkowski_margin(sets.W_L, [spec.D1, spec.D1, sets.D_L],
-                                  [spec.Bd, -spec.Bd, spec.Bd])),
+        *_steady_disturbance_checks(spec, sets, I_d),
         _check("S_K", "A_K S_K ⊕ W_L ⊆ S_K (RPI, eq. 15)",
                invariance_margin(A_K, sets.S_K, sets.W_L)),
         _check("X_bar", "X̄ ⊕ S_K ⊆ X (eq. 16)",
@@ -423,6 +421,22 @@ def _verify(spec: DesignSpec, gains: Gains, sets: DesignSets) -> list[SetCheck]:
     ]
     checks += _steady_set_checks(spec, sets, n, m)
     return checks
+
+
+def _steady_disturbance_checks(spec: DesignSpec, sets: DesignSets, I_d) -> list[SetCheck]:
+    """D_s and W_L against their definitions: eq. (6) and (15), or with ``[sets] D_s = "D1"``
+    D_s = D_1 (L B_d = l I, checked when the design file was read) and W_L without D_L."""
+    if spec.steady_disturbance == "D1":
+        return [_check("D_s", "D_s = D_1 (the DOB's estimate is a convex combination of d: "
+                              "L B_d = l I, 0 < l <= 1)",
+                       S.minkowski_margin(sets.D_s, [spec.D1], [I_d])),
+                _check("W_L", "W_L = B_d (D_1 ⊕ -D_1)",
+                       S.minkowski_margin(sets.W_L, [spec.D1, spec.D1], [spec.Bd, -spec.Bd]))]
+    return [_check("D_s", "D_s = D_1 ⊕ (-D_L) (eq. 6)",
+                   S.minkowski_margin(sets.D_s, [spec.D1, sets.D_L], [I_d, -I_d])),
+            _check("W_L", "W_L = B_d (D_1 ⊕ -D_1 ⊕ D_L)",
+                   S.minkowski_margin(sets.W_L, [spec.D1, spec.D1, sets.D_L],
+                                      [spec.Bd, -spec.Bd, spec.Bd]))]
 
 
 def _steady_set_checks(spec: DesignSpec, sets: DesignSets, n: int, m: int) -> list[SetCheck]:

@@ -113,6 +113,8 @@ class DesignSpec(Dimensions):
     template_facets: int = 24
     #: S_K's template in channels of more than two dimensions (:data:`TUBE_TEMPLATES`).
     tube_template: str = "refined"
+    #: How D_s is formed (:data:`STEADY_DISTURBANCE`): "paper" (eq. 6) or "D1".
+    steady_disturbance: str = "paper"
     #: Free-form tables passed through to later stages ([vehicle], [codegen], [scenarios]).
     extra: dict = field(default_factory=dict)
     #: The names of x, u, y and d (``[signals]``).
@@ -124,6 +126,16 @@ class DesignSpec(Dimensions):
 #: the images K A_K^i alone: fewer facets, so a smaller P_N, the same Ū); see
 #: :func:`~apc_codegen.design.invariance.rpi_set`.
 TUBE_TEMPLATES = ("refined", "compact")
+
+#: ``[sets] D_s``: ``paper`` is eq. (6), ``D_s = D_1 ⊕ (-D_L)``. ``D1`` is ``D_s = D_1``, which
+#: holds for the DOB (4) whenever ``L B_d = l I`` with ``0 < l <= 1``: then
+#: ``d̂(k+1) = (1 - l) d̂(k) + l d(k)`` (from (4a), (4b) and (1)), a convex combination, so
+#: ``d̂`` stays in D_1 once it is there and converges to it geometrically from anywhere (the
+#: "for all k >= k_1" of the RAS set D_L). The tube then absorbs ``d - d_s`` in
+#: ``D_1 ⊕ (-D_1)``, whatever D_2 is: a D_2 identified from a flight, which noise makes as
+#: wide as D_1 ⊕ (-D_1), would make D_L = (I - A_L)^-1 D_2 five times that and the paper's D_s
+#: useless.
+STEADY_DISTURBANCE = ("paper", "D1")
 
 
 class _Reader:
@@ -323,7 +335,10 @@ def check_codegen_table(table, where: str) -> dict:
 
 
 #: The numbers of [vehicle] the bridge, the sim and the report read, and their ranges.
-_VEHICLE_NUMBERS = {"mass": (0.0, 1e4), "g": (0.0, 100.0), "hover_altitude": (0.0, 1e4)}
+_VEHICLE_NUMBERS = {"mass": (0.0, 1e4), "g": (0.0, 100.0), "hover_altitude": (0.0, 1e4),
+                    "drag": (0.0, 100.0)}
+#: Those that may be 0 (the others must be positive).
+_VEHICLE_MAY_BE_ZERO = ("hover_altitude", "drag")
 
 
 def check_vehicle_table(table, where: str) -> dict:
@@ -334,7 +349,8 @@ def check_vehicle_table(table, where: str) -> dict:
     for key, (lo, hi) in _VEHICLE_NUMBERS.items():
         if key in table:
             try:
-                check_number(table[key], float, lo, hi, open_interval=key != "hover_altitude")
+                check_number(table[key], float, lo, hi,
+                             open_interval=key not in _VEHICLE_MAY_BE_ZERO)
             except ValueError as exc:
                 raise DesignFileError(f"{where}.{key}: {exc}") from None
     for key in ("states", "predicted"):
@@ -362,13 +378,76 @@ def _positive_definite(r: _Reader, key: str, M: np.ndarray, semi: bool = False):
 #: Known keys per table; [vehicle], [codegen] and other tables pass through to later stages.
 _SCHEMA = {
     "model": {"A", "B", "Bd", "C", "ts"},
-    "constraints": {"X", "U", "D1", "D2"},
+    "constraints": {"X", "U", "D1", "D2", "identified"},
     "weights": {"Q", "R", "Py", "Pd"},
     "gains": {"K", "L", "P", "K_bar"},
     "horizon": {"N", "lambda"},
-    "sets": {"template_facets", "tube_template"},
+    "sets": {"template_facets", "tube_template", "D_s"},
     "signals": set(_SIGNAL_PREFIX),
 }
+
+
+def _identified_sets(r: "_Reader", name, source: str, spec: dict) -> dict:
+    """``[constraints] identified = "FILE"``: D_1, D_2 and E identified from flights
+    (``apc identify --sets``, :mod:`firmware_bridge.disturbance_sets`), the file's path relative
+    to the design file's folder. D_1 becomes the declared D_1 plus the identified offsets of
+    its rows, D_2 the identified box, X the declared X tightened by the box E
+    (``X ⊖ E``: the constraints then hold on the true state); ``extra["identification"]``
+    records the file's provenance."""
+    key = "constraints.identified"
+    if not isinstance(name, str) or not name:
+        r.fail(key, f"expected the path of a sets file (got {short_repr(name)})")
+    base = Path(source).parent if source and not source.startswith("<") else Path(".")
+    path = base / name
+    try:
+        body = tomllib.loads(read_text_file(path, "identified sets file"))
+        H = np.asarray(body["D1"]["A"], float)
+        b = np.asarray(body["D1"]["b"], float)
+        lo, hi = (np.asarray(body["D2"][k], float) for k in ("lower", "upper"))
+        e = np.asarray(body["E"]["half_width"], float)
+        prov = dict(body["identification"])
+    except DesignFileError as exc:
+        r.fail(key, str(exc))
+    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as exc:
+        r.fail(key, f"{path} is not a sets file of apc identify --sets ({type(exc).__name__}: "
+               f"{short_repr(str(exc))})")
+    D1, X, nd, n = spec["D1"], spec["X"], spec["Bd"].shape[1], spec["A"].shape[0]
+    if H.shape != D1.A.shape or not np.allclose(H, D1.A, atol=1e-9):
+        r.fail(key, f"{path}: its D_1 rows are not those of the design's D_1 (got {H.shape[0]} "
+               f"rows of {H.shape[1] if H.ndim == 2 else '?'}, want the design's "
+               f"{D1.A.shape[0]} x {D1.A.shape[1]}): identify again with this design")
+    shapes = ((b, H.shape[0], "D1.b"), (lo, nd, "D2.lower"), (hi, nd, "D2.upper"),
+              (e, n, "E.half_width"))
+    for v, size, what in shapes:
+        if v.shape != (size,) or not np.all(np.isfinite(v)):
+            r.fail(key, f"{path}: {what} has {v.size} entries (want {size} finite numbers)")
+    if np.any(b < 0) or np.any(lo > 0) or np.any(hi < 0) or np.any(e < 0):
+        r.fail(key, f"{path}: an offset, a D_2 bound or a half-width excludes the origin "
+               "(want b >= 0, lower <= 0 <= upper, half-width >= 0)")
+    X_true = X
+    X = X.pontryagin_difference(Polytope.box(-e, e))
+    if X.chebyshev()[1] <= 0:
+        r.fail(key, f"{path}: X ⊖ E is empty: the estimation error {e.tolist()} eats X")
+    prov.update(file=str(name), X_declared=X_true.to_dict(), D1_declared=D1.to_dict(),
+                D2_declared=spec["D2"].to_dict(), E_half_width=e.tolist(),
+                D1_identified=b.tolist())
+    extra = dict(spec["extra"])
+    extra["identification"] = prov
+    # D_2: the identified rates, and at least the declared D_2's box (the predicted states
+    # show no change at all, and a C-set needs some width).
+    decl = spec["D2"].support(np.vstack([np.eye(nd), -np.eye(nd)]))
+    D2 = Polytope.box(np.minimum(lo, -decl[nd:]), np.maximum(hi, decl[:nd]))
+    return {"D1": Polytope.from_halfspaces(D1.A, D1.b + b), "D2": D2, "X": X, "extra": extra}
+
+
+def _check_convex_observer(r: "_Reader", LBd: np.ndarray) -> None:
+    """``[sets] D_s = "D1"`` needs ``L B_d = l I`` with ``0 < l <= 1``."""
+    l = float(LBd[0, 0]) if LBd.size else 0.0
+    off = float(np.max(np.abs(LBd - l * np.eye(LBd.shape[0])))) if LBd.size else 0.0
+    if off > 1e-12 or not 0.0 < l <= 1.0:
+        r.fail("sets.D_s", f'"D1" needs the observer gain to make L B_d = l I with 0 < l <= 1 '
+               f"(got L B_d with diagonal {np.round(np.diag(LBd), 6).tolist()} and largest "
+               f'deviation from l I {off:.3g}; want "paper" for this L)')
 
 
 def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
@@ -413,7 +492,11 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
                                             open_interval=True),
         template_facets=r.number("sets.template_facets", 24, kind=int, lo=4, hi=256),
         tube_template=r.get("sets.tube_template", "refined"),
+        steady_disturbance=r.get("sets.D_s", "paper"),
     )
+    if spec["steady_disturbance"] not in STEADY_DISTURBANCE:
+        r.fail("sets.D_s", f"unknown choice (got {short_repr(spec['steady_disturbance'])}, "
+               f"want one of {list(STEADY_DISTURBANCE)})")
     if spec["tube_template"] not in TUBE_TEMPLATES:
         r.fail("sets.tube_template", f"unknown template (got {short_repr(spec['tube_template'])}"
                f", want one of {list(TUBE_TEMPLATES)})")
@@ -435,9 +518,17 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
                'both or neither)')
     if spec["P"] is not None:
         _positive_definite(r, "gains.P", spec["P"])
+    if spec["steady_disturbance"] == "D1":
+        _check_convex_observer(r, spec["L"] @ spec["Bd"])
+    identified = r.get("constraints.identified", None)
     spec["extra"] = {k: v for k, v in data.items()
                      if k not in ("name", "description", "model", "constraints", "weights",
                                   "gains", "horizon", "sets", "signals")}
+    if identified is not None:
+        if "identification" in spec["extra"]:
+            r.fail("identification", "is written from [constraints] identified; give one of "
+                   "the two (got both)")
+        spec.update(_identified_sets(r, identified, source, spec))
     if "codegen" in spec["extra"]:
         check_codegen_table(spec["extra"]["codegen"], f"{source}: [codegen]")
     if "vehicle" in spec["extra"]:

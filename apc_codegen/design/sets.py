@@ -33,9 +33,11 @@ def steady_disturbance_set(D1: Polytope, D_L: Polytope) -> Polytope:
     return D1.minkowski_sum(-D_L)
 
 
-def tube_disturbance_set(Bd: np.ndarray, D1: Polytope, D_L: Polytope) -> Polytope:
-    """``W_L = B_d (D_1 ⊕ (-D_1) ⊕ D_L)``, the disturbance of the error system (15)."""
-    return D1.minkowski_sum(-D1).minkowski_sum(D_L).linear_map(Bd)
+def tube_disturbance_set(Bd: np.ndarray, D1: Polytope, D_L: Polytope | None) -> Polytope:
+    """``W_L = B_d (D_1 ⊕ (-D_1) ⊕ D_L)``, the disturbance of the error system (15);
+    ``D_L`` None: ``B_d (D_1 ⊕ (-D_1))``, for ``D_s = D_1`` (``[sets] D_s = "D1"``)."""
+    W = D1.minkowski_sum(-D1)
+    return (W if D_L is None else W.minkowski_sum(D_L)).linear_map(Bd)
 
 
 #: Facets that the template refinement of S_K may add to the plain template's set (issue 15).
