@@ -351,7 +351,9 @@ class Bridge:
         self.curve = ThrustCurve(config.hover_thrust, config.thrust_model_factor)
         self._open_mocap(config)
         self.state_map = StateMap(StateConfig.from_artifact(
-            self.art, MOCAP_FILTER if self.use_mocap else FilterConfig()))
+            self.art, dataclasses.replace(MOCAP_FILTER,
+                                          position_noise=self.mocap.spec.position_noise())
+            if self.use_mocap else FilterConfig()))
         self.guide = PositionHold(self.curve, self.g)
         self.steps = StepLog(self.art.n, self.art.nd)
         self.sup = Supervisor({})

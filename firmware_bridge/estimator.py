@@ -42,8 +42,8 @@ class FilterConfig:
         White acceleration the model misses [m/s²/√Hz].
     bias_walk : float
         Random walk of the acceleration bias [m/s³/√Hz].
-    position_noise, velocity_noise : float
-        Of the autopilot's position [m] and velocity [m/s].
+    position_noise, velocity_noise : float or tuple of 3 floats
+        Of the measured position [m] and velocity [m/s]; per NED axis when a tuple.
     max_lead_s : float
         Longest prediction from the newest sample to the control step [s].
     drag : float
@@ -52,22 +52,34 @@ class FilterConfig:
 
     accel_noise: float = 0.1
     bias_walk: float = 0.3
-    position_noise: float = 0.01
-    velocity_noise: float = 2.0
+    position_noise: float | tuple = 0.01
+    velocity_noise: float | tuple = 2.0
     max_lead_s: float = 0.1
     drag: float = 0.0
 
     def __post_init__(self):
-        values = (self.accel_noise, self.bias_walk, self.position_noise, self.velocity_noise,
-                  self.max_lead_s)
+        values = (self.accel_noise, self.bias_walk, *self.axes("position_noise"),
+                  *self.axes("velocity_noise"), self.max_lead_s)
         if not all(math.isfinite(v) and v > 0 for v in values):
             raise ValueError("filter noise levels and max_lead_s must be positive and finite")
         if not (math.isfinite(self.drag) and self.drag >= 0):
             raise ValueError(f"the filter's drag must be finite and >= 0 (got {self.drag!r})")
 
+    def axes(self, name: str) -> tuple[float, float, float]:
+        """A noise level per NED axis (a scalar applies to all three)."""
+        v = getattr(self, name)
+        v = (v, v, v) if isinstance(v, (int, float)) else tuple(v)
+        if len(v) != 3:
+            raise ValueError(f"{name} needs one value or one per axis (got {v!r})")
+        return tuple(float(x) for x in v)
 
-#: The filter over a motion-capture system's poses (position alone). PX4 SIH's ground truth,
-#: the rig's mocap in SITL, is quantised to 0.75 cm east and 1.1 cm north (2.6-3.1 mm rms).
+
+#: The filter over a motion-capture system's poses (position alone; the bridge sets the
+#: position noise of its source, :meth:`firmware_bridge.mocap.MocapSpec.position_noise`). Its
+#: acceleration input is the mocap's true attitude with the commanded thrust, so little is left
+#: to the noise terms: small ones keep the one-step residual, which D_1 must contain, small
+#: (on the rig's wind test, |a_y| within 0.18 m/s² on 99 % of the steps against 0.4 with 0.01
+#: and 0.03) at 2 mm rms from the ground truth.
 MOCAP_FILTER = FilterConfig(accel_noise=0.003, bias_walk=0.01, position_noise=0.003)
 
 
@@ -140,13 +152,14 @@ class KinematicFilter:
                 return                         # a repeated or older sample
             self.t = t
             self.x = np.column_stack([p, np.zeros(3) if v is None else v, np.zeros(3)])
-            self.P = np.tile(np.diag([c.position_noise ** 2, c.velocity_noise ** 2, 1.0]),
-                             (3, 1, 1))
+            self.P = np.stack([np.diag([sp ** 2, sv ** 2, 1.0]) for sp, sv in
+                               zip(c.axes("position_noise"), c.axes("velocity_noise"))])
         else:
             F, G, Q = self._transition(t - self.t)
-            H, R = (_H_PV, np.diag([c.position_noise ** 2, c.velocity_noise ** 2])) \
-                if v is not None else (_H_P, np.array([[c.position_noise ** 2]]))
-            for i in range(3):
+            H = _H_PV if v is not None else _H_P
+            for i, (sp, sv) in enumerate(zip(c.axes("position_noise"),
+                                             c.axes("velocity_noise"))):
+                R = np.diag([sp ** 2, sv ** 2]) if v is not None else np.array([[sp ** 2]])
                 x = F @ self.x[i] + G * self._a[i]
                 P = F @ self.P[i] @ F.T + Q
                 S = H @ P @ H.T + R

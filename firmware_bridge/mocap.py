@@ -56,7 +56,10 @@ LAB_KINDS = ("vicon", "optitrack", "qualisys", "vrpn", "nokov", "fzmotion")
 EARTH_RADIUS = 6371000.0
 _FRAMES = ("nwu", "enu", "ned")
 _SIH_DEFAULTS = {"rate": 100.0, "noise": 0.0005, "latency": 0.005, "dropout": 0.0, "seed": 0}
-_LAB_DEFAULTS = {"rate": 100.0, "host": "localhost", "frame": "nwu"}
+_LAB_DEFAULTS = {"rate": 100.0, "host": "localhost", "frame": "nwu", "noise": 0.0005}
+#: PX4 SIH's ground truth position quantum per NED axis [m]: 1e-7° of latitude and of
+#: longitude (at SIH's default home, 47.4° N) and 1 mm of altitude.
+SIH_QUANTUM = (1.112e-2, 0.752e-2, 1e-3)
 _HIL = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 
 
@@ -75,7 +78,8 @@ class MocapSpec:
     seed : int
         ``sih`` only: seed of the noise and the dropouts.
     host, body, frame : str
-        Lab systems only.
+        Lab systems only. (Lab systems take ``noise`` too: their position noise [m], which
+        the state filter assumes.)
     origin : tuple of float or None
         (lat [deg], lon [deg], alt [m]) of the mocap frame's origin, for the autopilot.
     """
@@ -108,6 +112,14 @@ class MocapSpec:
             values[key] = value
         return cls(kind, **_typed(text, kind, values))
 
+    def position_noise(self) -> tuple[float, float, float]:
+        """The poses' position noise per NED axis [m], for the state filter: a lab system's
+        ``noise`` (default 0.5 mm); for ``sih`` the truth's quantisation (a uniform error of
+        one quantum, :data:`SIH_QUANTUM` / √12) and the added ``noise`` together."""
+        if self.kind != "sih":
+            return (max(self.noise, 1e-4),) * 3
+        return tuple(math.hypot(q / math.sqrt(12.0), self.noise) for q in SIH_QUANTUM)
+
     def describe(self) -> str:
         """One line for logs and summaries."""
         if self.kind == "sih":
@@ -138,7 +150,8 @@ def _typed(text: str, kind: str, v: dict) -> dict:
         if v["frame"] not in _FRAMES:
             raise ValueError(f"--mocap {text!r}: frame={v['frame']!r} is not one of "
                              f"{', '.join(_FRAMES)}")
-        out.update(host=str(v["host"]), body=str(v["body"]), frame=str(v["frame"]))
+        out.update(host=str(v["host"]), body=str(v["body"]), frame=str(v["frame"]),
+                   noise=number("noise", 0.0, 1.0))
     if "origin" in v:
         parts = str(v["origin"]).split("/")
         try:
