@@ -169,8 +169,9 @@ def decorrelation_steps(series: list[np.ndarray], threshold: float = 0.2,
 def row_offsets(values: np.ndarray, coverage: float) -> tuple[np.ndarray, np.ndarray]:
     """Per column of ``values`` (N, r): the ``coverage`` quantile, at least 0; and which
     samples lie outside some column's offset (the discarded ones)."""
-    offsets = np.maximum(np.quantile(values, coverage, axis=0, method="higher"), 0.0)
-    outside = np.any(values > offsets + 1e-15, axis=1)
+    offsets = np.quantile(values, coverage, axis=0, method="higher")
+    offsets = np.where(offsets > 1e-12, offsets, 0.0)      # below: the model rows' rounding
+    outside = np.any(values > offsets + 1e-12, axis=1)
     return offsets, outside
 
 
@@ -244,7 +245,7 @@ def identify_sets(res: Residuals, H: np.ndarray, coverage: float = 0.999,
         e_half[has] = np.quantile(np.abs(e[:, has]), coverage, axis=0, method="higher")
     stats = {"rows_max": values.max(axis=0).tolist(),
              "rows_p50": np.median(values, axis=0).tolist(),
-             "rows_outside": (values > d1 + 1e-15).sum(axis=0).tolist(),
+             "rows_outside": (values > d1 + 1e-12).sum(axis=0).tolist(),
              "joint_coverage": 1.0 - k / n,
              "e_rms": (np.sqrt(np.mean(e[:, has] ** 2, axis=0)).tolist() if len(e) else []),
              "e_max_abs": (np.abs(e[:, has]).max(axis=0).tolist() if len(e) else [])}

@@ -17,8 +17,10 @@ from firmware_bridge.identify import (
     fit_attitude,
     fit_hover_throttle,
     lateral_model,
+    load_drag,
     load_identified,
     read_flight,
+    vertical_model,
 )
 from firmware_bridge.mock.physics import (
     ATTITUDE_DELAY,
@@ -111,16 +113,39 @@ def test_mock_step_response_matches_the_identified_loop():
 
 def test_drone_design_embeds_the_identified_model(drone_spec):
     loop, _ = load_identified(IDENTIFIED)
+    drag = load_drag(IDENTIFIED)
+    assert drag == pytest.approx(1.0) and drone_spec.extra["vehicle"]["drag"] == drag
     g = drone_spec.extra["vehicle"]["g"]
-    A, B, C = drone_model(loop, drone_spec.ts, g)
+    A, B, C = drone_model(loop, drone_spec.ts, g, drag)
     np.testing.assert_allclose(drone_spec.A, A, rtol=0, atol=1e-12)
     np.testing.assert_allclose(drone_spec.B, B, rtol=0, atol=1e-12)
     np.testing.assert_allclose(drone_spec.C, C, rtol=0, atol=0)
-    # The lateral ancillary gain: DARE of Q = diag(3, 1, 10, 0, 0), R = 1 (design file).
-    Ay, By = lateral_model(loop, drone_spec.ts, g)
+    # The ancillary gains: DARE of each channel (design file): lateral Q = diag(3, 1, 10, 0,
+    # 0), R = 1; vertical Q = diag(10, 10), R = 10.
+    Ay, By = lateral_model(loop, drone_spec.ts, g, drag)
     _, Ky = dare_gain(Ay, By, np.diag([3.0, 1.0, 10.0, 0.0, 0.0]), np.eye(1))
     np.testing.assert_allclose(drone_spec.K[0, [0, 2, 4, 5, 6]], Ky[0], atol=1e-12)
+    Az, Bz = vertical_model(drone_spec.ts, g, drag)
+    _, Kz = dare_gain(Az, Bz, np.diag([10.0, 10.0]), np.array([[10.0]]))
+    np.testing.assert_allclose(drone_spec.K[1, [1, 3]], Kz[0], atol=1e-12)
     assert drone_spec.extra["vehicle"]["predicted"] == ["roll", "roll_rate", "roll_cmd_prev"]
+
+
+def test_the_drag_enters_the_model_as_its_exact_sampling():
+    """v' = -c v over one period: the velocity decays by exp(-c t_s), the position gains
+    (1 - exp(-c t_s)) / c of it; no drag gives the paper's double integrator."""
+    c, ts, g = 1.0, TS, 9.8
+    Az, Bz = vertical_model(ts, g, c)
+    e = np.exp(-c * ts)
+    np.testing.assert_allclose(Az, [[1.0, (1 - e) / c], [0.0, e]], atol=1e-14)
+    np.testing.assert_allclose(Bz[:, 0], g * np.array([(ts - (1 - e) / c) / c, (1 - e) / c]),
+                               atol=1e-14)
+    A0, B0 = vertical_model(ts, g, 0.0)
+    np.testing.assert_allclose(A0, [[1.0, ts], [0.0, 1.0]], atol=1e-15)
+    np.testing.assert_allclose(B0[:, 0], [ts * ts / 2 * g, ts * g], atol=1e-15)
+    loop = AttitudeLoop(8.0, 0.9, 0.02)
+    Ay, _ = lateral_model(loop, ts, g, c)
+    assert Ay[1, 1] == pytest.approx(e) and Ay[0, 1] == pytest.approx((1 - e) / c)
 
 
 def test_attitude_model_is_the_lateral_models_attitude_block():
