@@ -399,6 +399,8 @@ class Bridge:
                     self.on_step(self)
         finally:
             self.port.close()
+            if self.mocap is not None:
+                self.mocap.close()
             if self.tlog is not None:
                 self.tlog.close()
                 if self.tlog.error:

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import collections
 import math
-import threading
 import time
 from dataclasses import dataclass
 
@@ -46,14 +45,14 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
+from firmware_bridge.shared import EARTH_RADIUS
+
 __all__ = ["MocapSpec", "Pose", "TruthSample", "GroundTruth", "SimulatedMocap", "LabMocap",
            "TiltCorrection", "make_mocap", "odometry_message", "lab_pose_to_ned", "LAB_KINDS",
            "EARTH_RADIUS"]
 
 #: The motion-capture systems of the ``motioncapture`` package.
 LAB_KINDS = ("vicon", "optitrack", "qualisys", "vrpn", "nokov", "fzmotion")
-#: Mean Earth radius [m] of PX4's local projection (CONSTANTS_RADIUS_OF_EARTH).
-EARTH_RADIUS = 6371000.0
 _FRAMES = ("nwu", "enu", "ned")
 _SIH_DEFAULTS = {"rate": 100.0, "noise": 0.0005, "latency": 0.005, "dropout": 0.0, "seed": 0}
 _LAB_DEFAULTS = {"rate": 100.0, "host": "localhost", "frame": "nwu", "noise": 0.0005}
@@ -310,94 +309,117 @@ def lab_pose_to_ned(frame: str, position, quaternion_wxyz) -> tuple[np.ndarray, 
 
 
 class LabMocap:
-    """A real motion-capture system through the ``motioncapture`` package, read in a thread.
+    """A real motion-capture system through the ``motioncapture`` package, read in a child
+    process.
 
-    The connection is made in the thread (some systems block while they connect); frames of
-    the rigid body ``spec.body`` are queued with their receipt time (the packages give no
-    common clock). ``error`` says why there are none (the package is missing, the connection
-    failed, the body is not in the frames).
+    The package is C++ (libmotioncapture): some systems block while they connect, and a reader
+    still blocked in ``waitForNextFrame`` when the interpreter exits aborts the whole process
+    (VRPN: "terminate called without an active exception", exit 134). So the reader runs in a
+    process of its own (:func:`_read_frames`), which sends each frame of the rigid body
+    ``spec.body``, stamped on the monotonic clock (common to both processes), through a pipe;
+    :meth:`close` terminates it, whatever state it is in. ``error`` says why there are no
+    frames (the package is missing, the connection failed, the body is not in the frames).
 
     Parameters
     ----------
     spec : MocapSpec
         A lab spec.
-    connect : callable, optional
-        ``connect(kind, config) -> object with waitForNextFrame() and rigidBodies``; default
-        ``motioncapture.connect``.
+    connect : str, optional
+        ``"module:function"`` of a ``connect(kind, config)`` returning an object with
+        ``waitForNextFrame()`` and ``rigidBodies``; default ``motioncapture.connect``.
     """
 
-    def __init__(self, spec: MocapSpec, connect=None):
+    def __init__(self, spec: MocapSpec, connect: str | None = None):
+        import multiprocessing
         self.spec = spec
         self.truth = None
         self.frames = self.dropped = 0
         self.error: str | None = None
-        self._queue: collections.deque = collections.deque(maxlen=64)
-        self._stop = threading.Event()
-        self._connect = connect
-        self._missing_body = 0
-        self._thread = threading.Thread(target=self._run, name="mocap", daemon=True)
-        self._thread.start()
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_read_frames, args=(spec, connect, child),
+                                 name="mocap", daemon=True)
+        self._proc.start()
+        child.close()
 
     @property
     def origin(self) -> tuple | None:
         """The spec's origin (None: not given)."""
         return self.spec.origin
 
-    def _run(self) -> None:
-        connect = self._connect
-        if connect is None:
-            try:
-                import motioncapture
-            except ImportError as exc:
-                self.error = (f"the motioncapture package is not installed ({exc}); "
-                              "pip install motioncapture (see docs/sitl.md)")
-                return
-            connect = motioncapture.connect
-        try:
-            mc = connect(self.spec.kind, {"hostname": self.spec.host})
-        except Exception as exc:                  # the binding raises RuntimeError and more
-            self.error = f"{self.spec.kind} at {self.spec.host}: {exc}"
-            return
-        while not self._stop.is_set():
-            try:
-                mc.waitForNextFrame()
-                bodies = mc.rigidBodies
-            except Exception as exc:
-                self.error = f"{self.spec.kind} at {self.spec.host}: {exc}"
-                return
-            wall = time.monotonic()
-            body = bodies.get(self.spec.body)
-            if body is None:
-                self._missing_body += 1
-                if self._missing_body >= 100:
-                    self.error = (f"{self.spec.kind} at {self.spec.host}: no rigid body "
-                                  f"{self.spec.body!r} in 100 frames (bodies: "
-                                  f"{sorted(bodies) or 'none'})")
-                continue
-            rot = body.rotation
-            p, q = lab_pose_to_ned(self.spec.frame, body.position, (rot.w, rot.x, rot.y, rot.z))
-            if np.all(np.isfinite(p)) and np.all(np.isfinite(q)):
-                self._queue.append(Pose(wall, p, q))
-            else:
-                self.dropped += 1
-
     def frame(self, sample, wall: float) -> None:
         """Lab systems are not fed from a ground truth."""
 
     def poll(self, wall: float) -> list[Pose]:
         """The frames received since the last poll (at most ``rate`` per second kept)."""
-        out = []
-        while self._queue:
-            pose = self._queue.popleft()
-            if out and pose.t - out[-1].t < 1.0 / self.spec.rate - 0.002:
-                continue
-            out.append(pose)
+        out: list[Pose] = []
+        try:
+            while self._conn.poll():
+                kind, *item = self._conn.recv()
+                if kind == "error":
+                    self.error = item[0]
+                    continue
+                t, p, q = item
+                if out and t - out[-1].t < 1.0 / self.spec.rate - 0.002:
+                    continue
+                out.append(Pose(t, np.asarray(p, float), np.asarray(q, float)))
+        except (EOFError, OSError):
+            if self.error is None and not self._proc.is_alive():
+                self.error = f"{self.spec.kind} at {self.spec.host}: the reader stopped"
         self.frames += len(out)
         return out
 
     def close(self) -> None:
-        """Stop the reader thread (it ends after its current frame)."""
-        self._stop.set()
+        """Stop the reader process (terminated, then killed; bounded waits)."""
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=1.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(timeout=1.0)
+        self._conn.close()
+
+
+def _read_frames(spec: MocapSpec, connect: str | None, conn) -> None:
+    """The reader process of :class:`LabMocap`: frames of ``spec.body`` into ``conn``."""
+    try:
+        if connect is None:
+            try:
+                import motioncapture
+            except ImportError as exc:
+                conn.send(("error", f"the motioncapture package is not installed ({exc}); "
+                                    "pip install motioncapture (see docs/sitl.md)"))
+                return
+            connect_fn = motioncapture.connect
+        else:
+            import importlib
+            module, _, name = connect.partition(":")
+            connect_fn = getattr(importlib.import_module(module), name)
+        mc = connect_fn(spec.kind, {"hostname": spec.host})
+        missing = 0
+        while True:
+            mc.waitForNextFrame()
+            wall = time.monotonic()
+            bodies = mc.rigidBodies
+            body = bodies.get(spec.body)
+            if body is None:
+                missing += 1
+                if missing == 100:
+                    conn.send(("error", f"{spec.kind} at {spec.host}: no rigid body "
+                                        f"{spec.body!r} in 100 frames (bodies: "
+                                        f"{sorted(bodies) or 'none'})"))
+                continue
+            rot = body.rotation
+            p, q = lab_pose_to_ned(spec.frame, body.position, (rot.w, rot.x, rot.y, rot.z))
+            if np.all(np.isfinite(p)) and np.all(np.isfinite(q)):
+                conn.send(("pose", wall, p.tolist(), q.tolist()))
+    except (BrokenPipeError, EOFError):
+        return                                      # the bridge has gone
+    except Exception as exc:                        # the binding raises RuntimeError and more
+        try:
+            conn.send(("error", f"{spec.kind} at {spec.host}: {exc}"))
+        except OSError:
+            pass
 
 
 def make_mocap(spec: MocapSpec, truth: GroundTruth | None = None):

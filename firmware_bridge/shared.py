@@ -8,7 +8,13 @@ from __future__ import annotations
 import hashlib
 import math
 
-__all__ = ["euler_from_quaternion", "quaternion_from_euler", "parse_signing_key"]
+__all__ = ["euler_from_quaternion", "quaternion_from_euler", "parse_signing_key", "EARTH_RADIUS",
+           "SIH_HOME"]
+
+#: Mean Earth radius [m] of PX4's local projection (CONSTANTS_RADIUS_OF_EARTH).
+EARTH_RADIUS = 6371000.0
+#: PX4 SIH's default home (lat [deg], lon [deg], alt [m] AMSL), as its ground truth reports it.
+SIH_HOME = (47.3977432, 8.5455942, 489.399)
 
 
 def euler_from_quaternion(q) -> tuple[float, float, float]:

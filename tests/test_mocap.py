@@ -5,7 +5,10 @@ correction."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -24,6 +27,8 @@ from firmware_bridge.mocap import (
     lab_pose_to_ned,
     odometry_message,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _hil(lat_e7: int, lon_e7: int, alt_mm: int, q=(1.0, 0.0, 0.0, 0.0), v_cm=(0, 0, 0)):
@@ -181,33 +186,60 @@ def _body(position, q):
     return SimpleNamespace(position=np.array(position, float), rotation=rot)
 
 
-def _wait(pred, limit=5.0):
-    end = time.monotonic() + limit
-    while not pred() and time.monotonic() < end:
+def fake_drone(kind, config):
+    """``connect`` of a system that sees "drone" and "other" (run in the reader process)."""
+    return _FakeSystem({"drone": _body((1.0, -2.0, 3.0), (1.0, 0.0, 0.0, 0.0)),
+                        "other": _body((9.0, 9.0, 9.0), (1.0, 0.0, 0.0, 0.0))})
+
+
+def fake_empty(kind, config):
+    return _FakeSystem({})
+
+
+def fake_refusing(kind, config):
+    raise RuntimeError(f"Error connecting QTM on address: {config['hostname']}:22222")
+
+
+def _poll_until(lab, pred, limit=20.0):
+    """Poll ``lab`` until ``pred(poses so far)`` or the limit; the poses."""
+    poses, end = [], time.monotonic() + limit
+    while not pred(poses, lab) and time.monotonic() < end:
+        poses += lab.poll(time.monotonic())
         time.sleep(0.01)
+    return poses
 
 
 def test_a_lab_system_delivers_the_named_bodys_pose_in_ned():
-    system = _FakeSystem({"drone": _body((1.0, -2.0, 3.0), (1.0, 0.0, 0.0, 0.0)),
-                          "other": _body((9.0, 9.0, 9.0), (1.0, 0.0, 0.0, 0.0))})
-    lab = LabMocap(MocapSpec.parse("vicon:body=drone,rate=1000"), connect=lambda k, c: system)
+    lab = LabMocap(MocapSpec.parse("vicon:body=drone,rate=1000"),
+                   connect="tests.test_mocap:fake_drone")
     try:
-        _wait(lambda: len(lab._queue) >= 5)
-        poses = lab.poll(time.monotonic())
+        poses = _poll_until(lab, lambda p, _: len(p) >= 5)
     finally:
         lab.close()
-    assert poses and lab.error is None
+    assert len(poses) >= 5 and lab.error is None
     np.testing.assert_allclose(poses[-1].p, [1.0, 2.0, -3.0])      # nwu -> ned
+    assert all(0 < time.monotonic() - p.t < 30 for p in poses)    # the bridge's clock
 
 
 def test_a_lab_system_without_the_body_or_the_package_says_why():
-    lab = LabMocap(MocapSpec.parse("qualisys:body=drone"), connect=lambda k, c: _FakeSystem({}))
-    _wait(lambda: lab.error is not None)
+    lab = LabMocap(MocapSpec.parse("qualisys:body=drone"), connect="tests.test_mocap:fake_empty")
+    _poll_until(lab, lambda _, lab: lab.error is not None)
     lab.close()
     assert "no rigid body 'drone'" in lab.error
-
-    def refuse(kind, config):
-        raise RuntimeError(f"Error connecting QTM on address: {config['hostname']}:22222")
-    lab = LabMocap(MocapSpec.parse("qualisys:host=10.1.2.3,body=drone"), connect=refuse)
-    _wait(lambda: lab.error is not None)
+    lab = LabMocap(MocapSpec.parse("qualisys:host=10.1.2.3,body=drone"),
+                   connect="tests.test_mocap:fake_refusing")
+    _poll_until(lab, lambda _, lab: lab.error is not None)
+    lab.close()
     assert lab.error == "qualisys at 10.1.2.3: Error connecting QTM on address: 10.1.2.3:22222"
+
+
+def test_a_lab_reader_that_blocks_in_the_package_is_stopped_without_harm():
+    """VRPN's reader blocks in waitForNextFrame with no server; closing stops its process,
+    and this process exits normally (in the reader's own process the package aborts)."""
+    code = ("from firmware_bridge.mocap import LabMocap, MocapSpec; import time; "
+            "l = LabMocap(MocapSpec.parse('vrpn:host=127.0.0.1,body=x')); time.sleep(1.0); "
+            "l.poll(time.monotonic()); l.close(); print('closed', l.error)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "closed None"

@@ -26,6 +26,12 @@ LP_TOL = 1e-9
 _ROW_TOL = 1e-10
 
 
+#: HiGHS's feasibility tolerances, tighter than its defaults (1e-7): every set is checked to
+#: LP_TOL = 1e-9, and with the defaults a polytope's support along its own facet normal could
+#: exceed the facet's offset by 3e-8 (the drone's vertical Θ failed its invariance check so).
+_HIGHS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
+
+
 def lp_max(c: np.ndarray, A: np.ndarray, b: np.ndarray, A_eq=None, b_eq=None):
     """Maximise ``c @ x`` over ``{A x <= b, A_eq x = b_eq}`` with HiGHS.
 
@@ -36,7 +42,7 @@ def lp_max(c: np.ndarray, A: np.ndarray, b: np.ndarray, A_eq=None, b_eq=None):
         (``x`` is then ``None``).
     """
     res = linprog(-np.asarray(c, float), A_ub=A, b_ub=b, A_eq=A_eq, b_eq=b_eq,
-                  bounds=(None, None), method="highs")
+                  bounds=(None, None), method="highs", options=_HIGHS)
     if res.status == 0:
         return -res.fun, res.x
     if res.status == 2:

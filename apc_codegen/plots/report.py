@@ -65,7 +65,7 @@ def write_report(design: Design, out_dir: str | Path) -> Path:
     _steady_sets(design, out / "steady_sets.png")
     _assumption7_figure(design, out / "assumption7.png")
     sections = [_header(design), _gains_table(design), _margins_table(design),
-                _sets_table(design),
+                _identification(design), _sets_table(design),
                 _checks_table(design), _rpi_facts(design), _timing(design),
                 _matrices(design), _failures(design), _figures()]
     path = out / "report.md"
@@ -272,6 +272,31 @@ def _margins_table(d: Design) -> list[str]:
                      f"{db(m.gain_reduction_margin_db)} | {m.peak_sensitivity:.2f} | "
                      f"{m.peak_hz:.3g} | {late(m)} |")
     return lines
+
+
+def _identification(d: Design) -> list[str]:
+    """Where D_1, D_2 and E came from, when the design file read identified sets."""
+    prov = d.spec.extra.get("identification")
+    if not prov:
+        return ["## Disturbance sets", "", "D_1 and D_2 as the design file declares them."]
+    names = list(d.spec.signals.states)
+    e = ", ".join(f"{n} ±{v:.3g}" for n, v in zip(names, prov["E_half_width"]) if v > 0)
+    return ["## Disturbance sets, identified from flights", "",
+            f"`{prov['file']}` (`apc identify --sets`): {prov['steps']} steps of "
+            f"{len(prov['flights'])} flights ({', '.join(prov['flights'])}), each row of D_1 at "
+            f"its {prov['coverage']:g} quantile, {100 * prov['joint_coverage']:.2f} % of the "
+            f"steps inside all rows ({prov['discarded']} outside).", "",
+            f"D_1 is the declared D_1 plus the identified offsets, row by row; D_2 covers the "
+            f"identified rates and the declared D_2. The scenario approach (Campi & Garatti "
+            f"2011, {prov['support_constraints']} support constraints) bounds the probability "
+            f"that a new step falls outside the identified set by {prov['violation_bound']:.3g} "
+            f"at confidence 1 - {prov['beta']:g} for independent steps, and by "
+            f"{prov['violation_bound_decorrelated']:.3g} for steps "
+            f"{prov['decorrelation_steps']} apart (the decorrelation time; the steps of a "
+            "flight are not independent).", "",
+            f"X is tightened by the estimation error E measured against the ground truth "
+            f"({prov['truth_steps']} steps): X ⊖ E with {e}, so that the state constraints "
+            "hold on the true state (robust output-feedback tube MPC, Mayne et al. 2006)."]
 
 
 def _sets_table(d: Design) -> list[str]:

@@ -53,6 +53,7 @@ __all__ = [
     "ATTITUDE_ZETA",
     "ATTITUDE_DELAY",
     "YAW_TAU",
+    "DRAG",
     "WIND_LEVELS",
     "WIND_TEST_REFERENCES",
     "BUNGEE_TEST_REFERENCES",
@@ -78,6 +79,9 @@ ATTITUDE_ZETA = 0.8819828180518227
 ATTITUDE_DELAY = 1.0 / 30.0
 """Its dead time [s]."""
 YAW_TAU = 0.27
+#: Linear drag [1/s] of PX4 SIH's vehicle (SIH_KDV / SIH_MASS = 1.0 / 1.0), which the mocap
+#: rig's flights show (designs/px4_sih.identified.toml).
+DRAG = 1.0
 """Time constant of the first-order yaw response [s]."""
 
 WIND_LEVELS = {"none": 0.0, "small": 1.0 / 3.0, "middle": 2.0 / 3.0, "large": 1.0}
@@ -158,7 +162,7 @@ class VehicleParams:
     attitude_zeta: float = ATTITUDE_ZETA
     attitude_delay: float = ATTITUDE_DELAY
     yaw_tau: float = YAW_TAU
-    drag: float = 0.0
+    drag: float = DRAG
 
     def __post_init__(self):
         positive = (self.mass, self.g, self.attitude_omega_n, self.attitude_zeta, self.yaw_tau)

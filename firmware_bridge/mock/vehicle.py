@@ -54,6 +54,7 @@ from firmware_bridge.mock.physics import (
     ATTITUDE_DELAY,
     ATTITUDE_OMEGA_N,
     ATTITUDE_ZETA,
+    DRAG,
     WIND_LEVELS,
     Bungee,
     Disturbance,
@@ -62,7 +63,13 @@ from firmware_bridge.mock.physics import (
     VehicleParams,
     Wind,
 )
-from firmware_bridge.shared import euler_from_quaternion, parse_signing_key
+from firmware_bridge.shared import (
+    EARTH_RADIUS,
+    SIH_HOME,
+    euler_from_quaternion,
+    parse_signing_key,
+    quaternion_from_euler,
+)
 
 __all__ = [
     "Mode",
@@ -242,7 +249,7 @@ class MockConfig:
     attitude_omega_n: float = ATTITUDE_OMEGA_N
     attitude_zeta: float = ATTITUDE_ZETA
     attitude_delay: float = ATTITUDE_DELAY
-    drag: float = 0.0
+    drag: float = DRAG
     listen: tuple[str, int] = ("127.0.0.1", 14580)
     target: tuple[str, int] = ("127.0.0.1", 14540)
     reply_to_sender: bool = True
@@ -408,6 +415,7 @@ class MockVehicle:
             _Stream(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status),
             _Stream(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _interval(cfg.position_rate_hz)),
             _Stream(mavlink.MAVLINK_MSG_ID_ATTITUDE, _interval(cfg.attitude_rate_hz)),
+            _Stream(mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, None),     # off until asked
         )}
         self._senders = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._send_heartbeat,
@@ -415,6 +423,7 @@ class MockVehicle:
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._send_extended_sys_state,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._send_local_position,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._send_attitude,
+            mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._send_ground_truth,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
         }
         # autopilot state
@@ -936,6 +945,20 @@ class MockVehicle:
         m = self.quad.measure(self.sensor)
         self.mav.attitude_send(self._time_boot_ms(), *(float(c) for c in m.att),
                                *(float(c) for c in m.rates))
+
+    def _send_ground_truth(self) -> None:
+        """The true state as PX4 SIH streams it: HIL_STATE_QUATERNION with the position in
+        integers (1e-7° about SIH's home, mm), the velocity in cm/s and time_usec 0."""
+        q = self.quad
+        lat0, lon0, alt0 = SIH_HOME
+        lat = lat0 + math.degrees(q.p[0] / EARTH_RADIUS)
+        lon = lon0 + math.degrees(q.p[1] / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+        att = quaternion_from_euler(*(float(a) for a in q.att))
+        v = np.clip(np.round(q.v * 100.0), -32767, 32767).astype(int)
+        self.mav.hil_state_quaternion_send(
+            0, [float(c) for c in att], float(q.att_rate[0]), float(q.att_rate[1]), 0.0,
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((alt0 - q.p[2]) * 1e3)),
+            int(v[0]), int(v[1]), int(v[2]), 0, 0, 0, 0, 0)
 
     def _send_autopilot_version(self) -> None:
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
