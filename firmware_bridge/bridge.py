@@ -455,13 +455,18 @@ class Bridge:
         return msgs
 
     def _mocap_message(self, msg, t: float) -> None:
-        """SIH's ground truth (and the mocap frames made from it); PX4's TIMESYNC requests
-        answered, so that it can convert the poses' capture times to its own clock."""
+        """SIH's ground truth (and the mocap frames made from it); without a mocap, the EKF's
+        origin (GPS_GLOBAL_ORIGIN) as the truth's reference, so that the truth is in the frame
+        the references are given in, PX4's local one; PX4's TIMESYNC requests answered, so
+        that it can convert the poses' capture times to its own clock."""
         kind = msg.get_type()
         if kind == "HIL_STATE_QUATERNION" and self.truth is not None:
             sample = self.truth.feed(msg, t)
             if sample is not None and self.mocap is not None:
                 self.mocap.frame(sample, time.monotonic())
+        elif kind == "GPS_GLOBAL_ORIGIN" and self.truth is not None and self.mocap is None:
+            self.truth.reference = (msg.latitude * 1e-7, msg.longitude * 1e-7,
+                                    msg.altitude * 1e-3)
         elif kind == "TIMESYNC" and msg.tc1 == 0 and self.mocap is not None:
             self.port.send(self.port.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
 
@@ -699,6 +704,8 @@ class Bridge:
             s.intervals_done += status is Status.ACCEPTED
         elif self.mocap is not None and not self._mocap_ready(now):
             pass
+        elif self.truth is not None and self.mocap is None and not self._truth_origin(now):
+            pass
         elif (self.telemetry.prearm_ok
               and now - self.sup.t0 >= self.config.stream_before_offboard_s):
             self._dispatch(Event.READY, now)
@@ -721,6 +728,26 @@ class Bridge:
                 int(round(alt * 1e3)), int(time.time() * 1e6)))
             s.origin_sent, s.origin_t = s.origin_sent + 1, now
         return s.origin_sent >= 1
+
+    def _truth_origin(self, now: float) -> bool:
+        """STREAMING with a ground truth and no mocap: the EKF's origin asked for (once a
+        second) until it came, so the truth is expressed about it; after ``mocap_wait_s`` the
+        flight goes on about the truth's first sample (stated in the log)."""
+        s = self.scratch
+        if self.telemetry.counts.get("GPS_GLOBAL_ORIGIN"):
+            return True
+        if now - self.sup.t0 > self.config.mocap_wait_s:
+            if s.origin_sent >= 0:
+                log.warning("no GPS_GLOBAL_ORIGIN from the autopilot: the ground truth is "
+                            "reported about its own first sample")
+                s.origin_sent = -1
+            return True
+        if now - s.origin_t >= 1.0:
+            self.port.send(self.port.mav.command_long_encode(
+                *self.config.autopilot, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0))
+            s.origin_t = now
+        return False
 
     def _mocap_missing(self) -> str:
         """Why no pose came within ``mocap_wait_s``."""

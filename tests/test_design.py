@@ -42,14 +42,22 @@ def test_paper_drone_K_is_the_dare_gain_of_its_model(drone_spec):
     np.testing.assert_allclose(PAPER_DRONE_P, 10 * P, rtol=2e-3, atol=0.05)
     for PP in (P, PAPER_DRONE_P):
         assert riccati_residual(A, _paper_drone_B(), Q, R, PP, K) <= 1e-6 * PP.max()
-    # The drone design keeps the paper's vertical gain (its lateral one sees the attitude
-    # loop, tests/test_identify.py).
-    np.testing.assert_allclose(drone_spec.K[1, [1, 3]], PAPER_DRONE_K[1, [1, 3]])
+    # The paper's vertical gain is within 10 % of the DARE gain of its Q = diag(1, 10),
+    # R = 10 on the vertical double integrator; the drone design, on the rig, uses the DARE
+    # gain of Q = diag(10, 10) on its model with drag instead (tests/test_identify.py).
+    _, Kz = dare_gain(A[np.ix_([1, 3], [1, 3])], _paper_drone_B()[[1, 3]][:, [1]],
+                      np.diag([1.0, 10.0]), np.array([[10.0]]))
+    np.testing.assert_allclose(Kz[0], PAPER_DRONE_K[1, [1, 3]], rtol=0.1)
     assert not np.any(np.delete(drone_spec.K[1], [1, 3]))
 
 
-def test_drone_rho_is_the_papers(drone_design):
-    assert drone_design.gains.rho["A_K"] == pytest.approx(0.9895, abs=1e-4)
+def test_drone_rho_is_its_ancillary_gains(drone_design):
+    """ρ(A_K) of the rig's design: its slowest mode is the vertical one's, exp(-c t_s) of the
+    drag (0.9672; the paper's gain left 0.9895 without drag); ρ(A_L) = 0.8 as in the paper."""
+    spec = drone_design.spec
+    A_K = spec.A + spec.B @ spec.K
+    assert drone_design.gains.rho["A_K"] == pytest.approx(max(abs(np.linalg.eigvals(A_K))))
+    assert drone_design.gains.rho["A_K"] == pytest.approx(0.9672, abs=1e-4)
     assert drone_design.gains.rho["A_L"] == pytest.approx(0.8)
 
 
@@ -64,10 +72,12 @@ def test_every_set_check_passes(which, request):
         assert d.set_status()[name]["verified"] is True, name
 
 
-@pytest.mark.parametrize("which", ["paper_design", "drone_design"])
-def test_assumption7_holds_with_positive_margin(which, request):
+@pytest.mark.parametrize("which, margin", [("paper_design", 0.05), ("drone_design", 0.01)])
+def test_assumption7_holds_with_positive_margin(which, margin, request):
+    """The drone's margin is small by choice: its declared bungee pull is the largest the
+    thrust bound allows with the rig's identified residual on top (designs/drone.toml)."""
     a7 = request.getfixturevalue(which).assumption7
-    assert a7.holds and a7.margin > 0.05
+    assert a7.holds and a7.margin > margin
 
 
 def test_assumption7_margin_is_the_critical_scaling(paper_design):
@@ -222,12 +232,14 @@ def test_a_compact_tube_template_halves_the_lateral_tube_and_keeps_u_bar(drone_d
     assert len(compact.p_n_rows) < len(refined.p_n_rows)
     U_ref, U_cmp = refined.sets.U_bar, compact.sets.U_bar
     assert np.array_equal(U_ref.A, U_cmp.A) and np.all(U_cmp.b >= 0.99 * U_ref.b)
-    # X̄'s position and velocity rows within 2 %; its attitude rows (which the predicted
-    # attitude never comes near) may lose more.
+    # X̄'s position rows within 2 % and its velocity rows within 15 % (12.5 % on the rig's
+    # design); its attitude rows (which the predicted attitude never comes near) may lose more.
     X_ref, X_cmp = refined.sets.X_bar, compact.sets.X_bar
     assert np.array_equal(X_ref.A, X_cmp.A)
     kinematic = np.abs(X_ref.A[:, 4:]).sum(axis=1) == 0
-    assert np.all(X_cmp.b[kinematic] >= 0.98 * X_ref.b[kinematic]), (X_ref.b, X_cmp.b)
+    position = kinematic & (np.abs(X_ref.A[:, :2]).sum(axis=1) > 0)
+    assert np.all(X_cmp.b[position] >= 0.98 * X_ref.b[position]), (X_ref.b, X_cmp.b)
+    assert np.all(X_cmp.b[kinematic] >= 0.85 * X_ref.b[kinematic]), (X_ref.b, X_cmp.b)
     assert compact.summary()["sets"]["S_K"]["excess_max_per_channel"][1] <= 0.03
 
 
@@ -251,7 +263,7 @@ def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
     drone = tomllib.loads((DESIGNS / "drone.toml").read_text())
     drone["signals"]["states"] = ["q", *drone["signals"]["states"][1:]]
     with pytest.raises(DesignFileError, match=r"signals.states: differs from \[vehicle\] states"):
-        parse_design(drone, "t")
+        parse_design(drone, str(DESIGNS / "drone.toml"))
 
 
 def test_a_design_that_stops_early_is_a_design_with_its_failed_check(paper_spec):

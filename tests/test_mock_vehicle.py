@@ -374,7 +374,7 @@ def test_offboard_needs_a_setpoint_stream_and_arming_needs_prearm(fly):
 
 
 def test_lockstep_climb_hover_roll_and_disarm_in_air(fly):
-    vehicle, client = fly(lockstep=True)
+    vehicle, client = fly(lockstep=True, drag=0.0)  # the climb figures below are drag-free
     arm_in_offboard(client)
     h = vehicle.config.hover_throttle                # the default mock's (PX4's 0.49)
     z = client.step(h).z
@@ -439,7 +439,7 @@ def test_offboard_loss_holds_then_lands_and_disarms(tmp_path):
     """Driven by hand in one thread: poll() handles what the client sent, step() lets
     simulated time run on without setpoints (deterministic, no wall-clock timing)."""
     client = Client()
-    cfg = MockConfig(listen=(LOOPBACK, 0), target=client.address, lockstep=True)
+    cfg = MockConfig(listen=(LOOPBACK, 0), target=client.address, lockstep=True, drag=0.0)
     with MockVehicle(cfg) as vehicle:
         client.peer = vehicle.address
         seen = []
