@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test,bench]'
+	$(BIN)/python -m apc_codegen.emit.fetch_daqp
 	touch $(STAMP)
 
 # The main job: certify and generate the drone controller, fly the mocked vehicle through the
@@ -101,11 +102,12 @@ endif
 # ruff first (the lint rules are in pyproject.toml). pytest exits 5 when it collected nothing;
 # that must fail, and it does (non-zero).
 # In a loopback-only network namespace where the machine allows it (tests/isolated.sh). DAQP's
-# C sources come from its PyPI source distribution into ~/.cache/apc; inside the namespace the
-# registry is out of reach, so a machine with an empty cache fetches them first, here.
+# C sources come from its PyPI source distribution into ~/.cache/apc (make setup fetches them;
+# code generation reads only that cache); inside the namespace the registry is out of reach,
+# so a cache emptied since the setup is filled again first, here (nothing is fetched otherwise).
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -c 'from apc_codegen.emit.codegen import daqp_sources; daqp_sources()'
+	$(BIN)/python -m apc_codegen.emit.fetch_daqp
 	sh tests/isolated.sh $(BIN)/python -m pytest -q --durations=25
 
 help:

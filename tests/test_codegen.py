@@ -350,3 +350,23 @@ def test_a_general_polytope_u_scales_the_input_into_u(paper_spec, tmp_path):
             np.testing.assert_array_equal(u_c, unsat)
     k, u, info, _ = rows[JUMP_AT]
     assert info["saturated"] and cut @ u == pytest.approx(art.U.b[-1], abs=1e-12)
+
+
+def test_codegen_without_daqp_sources_names_the_command_that_fetches_them(arts, tmp_path,
+                                                                          monkeypatch, capsys):
+    """Code generation never reaches the registry: with an empty source cache it stops with
+    one line naming the one command that fills the cache (and the exit code of a toolchain
+    failure), before writing any C."""
+    from apc_codegen.cli import main
+    from apc_codegen.emit.sources import FETCH_COMMAND
+    from apc_codegen.errors import EXIT_CODES
+    monkeypatch.setenv("APC_CACHE", str(tmp_path / "empty-cache"))
+    design = tmp_path / "design.json"
+    design.write_text(json.dumps(arts["paper_example"].body))
+    code = main(["codegen", str(design), "--backend", "daqp", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert code == 10 and "source download" in EXIT_CODES[10]
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("apc codegen: error: ") and f"`{FETCH_COMMAND}`" in err
+    assert not (tmp_path / "empty-cache").exists()
+    assert not list((tmp_path / "out").rglob("*.c"))

@@ -17,12 +17,8 @@ backend, the precision, how many instances a process may have).
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
-import tarfile
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -36,7 +32,8 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.config import check_codegen_table, check_name
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.emit.binding import C_TYPES, INFO_FIELDS, INIT_CODES, QP_INFO_FIELDS
-from apc_codegen.errors import DesignFileError, ToolchainError, UnsupportedDesignError
+from apc_codegen.emit.sources import DAQP_VERSION, daqp_sources
+from apc_codegen.errors import DesignFileError, UnsupportedDesignError
 from apc_codegen.qp import problems
 
 __all__ = ["CodegenOptions", "TEMPLATES", "generate_host", "template_dir",
@@ -60,8 +57,6 @@ TEMPLATES = (
     ("Makefile.j2", "Makefile", BACKENDS),
     ("README.md.j2", "README.md", BACKENDS),
 )
-#: DAQP's C sources come from its source distribution on PyPI (never committed here).
-DAQP_VERSION = "0.11.0"
 
 #: The QPs of Algorithm 1 with their C keys (pd_workspace.c, PD_NVAR, drone_pd_solver).
 PREFIXES = (("p_d", "pd"), ("p_r", "pr"), ("p_n", "pn"))
@@ -189,26 +184,6 @@ def emit_osqp(art: Artifact, qps: dict, out: Path, opts: CodegenOptions) -> list
         written.append(_copy_stripped(first / "osqp_configure.h", lib / "osqp_configure.h",
                                       art.hash))
     return written
-
-
-def daqp_sources() -> Path:
-    """DAQP's ``csrc/`` from its PyPI source distribution, fetched once into a cache."""
-    cache = Path(os.environ.get("APC_CACHE", Path.home() / ".cache" / "apc"))
-    csrc = cache / f"daqp-{DAQP_VERSION}" / "csrc"
-    if csrc.is_dir():
-        return csrc
-    with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--no-deps", "--no-binary",
-               ":all:", f"daqp=={DAQP_VERSION}", "-d", tmp]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        archives = list(Path(tmp).glob("daqp-*.tar.gz"))
-        if res.returncode != 0 or not archives:
-            raise ToolchainError(f"could not fetch DAQP {DAQP_VERSION}'s sources from the "
-                                  f"package registry: {res.stderr.strip()[-300:]}")
-        with tarfile.open(archives[0]) as tar:
-            members = [m for m in tar.getmembers() if "/csrc/" in m.name]
-            tar.extractall(cache, members=members, filter="data")
-    return csrc
 
 
 def emit_daqp(out: Path) -> list[Path]:

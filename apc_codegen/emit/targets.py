@@ -30,12 +30,12 @@ from apc_codegen.emit.codegen import (
     QP_TITLES,
     CodegenOptions,
     build_qps,
-    daqp_sources,
     template_context,
     template_dir,
     write_artifact,
     write_codegen_info,
 )
+from apc_codegen.emit.sources import daqp_sources
 from apc_codegen.errors import ToolchainError, UsageError
 from apc_codegen.qp.blocks import qp_blocks
 
