@@ -50,7 +50,10 @@ def generated(arts, tmp_path_factory):
 
 def test_every_template_is_rendered_with_a_do_not_edit_line(generated, arts):
     folder, art = generated("paper_example", "osqp"), arts["paper_example"]
-    for _, output, _ in TEMPLATES:
+    for _, output, backends in TEMPLATES:
+        if "osqp" not in backends:
+            assert not (folder / output).exists(), output
+            continue
         head = (folder / output).read_text().splitlines()[0]
         assert "Do not edit: generated from templates/" in head, output
         assert art.hash[:16] in head
@@ -370,3 +373,38 @@ def test_codegen_without_daqp_sources_names_the_command_that_fetches_them(arts, 
     assert err.startswith("apc codegen: error: ") and f"`{FETCH_COMMAND}`" in err
     assert not (tmp_path / "empty-cache").exists()
     assert not list((tmp_path / "out").rglob("*.c"))
+
+
+@pytest.mark.parametrize("design", ["paper_example", "drone"])
+def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts, design):
+    """DAQP's LDP of each QP block, its bounds composed as affine maps of θ at codegen (from
+    what DAQP's own setup formed, daqp_render.c), solved as a least-distance problem and mapped
+    back, z = R⁻¹(w - v(θ)), is the QP's minimiser on that block, at parameters of every size;
+    its acceptance margins are the certified rows' back-off in the LDP's units."""
+    from apc_codegen.emit.ldp import compose, daqp_setup, solve_composed
+    from apc_codegen.emit.sources import daqp_sources
+    from apc_codegen.qp.blocks import qp_blocks
+    art = arts[design]
+    opts = CodegenOptions.from_artifact(art, backend="daqp")
+    setups = daqp_setup(generated(design, "daqp") / "daqp_render.c", daqp_sources())
+    qps = {"pd": problems.p_d(art), "pr": problems.p_r(art),
+           "pn": problems.backed_off(problems.p_n(art), opts.backoff)}
+    rng = np.random.default_rng(3)
+    for key, qp in qps.items():
+        delta = problems.backoff_vector(qp, opts.backoff if key == "pn" else 0.0)
+        typical = problems.typical_theta(art, qp)
+        for i, blk in enumerate(qp_blocks(qp)):
+            setup = setups[f"{key}{i}"]
+            ldp = compose(qp, blk, setup, delta, opts.accept_tol)
+            np.testing.assert_allclose(ldp.margin, setup.scaling
+                                       * (delta[blk.rows] + opts.accept_tol), rtol=1e-15)
+            solved = 0
+            for scale in (0.0, 0.5, 1.0, 2.0):
+                theta = scale * typical * rng.uniform(-1, 1, qp.n_theta)
+                z = solve_with_qpsolvers(qp, theta, "daqp", primal_tol=1e-12)
+                if z is None:       # (a parameter outside the QP's feasible range)
+                    continue
+                np.testing.assert_allclose(solve_composed(setup, ldp, theta), z[blk.vars],
+                                           atol=1e-7, err_msg=f"{key}{i} at scale {scale}")
+                solved += 1
+            assert solved >= 3, (key, i)

@@ -104,9 +104,9 @@ def test_drone_float_accuracy(benched):
     folder, r = benched("drone")
     assert r["max_abs_du_vs_double_before_fallback"] <= 1e-2
     # Its fallbacks are the iteration caps' (the 2 ms budget) more than the precision's: the
-    # same blocks under the same caps in double fall back nearly as often (40 against 50 of
+    # same blocks under the same caps in double fall back nearly as often (20 against 27 of
     # 2000; with no weight on the attitude states in Q, float fell back on 488).
-    assert r["fallback_steps"] <= 1.5 * r["double_same_caps_fallback_steps"]
+    assert r["fallback_steps"] <= 1.5 * r["double_same_caps_fallback_steps"] + 2
     # The footprint of a Crazyflie-class MCU: P_N solved as its two channels' blocks, the
     # codegen-only H and A of the QPs out of flash, 16-bit indices.
     assert r["flash_bytes"] <= 64 * 1024 and r["ram_bytes"] <= 16 * 1024

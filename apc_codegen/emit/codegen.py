@@ -32,9 +32,11 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.config import check_codegen_table, check_name
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.emit.binding import C_TYPES, INFO_FIELDS, INIT_CODES, QP_INFO_FIELDS
+from apc_codegen.emit.ldp import compose, daqp_setup
 from apc_codegen.emit.sources import DAQP_VERSION, daqp_sources
 from apc_codegen.errors import DesignFileError, UnsupportedDesignError
 from apc_codegen.qp import problems
+from apc_codegen.qp.blocks import qp_blocks
 
 __all__ = ["CodegenOptions", "TEMPLATES", "generate_host", "template_dir",
            "write_codegen_info"]
@@ -49,6 +51,7 @@ TEMPLATES = (
     ("apc_controller.c.j2", "apc_controller.c", BACKENDS),
     ("apc_backend.h.j2", "apc_backend.h", BACKENDS),
     ("backend_{backend}.c.j2", "apc_backend.c", BACKENDS),
+    ("daqp_workspace.h.j2", "apc_daqp_workspace.h", ("daqp",)),
     ("apc_polish.h.j2", "apc_polish.h", ("osqp",)),
     ("apc_polish.c.j2", "apc_polish.c", ("osqp",)),
     ("apc_data.h.j2", "apc_data.h", BACKENDS),
@@ -133,13 +136,16 @@ def generate_host(art: Artifact, out_dir: str | Path, **override) -> list[Path]:
     qps = build_qps(art, opts)
     for stale in ("osqp", "daqp"):
         shutil.rmtree(out / stale, ignore_errors=True)
-    for stale in out.glob("p?_workspace.[ch]"):
-        stale.unlink()
+    for stale in [*out.glob("p?_workspace.[ch]"), out / "daqp_render.c",
+                  out / "apc_daqp_workspace.h"]:
+        stale.unlink(missing_ok=True)
+    context = template_context(art, qps, opts)
     if opts.backend == "osqp":
         written = emit_osqp(art, qps, out, opts)
     else:
         written = emit_daqp(out)
-    context = template_context(art, qps, opts)
+        context.update(daqp_context(context, qps, opts, out))
+        written.append(out / "daqp_render.c")
     written += render_templates(context, out)
     written.append(write_artifact(art, out))
     written.append(write_codegen_info(context, out))
@@ -198,6 +204,53 @@ def emit_daqp(out: Path) -> list[Path]:
     return written
 
 
+#: DAQP's iteration limit on the host, where no real-time budget caps it (its default).
+HOST_ITER_LIMIT = 10000
+
+
+def daqp_context(context: dict, qps: dict, opts: CodegenOptions, out: Path) -> dict:
+    """The DAQP backend's part of the context: every QP block (:func:`qp_blocks`) with the LDP
+    DAQP's setup forms for it (``daqp_render.c``, run here) and its bounds composed as affine
+    maps of θ (:func:`apc_codegen.emit.ldp.compose`), as C initialisers in the build's
+    precision; ``block_first``: each QP's first block; ``max_nt``."""
+    backoff = {"p_d": np.zeros(qps["p_d"].n_con), "p_r": np.zeros(qps["p_r"].n_con),
+               "p_n": problems.backoff_vector(qps["p_n"], opts.backoff)}
+    single = opts.float_type == "float"
+    cast = (lambda v: np.asarray(v, np.float32).astype(float)) if single else np.asarray  # noqa: E731
+    blocks, first, parts = [], [0], []
+    for index, (name, key) in enumerate(PREFIXES):
+        qp = qps[name]
+        H, A = qp.P.toarray(), qp.A.toarray()
+        for i, blk in enumerate(qp_blocks(qp)):
+            v, r = blk.vars, blk.rows
+            parts.append((qp, blk, name))
+            blocks.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],
+                           "qp_index": index, "n": len(v), "m": len(r),
+                           "vars": _c_ints(v), "rows": _c_ints(r),
+                           "H": _c_array(H[np.ix_(v, v)]), "A": _c_array(A[np.ix_(r, v)])})
+        first.append(len(blocks))
+    render_templates({**context, "blocks": blocks}, out,
+                     (("daqp_render.c.j2", "daqp_render.c", BACKENDS),))
+    setups = daqp_setup(out / "daqp_render.c", daqp_sources())
+    for entry, (qp, blk, name) in zip(blocks, parts):
+        setup = setups[entry["key"]]
+        ldp = compose(qp, blk, setup, backoff[name], opts.accept_tol)
+        entry.update(nt=len(ldp.theta), theta=_c_ints(ldp.theta), state=setup.state,
+                     diagonal=int(setup.diagonal), sense=_c_ints(setup.sense),
+                     **{k: _c_array(cast(getattr(source, k)))
+                        for source, keys in ((setup, ("M", "scaling")),
+                                             (ldp, ("D", "d0", "width", "V", "v0", "margin")))
+                        for k in keys},
+                     rinv=_c_array(cast(setup.rinv_packed)),
+                     W=None if ldp.W is None else _c_array(cast(ldp.W)))
+    return {"blocks": blocks, "block_first": first,
+            "max_nt": max(1, max(e["nt"] for e in blocks))}
+
+
+def _c_ints(values) -> str:
+    return "{" + ", ".join(str(int(v)) for v in values) + "}" if len(values) else "{0}"
+
+
 def _copy_stripped(src: Path, dst: Path, design_hash: str) -> Path:
     """Copy an OSQP-generated file with its timestamp replaced by the design hash."""
     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -251,7 +304,7 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
     pn = qps["p_n"]
     L, A, B, Bd = art.L, art.A, art.B, art.Bd
     A_csc = pn.A.tocsc()
-    maps = {k: _c_array(pn.maps[k][0]) for k in ("x[1]", f"x[{art.N}]", "x_s", "u_s")}
+    maps = {k: _c_array(pn.maps[k][0]) for k in ("x[1]", f"x[{art.N}]")}
     sat = InputSaturation(art.U)
     # The name reaches C comments, a C string, the Makefile and README: it must be an
     # identifier (checked at load already; checked again here, where it is pasted).
@@ -269,6 +322,8 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
         "max_n": max(q["n"] for q in qp_list), "max_m": max(q["m"] for q in qp_list),
         "daqp_version": DAQP_VERSION, "backend": opts.backend, "target": "host",
         "float_type": opts.float_type, "backoff": repr(float(opts.backoff)),
+        "primal_tol": "(c_float)1e-6" if opts.float_type == "float" else "1e-9",
+        "caps": [HOST_ITER_LIMIT] * len(PREFIXES),
         "accept_tol": repr(float(opts.accept_tol)),
         "nx": art.n, "nu": art.m, "nd": art.nd, "ny": art.p, "N": art.N,
         "qps": qp_list,
@@ -278,7 +333,7 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
         "obs_Gu": _c_array(-L @ B),
         "pn_x0": pn.z_parts["x0"].start, "pn_u": pn.z_parts["u"].start,
         "pn_map_x1": maps["x[1]"], "pn_map_xN": maps[f"x[{art.N}]"],
-        "pn_map_xs": maps["x_s"], "pn_map_us": maps["u_s"],
+        **_steady_offsets(pn, art.n),
         "pn_Ap": "{" + ", ".join(map(str, A_csc.indptr)) + "}",
         "pn_Ai": "{" + ", ".join(map(str, A_csc.indices)) + "}",
         "pn_Ax": _c_array(A_csc.data), "pn_nnz": int(A_csc.nnz),
@@ -287,6 +342,17 @@ def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
                                           q.Gl.size, q.Gu.size) for q in qps.values())),
         **_input_set_context(sat),
     }
+
+
+def _steady_offsets(pn: problems.ParametricQP, n: int) -> dict:
+    """Where x_s and u_s are in P_N's z: its steady part, read directly (not through a map)."""
+    start = pn.z_parts["steady"].start
+    for key, offset in (("x_s", start), ("u_s", start + n)):
+        E, E_t = pn.maps[key]
+        pick = np.eye(pn.n_var)[offset:offset + E.shape[0]]
+        if not (np.array_equal(E, pick) and not np.any(E_t)):
+            raise UnsupportedDesignError(f"{pn.name}: {key} is not a part of z")
+    return {"pn_xs": start, "pn_us": start + n}
 
 
 def _index_type(largest: int) -> str:
@@ -311,12 +377,14 @@ def _input_set_context(sat: InputSaturation) -> dict:
             "u_b": _c_array(sat.b)}
 
 
-def render_templates(context: dict, out: Path) -> list[Path]:
+def render_templates(context: dict, out: Path, templates=TEMPLATES) -> list[Path]:
+    """Render ``templates`` ((template, output, backends) each) that the context's backend
+    uses into ``out``."""
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True, keep_trailing_newline=True)
     written = []
-    for template, output, backends in TEMPLATES:
+    for template, output, backends in templates:
         if context["backend"] not in backends:
             continue
         template = template.format(backend=context["backend"])

@@ -15,23 +15,18 @@ instruction-counting timer, and the same sources for the host (the bit-identity 
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import jinja2
-
 from apc_codegen.emit.binding import BuildError
 from apc_codegen.emit.codegen import (
-    PREFIXES,
-    QP_TITLES,
     CodegenOptions,
     build_qps,
+    daqp_context,
+    render_templates,
     template_context,
-    template_dir,
     write_artifact,
     write_codegen_info,
 )
@@ -46,29 +41,27 @@ __all__ = ["Target", "TARGETS", "generate_target", "build_target", "is_target_fo
 #: reaches; templates/target/daqp_unused.c stands in for the rest.
 DAQP_CORE = ("api.c", "auxiliary.c", "daqp.c", "factorization.c", "utils.c")
 
-#: DAQP features that a design may reach (daqp_render.c reports them) and their source.
-FEATURE_SOURCES = {"prox": "daqp_prox.c"}
-
-#: Files rendered for a target: (template, output). Those under target/ are target-only.
+#: Files rendered for a target: (template, output, backends). Those under target/ are
+#: target-only.
 TARGET_TEMPLATES = (
-    ("apc_controller.h.j2", "apc_controller.h"),
-    ("apc_workspace.h.j2", "apc_workspace.h"),
-    ("apc.h.j2", "apc.h"),
-    ("apc_controller.c.j2", "apc_controller.c"),
-    ("apc_backend.h.j2", "apc_backend.h"),
-    ("apc_data.h.j2", "apc_data.h"),
-    ("apc_data.c.j2", "apc_data.c"),
-    ("target/backend_daqp_static.c.j2", "apc_backend.c"),
-    ("target/daqp_unused.c.j2", "daqp_unused.c"),
-    ("target/daqp_render.c.j2", "daqp_render.c"),
-    ("target/startup.c.j2", "startup.c"),
-    ("target/link.ld.j2", "link.ld"),
-    ("target/harness.h.j2", "harness.h"),
-    ("target/host_io.c.j2", "host_io.c"),
-    ("target/harness_main.c.j2", "harness_main.c"),
-    ("target/minimal_main.c.j2", "minimal_main.c"),
-    ("target/Makefile.j2", "Makefile"),
-    ("target/README.md.j2", "README.md"),
+    ("apc_controller.h.j2", "apc_controller.h", ("daqp",)),
+    ("apc_workspace.h.j2", "apc_workspace.h", ("daqp",)),
+    ("apc.h.j2", "apc.h", ("daqp",)),
+    ("apc_controller.c.j2", "apc_controller.c", ("daqp",)),
+    ("apc_backend.h.j2", "apc_backend.h", ("daqp",)),
+    ("apc_data.h.j2", "apc_data.h", ("daqp",)),
+    ("apc_data.c.j2", "apc_data.c", ("daqp",)),
+    ("backend_daqp.c.j2", "apc_backend.c", ("daqp",)),
+    ("daqp_workspace.h.j2", "apc_daqp_workspace.h", ("daqp",)),
+    ("target/daqp_unused.c.j2", "daqp_unused.c", ("daqp",)),
+    ("target/startup.c.j2", "startup.c", ("daqp",)),
+    ("target/link.ld.j2", "link.ld", ("daqp",)),
+    ("target/harness.h.j2", "harness.h", ("daqp",)),
+    ("target/host_io.c.j2", "host_io.c", ("daqp",)),
+    ("target/harness_main.c.j2", "harness_main.c", ("daqp",)),
+    ("target/minimal_main.c.j2", "minimal_main.c", ("daqp",)),
+    ("target/Makefile.j2", "Makefile", ("daqp",)),
+    ("target/README.md.j2", "README.md", ("daqp",)),
 )
 
 
@@ -107,17 +100,15 @@ TARGETS = {
 }
 
 #: Cost of a DAQP solve in instructions, fitted to `apc bench` runs under QEMU (the drone
-#: design's QPs): a QP (or block) of n variables and m rows costs about a0 + b0 n m (the update
-#: of the LDP's vectors and the check) plus up to a + b n m per iteration; the rest of a step
-#: (observer, control law) costs about `rest`. The iteration term is the *worst* one seen, not
-#: the average (5.1 n m on the M4F): an iteration that adds a row to a cold working set also
-#: updates the factorization, and a block that restarts from the empty set after a failed
-#: solve (templates/target/backend_daqp_static.c.j2) takes such iterations only; the drone's
-#: lateral block (14 x 103) took up to 17.1 k instructions per iteration. The caps count each
-#: iteration `margin` times on top (the worst capped steps under QEMU then stay within the
-#: budget).
-COST = {"cortex-m4f": {"solve": (2200.0, 18.1), "iter": (480.0, 10.0), "rest": 4000.0},
-        "cortex-m7": {"solve": (1600.0, 16.0), "iter": (510.0, 7.7), "rest": 4000.0},
+#: design's QPs): a QP block of n variables and m rows costs about a0 + b0 n m (its LDP's
+#: bounds at θ, DAQP's first iteration, the map back and the acceptance test) plus up to
+#: a + b n m per further iteration; the rest of a step (observer, control law) costs about
+#: `rest`. The iteration term is the *worst* one seen, not the median (5.4 n m on the M4F): an
+#: iteration on a large working set also updates its factorization; the drone's lateral block
+#: (14 x 106) took up to 12.4 k instructions per iteration. The caps count each iteration
+#: `margin` times on top (the worst capped steps under QEMU then stay within the budget).
+COST = {"cortex-m4f": {"solve": (1500.0, 10.5), "iter": (1000.0, 7.8), "rest": 4000.0},
+        "cortex-m7": {"solve": (1500.0, 10.5), "iter": (1000.0, 7.8), "rest": 4000.0},
         "margin": 1.25}
 
 
@@ -144,19 +135,6 @@ def iteration_caps(qps, blocks, target: Target) -> list[int]:
     return small + [max(1, int(left // (COST["margin"] * per_iter[2])))]
 
 
-def _blocks_context(blocks) -> tuple[list[dict], list[int]]:
-    """Every block of the QPs (in QP order) for the templates, and each QP's first block."""
-    out, first = [], [0]
-    for index, ((_, key), parts) in enumerate(zip(PREFIXES, blocks)):
-        for i, blk in enumerate(parts):
-            out.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],
-                           "qp_index": index, "n": len(blk.vars), "m": len(blk.rows),
-                           "vars": "{" + ", ".join(map(str, blk.vars)) + "}",
-                           "rows": "{" + ", ".join(map(str, blk.rows)) + "}"})
-        first.append(len(out))
-    return out, first
-
-
 def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     """Emit the controller of ``art`` for ``target`` into ``out_dir``; returns the files."""
     tgt = TARGETS[target]
@@ -179,43 +157,20 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
     for stale in ("bench_main.c", "libapc.so", "bench"):
         (out / stale).unlink(missing_ok=True)
     qps = build_qps(art, opts)
-    single = opts.float_type == "float"
     qp_list = [qps[k] for k in ("p_d", "p_r", "p_n")]
     blocks = [qp_blocks(q) for q in qp_list]
     context = {**template_context(art, qps, opts), "target": target,
-               "backend_header": "target/backend_daqp_static.h.j2",
                "cpu_flags": tgt.cpu_flags, "qemu_machine": tgt.qemu_machine,
                "clock_mhz": tgt.clock_mhz, "budget_us": tgt.budget_us,
                "flash_origin": tgt.flash_origin, "flash_kb": tgt.flash_kb,
                "ram_origin": tgt.ram_origin, "ram_kb": tgt.ram_kb, "timer": tgt.timer,
                "icount_shift": tgt.icount_shift,
                "ticks_per_instruction": tgt.ticks_per_instruction, "mcu": tgt.mcu,
-               "daqp_sources": DAQP_CORE, "daqp_features": (),
-               "primal_tol": "(c_float)1e-6" if single else "1e-9",
-               "caps": iteration_caps(qp_list, blocks, tgt)}
-    context["blocks"], context["block_first"] = _blocks_context(blocks)
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
-                             undefined=jinja2.StrictUndefined, trim_blocks=True,
-                             lstrip_blocks=True, keep_trailing_newline=True)
-
-    def render() -> list[Path]:
-        paths = []
-        for template, output in TARGET_TEMPLATES:
-            path = out / output
-            path.write_text(env.get_template(template).render(template=template, **context))
-            paths.append(path)
-        return paths
-
-    # DAQP's setup (at codegen, in the target's precision) tells which of its features the
-    # design reaches; only their sources are compiled in.
-    render()
-    workspace = render_workspace(out, context["PREFIX"])
-    features = tuple(sorted(set(re.findall(r"/\* feature: (\w+) \*/", workspace.read_text()))))
-    context["daqp_features"] = features
-    context["daqp_sources"] = DAQP_CORE + tuple(FEATURE_SOURCES[f] for f in features)
-    written = render() + [workspace]
+               "daqp_sources": DAQP_CORE, "caps": iteration_caps(qp_list, blocks, tgt)}
+    context.update(daqp_context(context, qps, opts, out))
+    written = [out / "daqp_render.c", *render_templates(context, out, TARGET_TEMPLATES)]
     csrc = daqp_sources()
-    for sub, names in (("src", context["daqp_sources"]), ("include", None)):
+    for sub, names in (("src", DAQP_CORE), ("include", None)):
         files = ([csrc / sub / n for n in names] if names
                  else sorted((csrc / sub).glob("*.h")))
         for src in files:
@@ -229,37 +184,10 @@ def generate_target(art, out_dir, target: str, **override) -> list[Path]:
         {"target": target, "float_type": opts.float_type, "clock_mhz": tgt.clock_mhz,
          "budget_us": tgt.budget_us, "iteration_caps": context["caps"],
          "blocks": {b["key"]: [b["n"], b["m"]] for b in context["blocks"]},
-         "daqp_features": list(features),
          "qemu_machine": tgt.qemu_machine, "icount_shift": tgt.icount_shift,
          "ticks_per_instruction": tgt.ticks_per_instruction}, indent=1) + "\n")
     written.append(out / "target.json")
     return sorted(written)
-
-
-def render_workspace(out: Path, prefix: str) -> Path:
-    """Run daqp_render.c on the host (all of DAQP, in double) into apc_daqp_workspace.h.
-
-    ``prefix`` is the folder's macro prefix: its ``<PREFIX>APC_SETUP_DATA`` compiles in H and A,
-    which only this setup reads (the target's flash holds the LDP it forms from them).
-    """
-    csrc = daqp_sources()
-    with tempfile.TemporaryDirectory() as tmp:
-        exe = Path(tmp) / "daqp_render"
-        # Double precision whatever the target's (see daqp_render.c).
-        cmd = ["cc", "-std=c99", "-O2", "-ffp-contract=off", f"-D{prefix}APC_SETUP_DATA",
-               f"-I{out}", f"-I{csrc / 'include'}",
-               str(out / "daqp_render.c"), str(out / "apc_data.c"),
-               *map(str, sorted((csrc / "src").glob("*.c"))), "-lm", "-o", str(exe)]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise ToolchainError(f"{out}: compiling daqp_render.c failed: "
-                                 f"{res.stderr.strip()[-300:]}")
-        res = subprocess.run([str(exe)], capture_output=True, text=True)
-        if res.returncode != 0:
-            raise ToolchainError(f"{out}: {res.stderr.strip()[-300:]}")
-    path = out / "apc_daqp_workspace.h"
-    path.write_text(res.stdout)
-    return path
 
 
 def is_target_folder(folder: Path) -> bool:
