@@ -204,15 +204,15 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     errors, polished = np.array(errors), np.array(polished)
     assert sc.steps >= 2000 and fallbacks == unsolved
     # DAQP solves every step. OSQP stalls at its 10⁴-iteration cap on a handful of the
-    # lateral channel's hardest vertices (4 of 2400 with the attitude loop in the model, 0
-    # before); each is an (A.1) fallback, within the certified rows.
+    # lateral channel's hardest vertices (active rows of condition 4e4, multipliers from 10 to
+    # 2e5); each is an (A.1) fallback, within the certified rows.
     assert unsolved == 0 if backend == "daqp" else unsolved <= 6, unsolved
     if backend == "daqp":
         assert errors.max() <= 1e-6, errors.max()
     else:
-        # With the attitude loop in the lateral channel (22 variables, 152 rows) OSQP's
-        # chunked polish verifies on about half the steps (98 % on the 2-D channels before).
-        assert polished.mean() >= 0.4, polished.mean()
+        # With the attitude loop in the lateral channel (22 variables, 152 rows) nearly every
+        # step ends exact: on the last step's active set (corrected), or polished after ADMM.
+        assert polished.mean() >= 0.95, polished.mean()
         assert np.median(errors[polished]) <= 1e-6, np.median(errors[polished])
         assert errors.max() <= 5e-2, errors.max()
 
