@@ -167,13 +167,18 @@ def cmd_bench(args) -> int:
         if result["backend"] == "osqp":
             print(f"  P_N polished on {result['modules']['controller']['polished']} of "
                   f"{result['steps']} steps")
+        for row in result.get("c_peers", []):
+            print(f"  {row['solver']:<12} in C ({row['qps']}): " + (
+                f"skipped: {row['skipped']}" if "skipped" in row else
+                f"p50 {row['p50_us']:9.2f} µs  p99 {row['p99_us']:9.2f} µs  "
+                f"failures {row['failures']}"))
         for row in result["peers"]:
-            t = row["internal_p50_us"]
-            print(f"  {row['solver']:<12} internal p50 {'—' if t is None else f'{t:9.2f} µs'}"
-                  f"  wall p50 {row['wall_p50_us']:9.2f} µs  failures {row['failures']}")
-        if "step_over_daqp" in result:
-            ratio = result["step_over_daqp"]
-            print(f"  step / DAQP's own solve time: {ratio['median']:.2f}x (median of "
+            print(f"  {row['solver']:<12} from Python: wall p50 {row['wall_p50_us']:9.2f} µs  "
+                  f"failures {row['failures']}")
+        if "step_over_limit" in result:
+            ratio = result["step_over_limit"]
+            print(f"  step / a loop of its {ratio['multiply_adds']:,} multiply-adds: "
+                  f"{ratio['median']:.2f}x (median of "
                   + ", ".join(f"{r:.2f}" for r in ratio["rounds"]) + ")")
         print(f"  figures: {', '.join(result['figures'])}")
     return 0

@@ -28,13 +28,22 @@ def test_bench_reports_every_module_and_every_installed_peer(folder, tmp_path):
     assert solvers == {"osqp-python"} | (set(qpsolvers.available_solvers) - {"osqp"})
     for row in result["peers"]:
         assert row["wall_p50_us"] > 0 and row["max_violation"] >= 0 and row["objective_gap"] >= 0
-    # Peers' accuracy is what it is (the report shows it); the exact solver must be exact.
+        assert "internal_p50_us" not in row     # a Python call's own timer is not reported
+    # Peers' accuracy is what it is (the report shows it); the exact solvers must be exact.
     for name in ("daqp", "quadprog"):
         row = next(r for r in result["peers"] if r["solver"] == name)
         assert row["failures"] == 0 and row["objective_gap"] < 1e-6, row
-    daqp = next(r for r in result["peers"] if r["solver"] == "daqp")
-    assert daqp["internal_p50_us"] > 0 and np.isfinite(daqp["ratio_to_step"])
-    ratio = result["step_over_daqp"]
+    # The C peers ran on the same trajectory: DAQP's C API exact on every step.
+    c_peers = {row["solver"]: row for row in result["c_peers"]}
+    assert set(c_peers) == {"daqp", "osqp-codegen", "cvxpygen"}
+    daqp = c_peers["daqp"]
+    assert daqp["failures"] == 0 and daqp["objective_gap"] < 1e-6 and daqp["max_violation"] < 1e-8
+    assert 0 < daqp["p50_us"] <= daqp["p99_us"] <= daqp["max_us"]
+    for row in c_peers.values():
+        assert "skipped" in row or row["p50_us"] > 0
+    ratio = result["step_over_limit"]
+    assert ratio["multiply_adds"] > 100 and ratio["limit_us"] > 0
     assert len(ratio["rounds"]) == 3 and ratio["median"] == np.median(ratio["rounds"]) > 0
+    assert len(result["step_rounds"]) == 3
     assert (tmp_path / "histogram.png").stat().st_size > 10000
     assert (tmp_path / "bench.json").exists()

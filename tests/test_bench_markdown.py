@@ -41,7 +41,7 @@ def test_the_page_carries_the_numbers_of_bench_json(result_dir, tmp_path):
     assert (page.parent / "bench-drone-daqp.png").stat().st_size > 10000
     assert "](bench-drone-daqp.png)" in md
     # No peers were run: no peers table, no ratio.
-    assert "| solver |" not in md and "step_over_daqp" not in md
+    assert "| solver |" not in md and "step_over_limit" not in md
 
 
 def test_formats_and_optional_sections(result_dir):
@@ -51,12 +51,23 @@ def test_formats_and_optional_sections(result_dir):
     assert res["kind"] == "host"
     # The peers table and the ratio appear when the JSON has them (the figures of the result).
     data = json.loads(json.dumps(res["data"]))
-    data["peers"] = [{"solver": "daqp", "internal_p50_us": 2.26, "internal_p99_us": 9.0,
-                      "wall_p50_us": 94.0, "max_violation": 8.7e-7, "objective_gap": 8e-9,
-                      "failures": 0, "ratio_to_step": 0.4}]
-    data["step_over_daqp"] = {"rounds": [2.52, 2.74, 2.6], "median": 2.6}
+    data["peers"] = [{"solver": "quadprog", "wall_p50_us": 94.0, "wall_p99_us": 210.0,
+                      "max_violation": 8.7e-7, "objective_gap": 8e-9, "failures": 0}]
+    data["c_peers"] = [{"solver": "daqp", "qps": "P_d + P_r + P_N", "p50_us": 2.26,
+                        "p99_us": 9.0, "max_us": 40.0, "failures": 0, "max_violation": 1e-12,
+                        "objective_gap": 0.0},
+                       {"solver": "cvxpygen", "qps": "P_N", "skipped": "no compiler"}]
+    data["step_rounds"] = [{"p50_us": 1.1, "p99_us": 3.0}, {"p50_us": 1.3, "p99_us": 3.4},
+                           {"p50_us": 1.2, "p99_us": 3.1}]
+    data["step_over_limit"] = {"multiply_adds": 6200, "limit_us": 0.5,
+                               "rounds": [2.52, 2.74, 2.6], "median": 2.6}
     md = render([{**res, "data": data}], date="today")
+    row = next(line for line in md.splitlines() if line.startswith("| quadprog |"))
+    assert row.split(" | ")[1:3] == ["94.0", "210.0"]
     row = next(line for line in md.splitlines() if line.startswith("| daqp |"))
-    assert row.split(" | ")[1:4] == ["2.3", "9.0", "94.0"]
-    assert "**2.60×**, the median of 2.52, 2.74, 2.60" in md
+    assert row.split(" | ")[1:5] == ["P_d + P_r + P_N", "2.3", "9.0", "40.0"]
+    row = next(line for line in md.splitlines() if line.startswith("| apc step"))
+    assert row.split(" | ")[2:4] == ["1.2", "3.1"]          # the medians of the rounds
+    assert "| cvxpygen | P_N | skipped: no compiler |" in md
+    assert "6,200 multiply-adds" in md and "**2.60×**, the median of 2.52, 2.74, 2.60" in md
     assert "Written today." in md

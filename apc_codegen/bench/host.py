@@ -2,9 +2,12 @@
 
 One closed-loop trajectory is recorded once (the generated controller flying the linear model
 through a long random scenario); the C bench harness replays it, timing the observer
-(DOB + P_d), reference (P_r) and controller (P_N + eq. 12) modules and the whole step; then
-the same QPs of the same trajectory are solved by OSQP from Python and by every qpsolvers
-backend installed here. Timing lives here and is printed as JSON; no test asserts a time.
+(DOB + P_d), reference (P_r) and controller (P_N + eq. 12) modules and the whole step. With
+peers, the same QPs of the same trajectory are solved in C by DAQP's own API, OSQP's generated
+code and CVXPYgen's solver (:mod:`apc_codegen.bench.peers`), timed in rounds alternating with
+the harness and with the limit of a step (a plain loop of as many multiply-adds as the step
+does), and from Python by OSQP and every qpsolvers backend installed here (wall time of the
+call, and accuracy). Timing lives here and is printed as JSON; no test asserts a time.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
+from apc_codegen.bench import peers
 from apc_codegen.design.artifact import load_artifact
 from apc_codegen.emit.binding import GeneratedController, build, codegen_info, write_trajectory
 from apc_codegen.errors import UsageError, describe
@@ -30,8 +34,8 @@ from apc_codegen.qp import problems
 from apc_codegen.qp.controller import MODULES, OsqpSolver
 from apc_codegen.sim.scenarios import random_scenario
 
-__all__ = ["record_trajectory", "run_harness", "module_stats", "peers", "daqp_ratio", "bench",
-           "machine"]
+__all__ = ["record_trajectory", "run_harness", "module_stats", "python_peers",
+           "step_multiply_adds", "run_limit", "timed_rounds", "bench", "machine"]
 
 #: The harness's column of each module's time.
 COLUMNS = {m: f"t_{m}_us" for m in MODULES}
@@ -107,7 +111,7 @@ def _reference(qps: dict, thetas: dict) -> dict:
 
 
 def _solve_peer(solver: str, qp: problems.ParametricQP, theta, dense: bool):
-    """One solve with a qpsolvers backend: (x, internal seconds or None, wall seconds)."""
+    """One solve with a qpsolvers backend: (x or None, wall seconds of the call)."""
     q, l, u = qp.vectors(theta)
     lower = l > -problems.INF / 2
     G = sp.vstack([qp.A, -qp.A[lower]], format="csc")
@@ -115,100 +119,124 @@ def _solve_peer(solver: str, qp: problems.ParametricQP, theta, dense: bool):
     if dense:
         P, G = P.toarray(), G.toarray()
     problem = qpsolvers.Problem(P, q, G, np.r_[u, -l[lower]])
-    kwargs = {"compute_timings": True} if solver in ("piqp", "proxqp") else {}
     t0 = time.perf_counter()
-    sol = qpsolvers.solve_problem(problem, solver=solver, **kwargs)
-    wall = time.perf_counter() - t0
-    return (sol.x if sol.found else None), _internal_time(solver, sol.extras), wall
+    sol = qpsolvers.solve_problem(problem, solver=solver)
+    return (sol.x if sol.found else None), time.perf_counter() - t0
 
 
-def _internal_time(solver: str, extras) -> float | None:
-    """The solver's own timer, where qpsolvers passes one through (seconds)."""
-    info = extras.get("info") if isinstance(extras, dict) else None
-    if solver == "clarabel":
-        return float(extras["solve_time"])
-    if solver == "piqp" and info is not None:
-        return float(info.run_time)
-    if solver == "proxqp" and info is not None:
-        return float(info.run_time) * 1e-6   # proxqp reports microseconds
-    return None
+def _accuracy(qp: problems.ParametricQP, x, theta, z_ref) -> tuple[float, float]:
+    """(violation, relative objective gap to the reference) of a solution x."""
+    f_ref = qp.objective(z_ref, theta)
+    return qp.violation(x, theta), abs(qp.objective(x, theta) - f_ref) / max(1.0, abs(f_ref))
 
 
-def _solve_daqp(qp: problems.ParametricQP, theta):
-    """DAQP through its own API, which reports its internal solve time."""
-    from ctypes import c_double, c_int
-
-    import daqp
-    q, l, u = qp.vectors(theta)
-    H = np.ascontiguousarray(qp.P.toarray())
-    A = np.ascontiguousarray(qp.A.toarray())
-    sense = np.zeros(len(u), dtype=c_int)
-    t0 = time.perf_counter()
-    x, _, flag, info = daqp.solve(H, q.astype(c_double), A, u.astype(c_double),
-                                  np.maximum(l, -1e30).astype(c_double), sense)
-    wall = time.perf_counter() - t0
-    return (x if flag > 0 else None), float(info["solve_time"]), wall
-
-
-def peers(qps: dict, thetas: dict, step_p50_us: float) -> list[dict]:
-    """Every installed solver on the same QPs: time, accuracy against the reference."""
-    ref = _reference(qps, thetas)
+def python_peers(qps: dict, thetas: dict, ref: dict) -> list[dict]:
+    """Every installed solver called from Python on the same QPs: the wall time of the calls
+    (P_d + P_r + P_N per step; a Python call's own timer measures something else than a C
+    solve, so none is reported), and the accuracy against the reference."""
     rows = []
     osqp_solvers = {k: OsqpSolver(v, eps_abs=1e-5, eps_rel=1e-5, polishing=False)
                     for k, v in qps.items()}
     names = ["osqp-python"] + [s for s in qpsolvers.available_solvers if s != "osqp"]
     for name in names:
-        internal, wall = np.zeros(len(thetas["p_n"])), np.zeros(len(thetas["p_n"]))
-        has_timer, fails, viol, gap = True, 0, 0.0, 0.0
+        wall = np.zeros(len(thetas["p_n"]))
+        fails, viol, gap = 0, 0.0, 0.0
         for qname, qp in qps.items():
             for k, theta in enumerate(thetas[qname]):
+                t0 = time.perf_counter()
                 if name == "osqp-python":
-                    t0 = time.perf_counter()
-                    res = osqp_solvers[qname].solve(theta)
+                    x = osqp_solvers[qname].solve(theta).z
                     w = time.perf_counter() - t0
-                    x, t_int = res.z, res.seconds
-                elif name == "daqp":
-                    x, t_int, w = _solve_daqp(qp, theta)
                 else:
-                    x, t_int, w = _solve_peer(name, qp, theta, dense=name == "quadprog")
+                    x, w = _solve_peer(name, qp, theta, dense=name == "quadprog")
                 wall[k] += w
-                if t_int is None:
-                    has_timer = False
-                else:
-                    internal[k] += t_int
                 if x is None:
                     fails += 1
                     continue
-                viol = max(viol, qp.violation(x, theta))
-                f_ref = qp.objective(ref[qname][k], theta)
-                gap = max(gap, abs(qp.objective(x, theta) - f_ref) / max(1.0, abs(f_ref)))
-        p50 = float(np.median(internal)) * 1e6 if has_timer else None
-        rows.append({
-            "solver": name,
-            "internal_p50_us": p50,
-            "internal_p99_us": float(np.percentile(internal, 99)) * 1e6 if has_timer else None,
-            "wall_p50_us": float(np.median(wall)) * 1e6,
-            "max_violation": viol, "objective_gap": gap, "failures": fails,
-            "ratio_to_step": (p50 / step_p50_us) if p50 else None,
-        })
+                v, g = _accuracy(qp, x, theta, ref[qname][k])
+                viol, gap = max(viol, v), max(gap, g)
+        rows.append({"solver": name, "wall_p50_us": float(np.median(wall)) * 1e6,
+                     "wall_p99_us": float(np.percentile(wall, 99)) * 1e6,
+                     "max_violation": viol, "objective_gap": gap, "failures": fails})
     return rows
 
 
-def daqp_ratio(folder: Path, traj_file: Path, qps: dict, thetas: dict, rounds: int = 3) -> dict:
-    """Our step p50 over DAQP's own solve time (p50 of the sum over the three QPs per step).
+#: What each C peer solves per step.
+PEER_SCOPE = {"daqp": "P_d + P_r + P_N", "osqp-codegen": "P_d + P_r + P_N",
+              "cvxpygen": "P_N"}
 
-    The two are timed in alternation, ``rounds`` times, and the median ratio is reported:
-    this machine's speed drifts by up to 1.7x within a minute, so one ratio of two timings
-    taken a minute apart would measure the drift.
-    """
-    ratios = []
+
+def step_multiply_adds(folder: Path, modules: dict) -> int | None:
+    """The multiply-adds of a DAQP step at the bench's median iteration counts (None for
+    another backend): per QP block of n variables, m rows and n_θ parameters, its LDP's
+    bounds (m n_θ), v(θ) (n n_θ), R⁻¹ (n(n+1)/2) and one scan of M w per iteration (m n);
+    the estimate (4b), the control law (12) and the observer update (4a)."""
+    info = codegen_info(folder)
+    if "ldp_blocks" not in info:
+        return None
+    art = load_artifact(folder)
+    iters = {"p_d": modules["observer"]["iters_p50"], "p_r": modules["reference"]["iters_p50"],
+             "p_n": modules["controller"]["iters_p50"]}
+    per_qp = {q: sum(b["qp"] == q for b in info["ldp_blocks"]) for q in iters}
+    work = art.nd * art.n + art.m * art.n + art.nd * (art.nd + art.n + art.m)
+    for b in info["ldp_blocks"]:
+        n, m, nt = b["n"], b["m"], b["nt"]
+        scans = max(1.0, iters[b["qp"]] / per_qp[b["qp"]])
+        work += m * nt + n * nt + n * (n + 1) // 2 + round(scans * m * n)
+    return int(work)
+
+
+def run_limit(folder: Path, macs: int, repeats: int = 2) -> float:
+    """The p50 time [µs] of the harness's plain loop of ``macs`` multiply-adds."""
+    cmd = [str(folder / "bench"), "-l", str(macs), "-c", "0", "-r", str(repeats)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.split()
+    return float(np.median([float(v) for v in out[1:]]))
+
+
+def timed_rounds(folder: Path, traj_file: Path, programs: dict, data: Path, macs: int | None,
+                 rounds: int = 3) -> dict:
+    """The harness, the limit loop and every C peer in turn, ``rounds`` times: per round the
+    step's p50/p99, the limit's p50 and each peer's p50/p99/max, and its last run."""
+    out = {"step": [], "limit": [], "peers": {name: [] for name in programs}, "last": {}}
     for _ in range(rounds):
-        step = module_stats(run_harness(folder, traj_file, repeats=2))["step"]["p50_us"]
-        internal = np.zeros(len(thetas["p_n"]))
-        for name, qp in qps.items():
-            internal += [_solve_daqp(qp, theta)[1] for theta in thetas[name]]
-        ratios.append(step / (float(np.median(internal)) * 1e6))
-    return {"rounds": ratios, "median": float(np.median(ratios))}
+        step = module_stats(run_harness(folder, traj_file, repeats=2))["step"]
+        out["step"].append((step["p50_us"], step["p99_us"]))
+        if macs:
+            out["limit"].append(run_limit(folder, macs))
+        for name, program in programs.items():
+            res = peers.run_peer(program, data)
+            out["peers"][name].append(tuple(float(np.percentile(res["us"], q))
+                                            for q in (50, 99, 100)))
+            out["last"][name] = res
+    return out
+
+
+def c_peer_rows(qps: dict, thetas: dict, ref: dict, timed: dict, skipped: dict) -> list[dict]:
+    """bench.json's rows of the C peers: median p50/p99/max over the rounds, accuracy on P_N."""
+    rows = []
+    for name, runs in timed["peers"].items():
+        last = timed["last"][name]
+        viol, gap = 0.0, 0.0
+        for k, z in enumerate(last["z_pn"]):
+            if last["solved"][k]:
+                v, g = _accuracy(qps["p_n"], z, thetas["p_n"][k], ref["p_n"][k])
+                viol, gap = max(viol, v), max(gap, g)
+        p50, p99, mx = (float(np.median([r[i] for r in runs])) for i in range(3))
+        rows.append({"solver": name, "qps": PEER_SCOPE[name], "p50_us": p50, "p99_us": p99,
+                     "max_us": mx, "failures": int((~last["solved"]).sum()),
+                     "max_violation": viol, "objective_gap": gap})
+    rows += [{"solver": name, "qps": PEER_SCOPE[name], "skipped": why}
+             for name, why in skipped.items()]
+    return rows
+
+
+def limit_ratio(timed: dict, macs: int | None) -> dict | None:
+    """``step_over_limit``: the step's p50 over the limit loop's, per round, and the median."""
+    if not macs:
+        return None
+    ratios = [step[0] / limit for step, limit in zip(timed["step"], timed["limit"])]
+    return {"multiply_adds": macs, "limit_us": float(np.median(timed["limit"])),
+            "rounds": ratios, "median": float(np.median(ratios))}
 
 
 def machine() -> dict:
@@ -247,8 +275,18 @@ def bench(folder: str | Path, steps: int = 10000, with_peers: bool = False,
               "machine": machine()}
     if with_peers:
         qps = {"p_d": problems.p_d(art), "p_r": problems.p_r(art), "p_n": problems.p_n(art)}
-        result["peers"] = peers(qps, _thetas(traj), modules["step"]["p50_us"])
-        result["step_over_daqp"] = daqp_ratio(folder, traj_file, qps, _thetas(traj))
+        thetas = _thetas(traj)
+        ref = _reference(qps, thetas)
+        data = peers.write_qp_data(out / "qp_data.txt", qps, thetas)
+        programs, skipped = peers.build_peers(art, qps, out / "peers")
+        macs = step_multiply_adds(folder, modules)
+        timed = timed_rounds(folder, traj_file, programs, data, macs)
+        result["c_peers"] = c_peer_rows(qps, thetas, ref, timed, skipped)
+        result["step_rounds"] = [{"p50_us": a, "p99_us": b} for a, b in timed["step"]]
+        ratio = limit_ratio(timed, macs)
+        if ratio:
+            result["step_over_limit"] = ratio
+        result["peers"] = python_peers(qps, thetas, ref)
     result["figures"] = [str(p) for p in write_histograms(rows, result, out, COLUMNS, BUDGET_US)]
     (out / "bench.json").write_text(json.dumps(result, indent=1) + "\n")
     return result

@@ -146,26 +146,55 @@ def _host(result: dict, figure: str | None) -> list[str]:
     if d["backend"] == "osqp" and "polished" in ctrl:
         out += ["", f"P_N ended by the polish on {ctrl['polished']:,} of {d['steps']:,} steps "
                 f"({100 * ctrl['polished'] / d['steps']:.0f} %)."]
-    if d.get("peers"):
-        out += ["", "Peers on the same QPs (the time of P_d + P_r + P_N per step; OSQP from "
-                "Python warm at eps 1e-5, every other solver cold on every QP; accuracy "
-                "against OSQP at 1e-10):", ""]
-        rows = [[p["solver"], fmt_us(p["internal_p50_us"]), fmt_us(p["internal_p99_us"]),
-                 fmt_us(p["wall_p50_us"]), _fmt_g(p["max_violation"]),
-                 _fmt_g(p["objective_gap"], 1), fmt_count(p["failures"]),
-                 "—" if _missing(p.get("ratio_to_step")) else f"{p['ratio_to_step']:.2f}"]
-                for p in d["peers"]]
-        out += _table(["solver", "internal p50", "internal p99", "wall p50 (Python call)",
-                       "max violation", "objective gap", "failures",
-                       "internal p50 / our step p50"], rows)
-    if "step_over_daqp" in d:
-        r = d["step_over_daqp"]
-        out += ["", f"Our step p50 over DAQP's own solve time (`step_over_daqp`, the two timed "
-                f"in alternation): **{r['median']:.2f}×**, the median of "
+    if d.get("c_peers"):
+        out += _c_peers(d)
+    if "step_over_limit" in d:
+        r = d["step_over_limit"]
+        out += ["", f"Our step p50 over a plain loop of its {r['multiply_adds']:,} multiply-adds "
+                f"(`step_over_limit`; the loop {fmt_us(r['limit_us'])} µs, timed in the same "
+                f"rounds): **{r['median']:.2f}×**, the median of "
                 + ", ".join(f"{x:.2f}" for x in r["rounds"]) + "."]
+    if d.get("peers"):
+        out += ["", "Peers called from Python on the same QPs (wall time of the calls for "
+                "P_d + P_r + P_N per step: OSQP warm at eps 1e-5, every other solver cold on "
+                "every QP; accuracy against OSQP at 1e-10):", ""]
+        rows = [[p["solver"], fmt_us(p["wall_p50_us"]), fmt_us(p.get("wall_p99_us")),
+                 _fmt_g(p["max_violation"]), _fmt_g(p["objective_gap"], 1),
+                 fmt_count(p["failures"])] for p in d["peers"]]
+        out += _table(["solver", "wall p50 (Python call)", "wall p99", "max violation",
+                       "objective gap", "failures"], rows)
     if figure:
         out += ["", f"![{d['design']}, {d['backend']}: per-module time histogram]({figure})"]
     return out
+
+
+def _c_peers(d: dict) -> list[str]:
+    """The C peers beside our step, timed in the same rounds (medians over them)."""
+    mods = d["modules"]
+    rounds = d.get("step_rounds") or []
+    ours = [["apc step (this folder)", "P_d + P_r + P_N + observer + eq. (12)",
+             fmt_us(mods["step"]["p50_us"]), fmt_us(mods["step"]["p99_us"]),
+             fmt_us(mods["step"]["max_us"]), fmt_count(mods["step"]["unsolved"]), "—", "—"]]
+    if rounds:
+        ours[0][2:4] = [fmt_us(_median([r["p50_us"] for r in rounds])),
+                        fmt_us(_median([r["p99_us"] for r in rounds]))]
+    rows = [[p["solver"], p["qps"], "skipped: " + p["skipped"], "", "", "", "", ""]
+            if "skipped" in p else
+            [p["solver"], p["qps"], fmt_us(p["p50_us"]), fmt_us(p["p99_us"]),
+             fmt_us(p["max_us"]), fmt_count(p["failures"]), _fmt_g(p["max_violation"]),
+             _fmt_g(p["objective_gap"], 1)] for p in d["c_peers"]]
+    return ["", f"Peers in C on the same QPs and trajectory, each pinned to CPU 0 and timed in "
+            f"{len(rounds) or 1} rounds alternating with our harness (per step, µs; DAQP's "
+            "C API with its own update of each QP, OSQP's generated code with the backend's "
+            "settings but without apc's polish, CVXPYgen's solver of P_N; failures: steps "
+            "not solved; accuracy of P_N against OSQP at 1e-10):", ""] + _table(
+        ["solver", "QPs per step", "p50", "p99", "max", "failures", "max violation",
+         "objective gap"], ours + rows)
+
+
+def _median(values) -> float:
+    v = sorted(values)
+    return 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])
 
 
 def _target(result: dict, figure: str | None) -> list[str]:

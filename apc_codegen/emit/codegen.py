@@ -405,6 +405,9 @@ def write_codegen_info(context: dict, out: Path, **extra) -> Path:
             "backend": context["backend"], "float_type": context["float_type"],
             "target": context["target"], "instances_per_process": INSTANCES[context["backend"]],
             **extra}
+    if "blocks" in context:   # DAQP: the QP blocks' sizes (apc bench counts a step's work)
+        info["ldp_blocks"] = [{"qp": PREFIXES[b["qp_index"]][0], "n": b["n"], "m": b["m"],
+                               "nt": b["nt"]} for b in context["blocks"]]
     path = out / "codegen.json"
     path.write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     return path
