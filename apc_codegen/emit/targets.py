@@ -105,10 +105,11 @@ TARGETS = {
 #: a + b n m per further iteration; the rest of a step (observer, control law) costs about
 #: `rest`. The iteration term is the *worst* one seen, not the median (5.4 n m on the M4F): an
 #: iteration on a large working set also updates its factorization; the drone's lateral block
-#: (14 x 106) took up to 12.4 k instructions per iteration. The caps count each iteration
-#: `margin` times on top (the worst capped steps under QEMU then stay within the budget).
+#: (14 x 106) took up to 12.4 k instructions per iteration on the M4F (float), 9.6 k on the M7
+#: (double). The caps count each iteration `margin` times on top (the worst capped steps
+#: under QEMU then stay within the budget).
 COST = {"cortex-m4f": {"solve": (1500.0, 10.5), "iter": (1000.0, 7.8), "rest": 4000.0},
-        "cortex-m7": {"solve": (1500.0, 10.5), "iter": (1000.0, 7.8), "rest": 4000.0},
+        "cortex-m7": {"solve": (1200.0, 8.5), "iter": (1000.0, 5.8), "rest": 4000.0},
         "margin": 1.25}
 
 
