@@ -50,7 +50,10 @@ def generated(arts, tmp_path_factory):
 
 def test_every_template_is_rendered_with_a_do_not_edit_line(generated, arts):
     folder, art = generated("paper_example", "osqp"), arts["paper_example"]
-    for _, output, _ in TEMPLATES:
+    for _, output, backends in TEMPLATES:
+        if "osqp" not in backends:
+            assert not (folder / output).exists(), output
+            continue
         head = (folder / output).read_text().splitlines()[0]
         assert "Do not edit: generated from templates/" in head, output
         assert art.hash[:16] in head
@@ -201,15 +204,15 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     errors, polished = np.array(errors), np.array(polished)
     assert sc.steps >= 2000 and fallbacks == unsolved
     # DAQP solves every step. OSQP stalls at its 10⁴-iteration cap on a handful of the
-    # lateral channel's hardest vertices (4 of 2400 with the attitude loop in the model, 0
-    # before); each is an (A.1) fallback, within the certified rows.
+    # lateral channel's hardest vertices (active rows of condition 4e4, multipliers from 10 to
+    # 2e5); each is an (A.1) fallback, within the certified rows.
     assert unsolved == 0 if backend == "daqp" else unsolved <= 6, unsolved
     if backend == "daqp":
         assert errors.max() <= 1e-6, errors.max()
     else:
-        # With the attitude loop in the lateral channel (22 variables, 152 rows) OSQP's
-        # chunked polish verifies on about half the steps (98 % on the 2-D channels before).
-        assert polished.mean() >= 0.4, polished.mean()
+        # With the attitude loop in the lateral channel (22 variables, 152 rows) nearly every
+        # step ends exact: on the last step's active set (corrected), or polished after ADMM.
+        assert polished.mean() >= 0.95, polished.mean()
         assert np.median(errors[polished]) <= 1e-6, np.median(errors[polished])
         assert errors.max() <= 5e-2, errors.max()
 
@@ -350,3 +353,58 @@ def test_a_general_polytope_u_scales_the_input_into_u(paper_spec, tmp_path):
             np.testing.assert_array_equal(u_c, unsat)
     k, u, info, _ = rows[JUMP_AT]
     assert info["saturated"] and cut @ u == pytest.approx(art.U.b[-1], abs=1e-12)
+
+
+def test_codegen_without_daqp_sources_names_the_command_that_fetches_them(arts, tmp_path,
+                                                                          monkeypatch, capsys):
+    """Code generation never reaches the registry: with an empty source cache it stops with
+    one line naming the one command that fills the cache (and the exit code of a toolchain
+    failure), before writing any C."""
+    from apc_codegen.cli import main
+    from apc_codegen.emit.sources import FETCH_COMMAND
+    from apc_codegen.errors import EXIT_CODES
+    monkeypatch.setenv("APC_CACHE", str(tmp_path / "empty-cache"))
+    design = tmp_path / "design.json"
+    design.write_text(json.dumps(arts["paper_example"].body))
+    code = main(["codegen", str(design), "--backend", "daqp", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert code == 10 and "source download" in EXIT_CODES[10]
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("apc codegen: error: ") and f"`{FETCH_COMMAND}`" in err
+    assert not (tmp_path / "empty-cache").exists()
+    assert not list((tmp_path / "out").rglob("*.c"))
+
+
+@pytest.mark.parametrize("design", ["paper_example", "drone"])
+def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts, design):
+    """DAQP's LDP of each QP block, its bounds composed as affine maps of θ at codegen (from
+    what DAQP's own setup formed, daqp_render.c), solved as a least-distance problem and mapped
+    back, z = R⁻¹(w - v(θ)), is the QP's minimiser on that block, at parameters of every size;
+    its acceptance margins are the certified rows' back-off in the LDP's units."""
+    from apc_codegen.emit.ldp import compose, daqp_setup, solve_composed
+    from apc_codegen.emit.sources import daqp_sources
+    from apc_codegen.qp.blocks import qp_blocks
+    art = arts[design]
+    opts = CodegenOptions.from_artifact(art, backend="daqp")
+    setups = daqp_setup(generated(design, "daqp") / "daqp_render.c", daqp_sources())
+    qps = {"pd": problems.p_d(art), "pr": problems.p_r(art),
+           "pn": problems.backed_off(problems.p_n(art), opts.backoff)}
+    rng = np.random.default_rng(3)
+    for key, qp in qps.items():
+        delta = problems.backoff_vector(qp, opts.backoff if key == "pn" else 0.0)
+        typical = problems.typical_theta(art, qp)
+        for i, blk in enumerate(qp_blocks(qp)):
+            setup = setups[f"{key}{i}"]
+            ldp = compose(qp, blk, setup, delta, opts.accept_tol)
+            np.testing.assert_allclose(ldp.margin, setup.scaling
+                                       * (delta[blk.rows] + opts.accept_tol), rtol=1e-15)
+            solved = 0
+            for scale in (0.0, 0.5, 1.0, 2.0):
+                theta = scale * typical * rng.uniform(-1, 1, qp.n_theta)
+                z = solve_with_qpsolvers(qp, theta, "daqp", primal_tol=1e-12)
+                if z is None:       # (a parameter outside the QP's feasible range)
+                    continue
+                np.testing.assert_allclose(solve_composed(setup, ldp, theta), z[blk.vars],
+                                           atol=1e-7, err_msg=f"{key}{i} at scale {scale}")
+                solved += 1
+            assert solved >= 3, (key, i)
