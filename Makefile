@@ -24,22 +24,26 @@ demo: setup
 	$(BIN)/python -m firmware_bridge.mock.demo
 	@echo "design report: build/drone/report.md"
 
-# Fly the drone controller against a PX4 SITL that is already running (docs/sitl.md says how to
-# start one; only one PX4 per machine): PX4's offboard link, UDP 14540 on loopback. Writes
-# build/sitl/flight.tlog and beside it flight.steps.npz, flight.summary.json, flight_phase.png,
+# Fly the drone controller against PX4 SITL, which it starts itself (../shared/px4-sitl, or
+# $$APC_PX4_SITL, or the SITL build of a PX4-Autopilot checkout in $$PX4_DIR) and stops by its
+# PID: the mocap rig (RIG=mocap, EKF2 on the poses the bridge forwards) or PX4 SIH's own GPS
+# setup (RIG=gps). Writes build/sitl/flight.tlog and beside it flight.steps.npz,
+# flight.summary.json (per hold, figures on SIH's ground truth too), flight_phase.png,
 # flight_signals.png and flight_timing.png. The C controller is regenerated only when it is
 # older than the design file, the code generator, its templates or the virtualenv ($(DRONE_LIB)).
-#   make sitl MISSION=hover SCALE=0.5 SITL_ARGS="--controller zero-estimate -v"
+#   make sitl MISSION=hover SCALE=0.5 RIG=gps SITL_ARGS="--controller zero-estimate -v"
 MISSION   ?= wind-test
 SCALE     ?= 1
+RIG       ?= mocap
 SITL_ARGS ?=
 DRONE_LIB := generated/drone/libapc.so
 
 sitl: $(DRONE_LIB)
-	$(BIN)/apc bridge --connect udpin:127.0.0.1:14540 --design generated/drone \
-	    --mission $(MISSION) --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
+	$(BIN)/python -m firmware_bridge.px4_sitl fly --rig $(RIG) -- \
+	    --connect udpin:127.0.0.1:14540 --design generated/drone --mission $(MISSION) \
+	    --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
 
-$(DRONE_LIB): designs/drone.toml $(wildcard apc_codegen/*.py apc_codegen/*/*.py templates/*.j2 templates/*/*.j2) $(STAMP)
+$(DRONE_LIB): designs/drone.toml designs/drone.sets.toml $(wildcard apc_codegen/*.py apc_codegen/*/*.py templates/*.j2 templates/*/*.j2) $(STAMP)
 	$(BIN)/apc codegen designs/drone.toml --out generated/drone
 	touch $@
 
@@ -118,9 +122,10 @@ help:
 	@echo "make codegen   generate and build both controllers into generated/"
 	@echo "make bench     time the generated C (host, peers, Cortex-M4F) and the bridge under a"
 	@echo "               flood into build/bench/, write docs/benchmarks.md (about 10 minutes)"
-	@echo "make sitl      fly against a running PX4 SITL (docs/sitl.md) into build/sitl/"
+	@echo "make sitl      start PX4 SITL, fly it, stop it (docs/sitl.md) into build/sitl/"
 	@echo "               MISSION=$(MISSION) (hover, wind-test, bungee-test or a file)"
-	@echo "               SCALE=$(SCALE) (factor on every hold)  SITL_ARGS= (more apc bridge options)"
+	@echo "               SCALE=$(SCALE) (factor on every hold)  RIG=$(RIG) (mocap or gps)"
+	@echo "               SITL_ARGS= (more apc bridge options)"
 	@echo "make clean     remove build/ and the virtualenv"
 
 clean:

@@ -50,6 +50,11 @@ __all__ = ["Px4Sitl", "Px4SitlError", "available", "find_build", "load_params", 
 
 #: Environment variable that overrides the location of the build.
 ENV_VAR = "APC_PX4_SITL"
+#: A user's PX4-Autopilot checkout: its SITL build ``build/px4_sitl_default`` is used (``make
+#: px4_sitl_default`` there first), started the way the shared build's ``run`` starts SIH.
+PX4_DIR_VAR = "PX4_DIR"
+#: The environment PX4's SITL needs to fly its built-in simulator headless.
+SIH_ENV = {"HEADLESS": "1", "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"}
 #: Lock file every start holds (exclusive ``flock``) while its PX4 runs.
 DEFAULT_LOCK = "/tmp/apc-px4-sitl.lock"
 #: What PX4 prints when it can be armed.
@@ -87,7 +92,8 @@ def find_build(root: str | os.PathLike | None = None) -> Path:
     Parameters
     ----------
     root : path-like, optional
-        Explicit folder; else ``$APC_PX4_SITL``; else ``<repo>/../shared/px4-sitl``.
+        Explicit folder; else ``$APC_PX4_SITL``; else ``$PX4_DIR/build/px4_sitl_default`` (a
+        PX4-Autopilot checkout); else ``<repo>/../shared/px4-sitl``.
 
     Returns
     -------
@@ -96,8 +102,11 @@ def find_build(root: str | os.PathLike | None = None) -> Path:
     """
     if root is not None:
         return Path(root)
-    env = os.environ.get(ENV_VAR)
-    return Path(env) if env else _default_build()
+    if os.environ.get(ENV_VAR):
+        return Path(os.environ[ENV_VAR])
+    if os.environ.get(PX4_DIR_VAR):
+        return Path(os.environ[PX4_DIR_VAR]) / "build" / "px4_sitl_default"
+    return _default_build()
 
 
 def available(root: str | os.PathLike | None = None) -> tuple[bool, str]:
@@ -111,14 +120,16 @@ def available(root: str | os.PathLike | None = None) -> tuple[bool, str]:
     Returns
     -------
     ok : bool
-        True if the build folder has an executable ``run`` and ``bin/px4`` and an ``etc/``.
+        True if the build folder has an executable ``bin/px4`` and an ``etc/`` (and, if it
+        has one, an executable ``run``, which is then what starts it).
     reason : str
         Why not (naming ``docs/sitl.md`` and ``APC_PX4_SITL``), or where the build is.
     """
     build = find_build(root)
-    missing = [name for name, ok in (("run", os.access(build / "run", os.X_OK)),
-                                     ("bin/px4", os.access(build / "bin" / "px4", os.X_OK)),
+    missing = [name for name, ok in (("bin/px4", os.access(build / "bin" / "px4", os.X_OK)),
                                      ("etc/", (build / "etc").is_dir())) if not ok]
+    if (build / "run").exists() and not os.access(build / "run", os.X_OK):
+        missing.append("an executable run")
     if not build.is_dir():
         return False, (f"no PX4 SITL build at {build} (set {ENV_VAR} to the folder; "
                        f"see {_DOCS})")
@@ -419,7 +430,11 @@ class Px4Sitl:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PX4_PARAM_")}
         env["PATH"] = f"{self.root_tmp / 'bin'}{os.pathsep}{env.get('PATH', os.defpath)}"
         env.update({f"PX4_PARAM_{k}": v for k, v in self.params.items()})
-        cmd = [str(self.build / "run"), str(self.workdir)]
+        if (self.build / "run").exists():
+            cmd = [str(self.build / "run"), str(self.workdir)]
+        else:                               # a PX4 build tree: what the shared run script does
+            env = {**SIH_ENV, **env}
+            cmd = [str(self.build / "bin" / "px4"), "-d", str(self.build / "etc")]
         setpriv = shutil.which("setpriv")
         if setpriv is not None:
             cmd = [setpriv, "--pdeathsig", "TERM"] + cmd
@@ -457,3 +472,55 @@ def _stop_all() -> None:
     """Stop any instance still running when the interpreter exits."""
     for sitl in list(_RUNNING):
         sitl.stop()
+
+
+# -- make sitl -----------------------------------------------------------------------------------
+
+def fly_main(argv=None) -> int:
+    """``python -m firmware_bridge.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS``: start PX4
+    SITL (the shared build, ``$APC_PX4_SITL`` or ``$PX4_DIR``; the mocap rig's parameters with
+    ``--rig mocap``, PX4 SIH's defaults with ``gps``), fly ``apc bridge`` against it (with
+    ``--mocap sih`` on the rig, ``--truth`` on GPS), stop PX4 by its PID; exits with the
+    bridge's code, or 10 when PX4 cannot be started."""
+    import argparse
+    import sys as _sys
+
+    from apc_codegen.cli import main as apc_main
+    p = argparse.ArgumentParser(prog="python -m firmware_bridge.px4_sitl fly")
+    p.add_argument("--rig", choices=("mocap", "gps"), default="mocap")
+    p.add_argument("--mocap", default="sih", help="the mocap source on the rig (default sih)")
+    p.add_argument("--keep", action="store_true", help="keep PX4's work folder (its ULog)")
+    p.add_argument("bridge", nargs=argparse.REMAINDER, help="-- then apc bridge's arguments")
+    a = p.parse_args(argv)
+    bridge = [x for x in a.bridge if x != "--"]
+    ok, why = available()
+    if not ok:
+        print(f"make sitl: error: {why}", file=_sys.stderr)
+        return 10
+    rig = a.rig == "mocap"
+    sitl = Px4Sitl(params=load_params(MOCAP_RIG_PARAMS) if rig else None, keep=a.keep,
+                   ready_text=STARTED_TEXT if rig else READY_TEXT, lock_timeout_s=10.0)
+    try:
+        sitl.start()
+    except Px4SitlError as exc:
+        print(f"make sitl: error: PX4 SITL did not start: {str(exc).splitlines()[0]}",
+              file=_sys.stderr)
+        return 10
+    try:
+        print(f"make sitl: PX4 SITL (pid {sitl.pid}) from {sitl.build}, "
+              f"{'the mocap rig' if rig else 'GPS'}; its log {sitl.log_path}", flush=True)
+        extra = ["--mocap", a.mocap] if rig else ["--truth"]
+        return apc_main(["bridge", *bridge, *extra])
+    finally:
+        sitl.stop()
+        print(f"make sitl: PX4 SITL (pid {sitl.last_pid}) stopped"
+              + (f"; its work folder {sitl.workdir}" if a.keep else ""))
+
+
+if __name__ == "__main__":
+    import sys as _sys
+    if _sys.argv[1:2] != ["fly"]:
+        print("usage: python -m firmware_bridge.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS",
+              file=_sys.stderr)
+        _sys.exit(2)
+    _sys.exit(fly_main(_sys.argv[2:]))
