@@ -6,8 +6,8 @@ Every message is one line, ``where: what (got X, want Y)``: :func:`describe` bui
 from __future__ import annotations
 
 __all__ = ["ApcError", "DesignFileError", "UsageError", "CertificationError", "NumericalError",
-           "UnsupportedDesignError", "ToolchainError", "EXIT_CODES", "describe",
-           "short_repr"]
+           "UnsupportedDesignError", "ToolchainError", "EXIT_CODES", "BRIDGE_RESULTS",
+           "result_exit_code", "describe", "short_repr"]
 
 
 class ApcError(Exception):
@@ -61,22 +61,45 @@ class ToolchainError(ApcError, OSError):
     exit_code = 10
 
 
-#: Every exit status of every command, bridge included (README, "Exit codes").
+#: Every exit status of every command, bridge included (README, "Exit codes"). The bridge's
+#: results are named in the rows of their codes (:data:`BRIDGE_RESULTS`).
 EXIT_CODES = {
-    0: "success",
+    0: "success (bridge: completed, or stopped by the operator before or after a landing)",
     1: "a result that is not a success: replay did not reproduce the setpoints, a campaign run "
        "left X or U",
     2: "bad input: design file, artifact, flag, path, mission file or log",
     3: "the design does not certify",
     4: "numerical failure or internal error",
-    5: "bridge: landed after a failsafe, autopilot landed, or yielded",
-    6: "bridge: failed or aborted",
-    7: "bridge: vehicle lost (telemetry timed out), or gave up waiting for the autopilot",
+    5: "bridge: landed after a failsafe (landed-after-failsafe), the autopilot landed "
+       "(autopilot-landed), or yielded to someone else (yielded)",
+    6: "bridge: failed (failed: a command refused, two endpoints claiming the vehicle, a phase's "
+       "time limit) or aborted by a second signal (aborted)",
+    7: "bridge: vehicle lost in any phase (vehicle-lost: nothing from it for 5 s), no vehicle "
+       "(no-vehicle: no HEARTBEAT within the connect time), or gave up waiting for the "
+       "autopilot (gave-up: a command never acknowledged, no disarm after AUTO.LAND)",
     8: "campaign, sweep: the Dask cluster cannot be reached",
     9: "the design is well-formed but of a kind apc does not build",
     10: "a tool failed or is missing: compiler, make, QEMU, a source download",
     130: "interrupted (Ctrl-C)",
 }
+
+#: The bridge's results (``Supervisor.result`` before any ``": why"``) and their exit codes;
+#: each result is named in its code's row of :data:`EXIT_CODES` (one cause, one code, in every
+#: phase of a flight).
+BRIDGE_RESULTS = {"completed": 0, "stopped": 0, "landed-after-failsafe": 5,
+                  "autopilot-landed": 5, "yielded": 5, "failed": 6, "aborted": 6,
+                  "vehicle-lost": 7, "no-vehicle": 7, "gave-up": 7}
+
+
+def result_exit_code(result: str) -> int:
+    """The exit code of a bridge result, ``"name"`` or ``"name: why"`` (:data:`BRIDGE_RESULTS`).
+
+    Raises
+    ------
+    KeyError
+        For a result the table does not have (a bug of the bridge, not of its input).
+    """
+    return BRIDGE_RESULTS[str(result).split(":")[0]]
 
 
 def short_repr(value, limit: int = 60) -> str:

@@ -71,7 +71,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.design.saturation import InputSaturation
-from apc_codegen.errors import ApcError
+from apc_codegen.errors import ApcError, result_exit_code
 from apc_codegen.sim.scenarios import acceleration_disturbance
 from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
@@ -86,7 +86,7 @@ from firmware_bridge.supervisor import TERMINAL, Event, Phase, Supervisor, phase
 from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
 from firmware_bridge.watch import LinkWatch
 
-__all__ = ["Phase", "BridgeConfig", "Bridge", "EXIT_CODES", "add_parsers", "cmd_bridge"]
+__all__ = ["Phase", "BridgeConfig", "Bridge", "add_parsers", "cmd_bridge"]
 
 log = logging.getLogger(__name__)
 
@@ -103,9 +103,6 @@ _FLYING_OFFBOARD = VehicleReport(armed=True, offboard=True)   # what ARMING/REEN
 GROUND_THRUST_RATIO, GROUND_THRUST_S = 0.7, 2.0
 
 
-#: Process exit status per result (README: exit codes).
-EXIT_CODES = {"completed": 0, "stopped": 0, "landed-after-failsafe": 5, "autopilot-landed": 5,
-              "yielded": 5, "failed": 6, "aborted": 6, "vehicle-lost": 7, "gave-up": 7}
 
 
 
@@ -329,7 +326,8 @@ class Bridge:
 
     @property
     def result(self) -> str | None:
-        """The flight's result so far (a key of EXIT_CODES, possibly with ": why")."""
+        """The flight's result so far (a key of ``apc_codegen.errors.BRIDGE_RESULTS``, possibly
+        with ": why")."""
         return self.sup.result
 
     def request_stop(self) -> None:
@@ -978,7 +976,7 @@ def cmd_bridge(args) -> int:
     print(json.dumps(summary, indent=1) if args.json else "", end="\n" if args.json else "")
     if not args.json:
         _print_summary(summary)
-    code = EXIT_CODES.get(summary["result"].split(":")[0], 6)
+    code = result_exit_code(summary["result"])
     if code:
         print(f"apc bridge: {_why(summary)} (exit {code})", file=sys.stderr)
     return code

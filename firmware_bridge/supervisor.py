@@ -85,8 +85,9 @@ class Transition:
     next : Phase, "resume" or None
         The next phase (None: stay; :data:`RESUME`: the interrupted phase).
     result : str, optional
-        The flight's result this transition decides (a key of ``bridge.EXIT_CODES``, possibly
-        followed by ``": why"``); a later transition may still override it until DONE.
+        The flight's result this transition decides (a key of
+        ``apc_codegen.errors.BRIDGE_RESULTS``, possibly followed by ``": why"``); a later
+        transition may still override it until DONE.
     note : str
         What the bridge does, for the failsafe log and the documentation.
     failsafe : bool
@@ -162,7 +163,7 @@ def _rows() -> dict:
         rows[p, E.CONTRADICTION] = _t(P.AUTOPILOT_LAND, _FAILSAFE, "the autopilot lands")
     # time limits
     rows.update({
-        (P.CONNECTING, E.TIMEOUT): _t(P.FAILED, "failed", "exit (no HEARTBEAT)"),
+        (P.CONNECTING, E.TIMEOUT): _t(P.FAILED, "no-vehicle", "exit (no HEARTBEAT)"),
         (P.STREAMING, E.TIMEOUT): _t(P.FAILED, "failed", "exit (pre-arm checks not passed)"),
         (P.OFFBOARD, E.TIMEOUT): _t(P.FAILED, "failed", "exit (OFFBOARD not confirmed)"),
         (P.ARMING, E.TIMEOUT): _t(P.DISARMING, "failed", "disarm and exit (not armed)"),
@@ -190,8 +191,8 @@ def _rows() -> dict:
         if p not in TERMINAL:
             rows[p, E.ABORT] = _t(P.FAILED, "aborted", "exit at once")
             if p is not P.CONNECTING:
-                lost = "failed" if p in _GROUND else "vehicle-lost"
-                rows[p, E.VEHICLE_LOST] = _t(P.FAILED, lost, "exit (its own failsafe acts)")
+                rows[p, E.VEHICLE_LOST] = _t(P.FAILED, "vehicle-lost",
+                                             "exit (its own failsafe acts)")
     return rows
 
 

@@ -125,7 +125,7 @@ def test_one_exit_code_table_for_every_error_class_and_the_readme():
     import re
 
     import apc_codegen.errors as errors
-    from firmware_bridge.bridge import EXIT_CODES as BRIDGE_CODES
+    from apc_codegen.errors import BRIDGE_RESULTS as BRIDGE_CODES
     for name in _modules():
         importlib.import_module(name)
     classes, todo = [], [errors.ApcError]
@@ -139,6 +139,13 @@ def test_one_exit_code_table_for_every_error_class_and_the_readme():
         builtin = [b for b in cls.__mro__[1:] if b.__module__ == "builtins" and b is not object]
         assert builtin and builtin[0] is not Exception, f"{cls.__name__} subclasses no builtin"
     assert set(BRIDGE_CODES.values()) <= set(errors.EXIT_CODES)
+    for result, code in BRIDGE_CODES.items():       # each result named in its code's row
+        if code:
+            assert f"({result}" in errors.EXIT_CODES[code], (result, code)
+    from apc_codegen.cli import build_parser
+    helptext = "".join(build_parser().format_help().split())     # (argparse wraps at "-")
+    for code, text in errors.EXIT_CODES.items():     # `apc --help` prints the same table
+        assert "".join(f"{code} {text}".split()) in helptext, code
     readme = (ROOT / "README.md").read_text()
     table = readme.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
     assert {int(c) for c in re.findall(r"^\| (\d+) \|", table, re.M)} == set(errors.EXIT_CODES)

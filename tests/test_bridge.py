@@ -27,6 +27,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from apc_codegen.errors import result_exit_code
 from firmware_bridge import bridge as bridge_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
@@ -139,8 +140,9 @@ def in_mission(actions: dict, ctx: Ctx):
 
 
 def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=False,
-        controller="c", actions=None, mock=None, name="flight", **config) -> Flight:
-    """One flight of the bridge against the lockstep mock, in this process."""
+        controller="c", actions=None, mock=None, name="flight", hook=None, **config) -> Flight:
+    """One flight of the bridge against the lockstep mock, in this process (``hook(ctx)``
+    makes the bridge's ``on_step`` instead of ``actions``)."""
     log = tmp_path / f"{name}.tlog"
     cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), mission=mission,
                        duration_scale=scale, controller=controller, lockstep=True, log=str(log),
@@ -151,7 +153,7 @@ def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=Fal
                                      **(mock or {})))
     stop = threading.Event()
     ctx = Ctx(bridge, vehicle, Injector().to(vehicle.address), stop)
-    bridge.on_step = in_mission(actions, ctx) if actions else None
+    bridge.on_step = hook(ctx) if hook else in_mission(actions, ctx) if actions else None
     thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
     thread.start()
     try:
@@ -652,6 +654,39 @@ def test_a_lost_vehicle_is_one_line_and_exit_7_from_the_command(generated, tmp_p
     kinds = [e["kind"] for e in summary["failsafes"]]
     assert summary["result"] == "vehicle-lost" and kinds[0] == "state-lost", kinds
     assert kinds[-1] == "vehicle-lost"
+
+
+def silence_in(phase: Phase):
+    """hook: the mock stops serving (a vehicle lost) at the first step of ``phase``."""
+    def hook(ctx: Ctx):
+        def on_step(b: Bridge) -> None:
+            if b.phase is phase:
+                ctx.kill.set()
+        return on_step
+    return hook
+
+
+@pytest.mark.parametrize("phase", [Phase.STREAMING, Phase.OFFBOARD, Phase.ARMING, Phase.TAKEOFF,
+                                   Phase.MISSION, Phase.LANDING], ids=lambda p: p.name)
+def test_a_vehicle_lost_in_any_phase_exits_7(generated, tmp_path, phase):
+    """One cause, one code: the vehicle goes silent in each phase of a real flight, and every
+    flight ends FAILED with ``vehicle-lost`` and exit 7, the table's code for it."""
+    f = fly(generated, tmp_path, hook=silence_in(phase), vehicle_lost_s=1.0)
+    assert phase.name in f.phases()
+    assert f.summary["result"] == "vehicle-lost", f.summary["result"]
+    assert f.events()[-1] == "vehicle-lost"
+    assert result_exit_code(f.summary["result"]) == 7
+    assert f.summary["failsafes"][-1]["phase"] in (phase.name, "HOLD")
+
+
+def test_no_vehicle_at_all_exits_7(generated, tmp_path):
+    """Nobody answers: CONNECTING's time limit ends the flight with ``no-vehicle``, exit 7
+    (the same code as a vehicle lost later; no longer 6)."""
+    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), lockstep=True,
+                       connect_timeout_s=0.5, max_wall_s=30.0)
+    summary = Bridge(cfg).run()
+    assert summary["result"] == "no-vehicle" and result_exit_code(summary["result"]) == 7
+    assert "no HEARTBEAT from system 1 component 1" in summary["failsafes"][-1]["detail"]
 
 
 # -- security -----------------------------------------------------------------------------------

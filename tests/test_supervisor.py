@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from firmware_bridge.bridge import EXIT_CODES, Bridge, BridgeConfig
+from apc_codegen.errors import BRIDGE_RESULTS, EXIT_CODES, result_exit_code
+from firmware_bridge.bridge import Bridge, BridgeConfig
 from firmware_bridge.supervisor import (
     ARMED_PHASES,
     RESUME,
@@ -34,7 +35,7 @@ def test_the_table_covers_every_phase_and_event():
     assert set(TABLE) == set(itertools.product(Phase, Event))
     for (phase, event), row in TABLE.items():
         if row.result is not None:
-            assert row.result in EXIT_CODES, (phase, event, row)
+            assert row.result in BRIDGE_RESULTS, (phase, event, row)
         if phase in TERMINAL:
             assert row.next is None, (phase, event)
 
@@ -69,13 +70,15 @@ def test_signals_land_first_and_abort_second():
             assert stop.next is Phase.DONE and stop.result == "stopped", phase
 
 
-def test_a_lost_vehicle_ends_every_phase_with_a_documented_code():
+def test_a_lost_vehicle_ends_every_phase_with_exit_7():
+    """One cause, one code: nothing from the vehicle (VEHICLE_LOST, or CONNECTING's time limit
+    with no HEARTBEAT at all) ends every phase with exit 7, the code the table gives it."""
     for phase in ACTIVE:
-        row = TABLE[phase, Event.VEHICLE_LOST]
-        if phase is Phase.CONNECTING:
-            continue                                   # (its own TIMEOUT ends it)
+        event = Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST
+        row = TABLE[phase, event]
         assert row.next is Phase.FAILED, phase
-        assert EXIT_CODES[row.result] == (7 if phase in ARMED_PHASES | {Phase.ARMING} else 6)
+        assert result_exit_code(row.result) == 7, (phase, row.result)
+    assert "vehicle lost in any phase" in EXIT_CODES[7] and "no vehicle" in EXIT_CODES[7]
 
 
 def test_a_takeover_is_never_answered_by_open_loop_flight():
@@ -172,3 +175,15 @@ def test_every_event_in_every_phase_is_handled(bridge, phase):
             assert abs(sp.roll) <= limit + 1e-9, (phase, event, sp)
             assert 0.0 <= sp.throttle <= 1.0, (phase, event, sp)
             _start(b, expected, now)                       # again from the entered phase
+
+
+@pytest.mark.parametrize("phase", ACTIVE, ids=lambda p: p.name)
+def test_a_lost_vehicle_exits_7_from_every_phase_of_a_real_bridge(bridge, phase):
+    """The bridge itself, put in each phase and told the vehicle is lost (or, in CONNECTING,
+    that its time limit passed without a HEARTBEAT): FAILED, and the result's exit code is 7."""
+    b = bridge
+    _feed(b, 50.0, altitude=b.hover_altitude)
+    _start(b, phase, 50.0)
+    b._dispatch(Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST, 50.01)
+    assert b.phase is Phase.FAILED, phase
+    assert result_exit_code(b.result) == 7, (phase, b.result)

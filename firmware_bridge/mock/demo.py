@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_bridge.bridge import EXIT_CODES, Bridge, BridgeConfig
+from apc_codegen.errors import result_exit_code
+from firmware_bridge.bridge import Bridge, BridgeConfig
 from firmware_bridge.mock.physics import WIND_LEVELS
 from firmware_bridge.plots import write_flight_plots
 
@@ -106,7 +107,7 @@ def main(argv=None) -> int:
     summary, figures = run_demo(args.design, args.out, args.wind, args.duration_scale,
                                 args.lockstep)
     _print(summary, figures, Path(args.out))
-    return EXIT_CODES.get(summary["result"].split(":")[0], 6)
+    return result_exit_code(summary["result"])
 
 
 if __name__ == "__main__":
