@@ -338,6 +338,8 @@ class Bridge:
     def run(self) -> dict:
         """Fly until DONE or FAILED; returns the summary (records are written if ``log``)."""
         self.sup.timeouts = phase_timeouts(self.config, self.mission.duration)
+        log.info("waiting for the HEARTBEAT of system %d/%d on %s (bound to %s:%d)",
+                 *self.config.autopilot, self.config.connect, *self.address)
         try:
             while self.phase not in TERMINAL:
                 self.clock.wait(self._pump)

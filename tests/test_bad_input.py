@@ -2,6 +2,7 @@
 
 import copy
 import json
+import os
 import re
 import signal
 import struct
@@ -626,3 +627,60 @@ def test_build_failure_is_one_line(tmp_path, capsys, paper_art):
         build(tmp_path / "broken")
     assert "\n" not in str(info.value) and "error: nope" in str(info.value)
     assert "x.c:1" in info.value.detail
+
+
+# -- 7. Ctrl-C reaches every wait ----------------------------------------------------------------
+APC = str(Path(sys.executable).with_name("apc"))
+
+
+def _background(argv, marker: str):
+    """``argv`` started as a job of a non-interactive shell, ``apc ... &`` in a script: such a
+    job inherits SIGINT *ignored*. Returns (the shell, the job's pid) once the job has written
+    ``marker`` on stderr."""
+    script = " ".join(f"'{a}'" for a in argv) + " & echo $!; wait $!"
+    shell = subprocess.Popen(["bash", "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    pid = int(shell.stdout.readline())
+    deadline = time.monotonic() + 60                 # only to stop the test if it never starts
+    while time.monotonic() < deadline:
+        line = shell.stderr.readline()
+        if marker in line or not line:
+            break
+    return shell, pid
+
+
+def _interrupt(shell, pid) -> tuple[int, str, str]:
+    """SIGINT to the job; its exit status (the shell's ``wait``), stdout and stderr. The
+    timeout only stops the test: the job must exit because of the signal."""
+    os.kill(pid, signal.SIGINT)
+    try:
+        out, err = shell.communicate(timeout=30)
+    finally:
+        if shell.poll() is None:
+            os.kill(pid, signal.SIGKILL)
+            shell.kill()
+            shell.communicate()
+    return shell.returncode, out, err
+
+
+def test_sigint_stops_a_mock_started_in_the_background_with_no_bridge():
+    """`apc mock-vehicle & ...; kill -INT $!`: the mock sets its own SIGINT handler (a shell's
+    background job starts with SIGINT ignored) and stops cleanly with no bridge connected."""
+    shell, pid = _background([APC, "mock-vehicle", "--listen", "127.0.0.1:0"], "listening")
+    code, _, err = _interrupt(shell, pid)
+    assert code == 0, err
+    assert "Traceback" not in err
+
+
+def test_sigint_stops_a_bridge_waiting_for_its_first_heartbeat(tmp_path, drone_design):
+    """A bridge with no vehicle, waiting in CONNECTING: SIGINT ends the wait, and the flight
+    is ``stopped`` (exit 0), not the connect time-out 30 s later."""
+    folder = tmp_path / "drone"
+    drone_design.save(folder)
+    shell, pid = _background([APC, "bridge", "--connect", "udpin:127.0.0.1:0", "--design",
+                              folder, "--controller", "python", "--no-plots", "-v"],
+                             "waiting for the HEARTBEAT")
+    code, out, err = _interrupt(shell, pid)
+    assert code == 0, err
+    assert "apc bridge hover: stopped" in out, out
+    assert "Traceback" not in err

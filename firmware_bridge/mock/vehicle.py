@@ -1057,6 +1057,20 @@ def _check_args(args) -> Path | None:
         raise ValueError(str(exc)) from None
 
 
+def _on_signals(handler) -> dict:
+    """Route SIGINT and SIGTERM to ``handler``; returns the handlers they had (none outside
+    the main thread). SIGINT is set explicitly: a shell starts a background job with SIGINT
+    ignored, and Python keeps an ignored SIGINT, so Ctrl-C (or ``kill -INT``) would do nothing.
+    The serving loop checks the stop event at least every 50 ms."""
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, handler)
+        except ValueError:                               # not in the main thread
+            break
+    return previous
+
+
 def cmd_mock_vehicle(args) -> int:
     """``apc mock-vehicle``: run until Ctrl-C / SIGTERM (or ``--duration``); exit status."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -1081,10 +1095,7 @@ def cmd_mock_vehicle(args) -> int:
     def _stop(signum, frame):
         stop.set()
 
-    try:
-        previous = signal.signal(signal.SIGTERM, _stop)
-    except ValueError:                                   # not in the main thread
-        previous = None
+    previous = _on_signals(_stop)
     print(f"mock vehicle: listening on {vehicle.address[0]}:{vehicle.address[1]}, sending to "
           f"{config.target[0]}:{config.target[1]} ({'lockstep' if config.lockstep else 'real time'}"
           f", wind {config.wind}, bungee {'on' if config.bungee else 'off'})", file=sys.stderr)
@@ -1093,8 +1104,8 @@ def cmd_mock_vehicle(args) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         vehicle.close()
         if record is not None:
             try:
