@@ -5,9 +5,11 @@ import json
 import os
 import re
 import signal
+import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -684,3 +686,166 @@ def test_sigint_stops_a_bridge_waiting_for_its_first_heartbeat(tmp_path, drone_d
     assert code == 0, err
     assert "apc bridge hover: stopped" in out, out
     assert "Traceback" not in err
+
+
+# -- 8. two endpoints claiming the vehicle ----------------------------------------------------
+LOOPBACK = "127.0.0.1"
+
+
+def _free_port() -> int:
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind((LOOPBACK, 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    return port
+
+
+def _wait_bound(port: int, deadline: float) -> None:
+    """Until someone (the bridge) has bound ``port``."""
+    while time.monotonic() < deadline:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind((LOOPBACK, port))
+        except OSError:
+            return
+        finally:
+            probe.close()
+        time.sleep(0.02)
+
+
+def _race(port: int, key: bytes | None, seen: dict, stop: threading.Event) -> None:
+    """The attack: 15 HEARTBEATs of system 1/1 at 5 Hz at the bridge's port from another
+    socket, then the real (mocked) vehicle starts and serves until ``stop``."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
+    _wait_bound(port, time.monotonic() + 60)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    attacker.bind((LOOPBACK, 0))
+    seen["attacker"] = attacker.getsockname()
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for _ in range(15):
+        hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                  mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3 << 16,
+                                  mavlink.MAV_STATE_STANDBY)
+        attacker.sendto(hb.pack(mav), (LOOPBACK, port))
+        time.sleep(0.2)
+    vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=(LOOPBACK, port),
+                                     signing_key=key, record_period_s=0.05))
+    seen["vehicle"], seen["vehicle_address"] = vehicle, vehicle.address
+    try:
+        vehicle.serve_forever(stop)
+    finally:
+        vehicle.close()
+        attacker.setblocking(False)
+        seen["sent_to_attacker"] = 0
+        while True:
+            try:
+                attacker.recvfrom(65535)
+            except OSError:
+                break
+            seen["sent_to_attacker"] += 1
+        attacker.close()
+
+
+def _race_flight(folder, capsys, *argv, key=None) -> tuple[int, str, dict]:
+    port, seen, stop = _free_port(), {}, threading.Event()
+    thread = threading.Thread(target=_race, args=(port, key, seen, stop), daemon=True)
+    thread.start()
+    try:
+        code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{port}", "--design", folder,
+                         "--controller", "python", "--no-plots", *argv], capsys)
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    return code, err, seen
+
+
+@pytest.fixture(scope="module")
+def drone_folder(drone_design, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("race") / "drone"
+    drone_design.save(folder)
+    return folder
+
+
+def test_an_attacker_who_speaks_first_cannot_have_the_vehicle_armed(drone_folder, capsys):
+    """The race for the pinned endpoint: an attacker's HEARTBEATs with the vehicle's ids
+    reach the bridge before the vehicle does. The bridge sees two endpoints claim system
+    1/1 before anything is armed and refuses, on one line naming both, with exit 6."""
+    code, err, seen = _race_flight(drone_folder, capsys)
+    lines = [line for line in err.splitlines() if line.startswith("apc bridge:")]
+    assert code == 6, err
+    assert len(lines) == 1 and "two-endpoints" in lines[0], err
+    a_host, a_port = seen["attacker"]
+    v_host, v_port = seen["vehicle_address"]
+    assert f"{a_host}:{a_port}" in lines[0] and f"{v_host}:{v_port}" in lines[0], lines[0]
+    assert "refused" not in lines[0] and "COMMAND_ACK" not in lines[0]
+    assert not seen["vehicle"].trajectory()["armed"].any()          # nothing was armed
+
+
+def test_with_signing_the_attacker_is_dropped_and_the_flight_completes(drone_folder, capsys,
+                                                                       tmp_path):
+    """The same race on a signed link: the attacker's unsigned HEARTBEATs are rejected
+    (``rejected_signature``), the vehicle is pinned, and the mission completes."""
+    key = "c0ffee" * 10 + "0123"
+    code, err, seen = _race_flight(drone_folder, capsys, "--signing-key", key,
+                                   "--duration-scale", "0.1", "--log", tmp_path / "f.tlog",
+                                   key=bytes.fromhex(key))
+    assert code == 0, err
+    summary = json.loads((tmp_path / "f.summary.json").read_text())
+    assert summary["result"] == "completed"
+    assert summary["rejected_datagrams"]["rejected_signature"] >= 15
+    assert summary["link"]["unpinned"] == 0 and seen["sent_to_attacker"] == 0
+
+
+# -- 9. cross-references between the fields of a design file -----------------------------------
+DRONE = (DESIGNS / "drone.toml").read_text()
+DRONE_PREDICTED = 'predicted = ["roll", "roll_rate", "roll_cmd_prev"]'
+DRONE_STATES = 'states = ["p_y", "p_z", "v_y", "v_z", "roll", "roll_rate", "roll_cmd_prev"]'
+ALLOWED = "['p_y', 'p_z', 'v_y', 'v_z', 'roll', 'roll_rate', 'roll_cmd_prev']"
+
+
+def drone_edit(old, new, count=-1):
+    assert old in DRONE, old
+    return DRONE.replace(old, new, count)
+
+
+@pytest.mark.parametrize("text, words", [
+    (drone_edit(DRONE_PREDICTED, 'predicted = ["roll", "nosuchstate"]'),
+     f"vehicle.predicted: names no state of the design (got 'nosuchstate', want one of "
+     f"{ALLOWED})"),
+    (drone_edit(DRONE_PREDICTED, 'predicted = ["roll", "roll_rate", "roll"]'),
+     "vehicle.predicted: names repeat"),
+    (drone_edit(DRONE_PREDICTED, 'predicted = ["roll", "roll_rate"]'),
+     "vehicle.predicted: the model row of 'roll' involves the measured state 'roll_cmd_prev'"),
+    (drone_edit(DRONE_STATES, 'states = ["p_y", "p_z", "v_y", "v_z", "roll", "roll_rate"]'),
+     "vehicle.states: expected 7 names, one per row of model.A"),
+    (drone_edit(DRONE_STATES, 'states = ["p_y", "p_z", "v_y", "v_z", "roll", "roll", "x"]'),
+     "vehicle.states: names repeat"),
+    (drone_edit('"roll_cmd_prev"]\ninputs', '"roll_cmd"]\ninputs'),
+     "signals.states: differs from [vehicle] states"),
+    (drone_edit('outputs = ["p_y", "p_z"]', 'outputs = ["p_y"]'),
+     "signals.outputs: expected 2 names"),
+])
+def test_a_cross_reference_between_fields_exits_2_before_any_work(tmp_path, capsys, monkeypatch,
+                                                                  text, words):
+    """A field naming what another field does not have is bad input (exit 2), reported with
+    the field and the names it may use, before any design work (``certify`` is never
+    reached): no longer an internal error after the sets were computed."""
+    import apc_codegen.cli as cli_module
+
+    def no_work(spec):
+        raise AssertionError("the design was worked on before its fields were checked")
+    monkeypatch.setattr(cli_module, "certify", no_work)
+    code, err = design_case(tmp_path, capsys, text)
+    assert code == 2, err
+    assert words in err, err
+
+
+def test_an_artifact_whose_predicted_state_names_nothing_exits_2_for_the_bridge(
+        tmp_path, capsys, drone_design):
+    body = drone_design.to_dict()
+    body["extra"]["vehicle"]["predicted"] = ["nosuchstate"]
+    art = write_artifact(tmp_path / "a", body)
+    code, err = cli(["bridge", "--design", art], capsys)
+    assert code == 2 and "vehicle.predicted: names no state of the design" in err, err

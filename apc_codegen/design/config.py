@@ -442,9 +442,47 @@ def parse_design(data: dict, source: str = "<design>") -> DesignSpec:
         check_codegen_table(spec["extra"]["codegen"], f"{source}: [codegen]")
     if "vehicle" in spec["extra"]:
         check_vehicle_table(spec["extra"]["vehicle"], f"{source}: [vehicle]")
+        _vehicle_states(r, spec["extra"]["vehicle"], n)
     spec["signals"] = _signals(r, {"states": n, "inputs": m, "outputs": p, "disturbances": nd},
                                spec["extra"].get("vehicle", {}).get("states"))
+    if "vehicle" in spec["extra"]:
+        _predicted_states(r, spec["extra"]["vehicle"].get("predicted"),
+                          spec["signals"].states, A)
     return DesignSpec(**spec)
+
+
+def _vehicle_states(r: _Reader, vehicle: dict, n: int) -> None:
+    """``[vehicle] states``, when given: one distinct C identifier per row of ``model.A`` (the
+    names ``[signals] states`` then defaults to and must equal)."""
+    names = vehicle.get("states")
+    if names is None:
+        return
+    if len(names) != n or not all(NAME_PATTERN.fullmatch(v) for v in names):
+        r.fail("vehicle.states", f"expected {n} names, one per row of model.A, each a C "
+               f"identifier (got {short_repr(names)})")
+    if len(set(names)) != n:
+        r.fail("vehicle.states", f"names repeat (got {short_repr(names)})")
+
+
+def _predicted_states(r: _Reader, predicted, states: tuple, A: np.ndarray) -> None:
+    """``[vehicle] predicted``: distinct names of the design's states whose rows of the model
+    involve predicted states only (the bridge runs those rows on the commands it sent)."""
+    if predicted is None:
+        return
+    for name in predicted:
+        if name not in states:
+            r.fail("vehicle.predicted", f"names no state of the design (got {short_repr(name)}, "
+                   f"want one of {list(states)})")
+    if len(set(predicted)) != len(predicted):
+        r.fail("vehicle.predicted", f"names repeat (got {short_repr(predicted)})")
+    rows = [states.index(name) for name in predicted]
+    for i in rows:
+        for j in np.flatnonzero(A[i]):
+            if int(j) not in rows:
+                r.fail("vehicle.predicted", f"the model row of {states[i]!r} involves the "
+                       f"measured state {states[j]!r} (got model.A[{i}][{j}] = {A[i, j]:g}, "
+                       "want predicted states' rows that involve predicted states and inputs "
+                       "only, since the bridge runs them on the commands it sent)")
 
 
 def _signals(r: _Reader, dims: dict, vehicle_states) -> Signals:
