@@ -15,7 +15,9 @@ The handlers compute setpoints; the entry actions (``_ON_ENTRY``) prepare a phas
 
 Phases::
 
-    CONNECTING  wait for the autopilot's HEARTBEAT
+    CONNECTING  wait for the autopilot's HEARTBEAT from a pinned endpoint (:mod:`.link`: 1.5 s
+                of HEARTBEATs from one endpoint; a second endpoint claiming its ids before
+                arming ends the flight, nothing armed)
     STREAMING   idle setpoints (level, thrust 0); MAV_CMD_SET_MESSAGE_INTERVAL for
                 LOCAL_POSITION_NED and ATTITUDE, each ACK checked; wait for the pre-arm bit of
                 SYS_STATUS and >= stream_before_offboard_s of setpoints (PX4 needs > 2 Hz first)
@@ -77,7 +79,7 @@ from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
 from firmware_bridge.controllers import CONTROLLER_KINDS, StepResult, make_controller
 from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
-from firmware_bridge.link import Endpoint, UdpPort
+from firmware_bridge.link import PIN_S, Endpoint, UdpPort
 from firmware_bridge.missions import load_mission
 from firmware_bridge.records import StepLog, TlogWriter, companion_paths, summarize
 from firmware_bridge.shared import parse_signing_key
@@ -160,6 +162,9 @@ class BridgeConfig:
     mode_confirm_s : float
         A mode or arming change is believed when consecutive HEARTBEATs say it over at least
         this long (:mod:`.watch`).
+    pin_confirm_s : float
+        With ``udpin``, the autopilot's endpoint is pinned after its HEARTBEATs span this long
+        with no other endpoint claiming its ids (:class:`.link.EndpointPin`).
     connect_timeout_s, command_timeout_s, takeoff_timeout_s, landing_timeout_s, \
 disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         Phase time limits (:func:`.supervisor.phase_timeouts`): CONNECTING and STREAMING;
@@ -195,6 +200,7 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
     model_gap_steps: int = 15
     vehicle_lost_s: float = 5.0
     mode_confirm_s: float = 0.5
+    pin_confirm_s: float = PIN_S
     connect_timeout_s: float = 30.0
     command_timeout_s: float = 10.0
     takeoff_timeout_s: float = 30.0
@@ -266,6 +272,9 @@ class _Handover:
 _SAME = object()
 """What :meth:`Bridge._next` returns when the event left the phase unchanged."""
 
+_COMMAND_EVENTS = {Status.FAILED: Event.REFUSED, Status.UNANSWERED: Event.NO_ACK}
+"""The supervisor's event of a command that ended without being accepted."""
+
 
 class Bridge:
     """One flight: port, telemetry, clock, controller, supervisor and records.
@@ -293,7 +302,8 @@ class Bridge:
             log.warning("the link to %s is not signed: anyone on that network can send the "
                         "bridge telemetry (pass --signing-key)", endpoint)
         self.port = UdpPort(endpoint, config.system_id, config.component_id,
-                            config.autopilot, config.signing_key, tap=self.tlog)
+                            config.autopilot, config.signing_key, tap=self.tlog,
+                            pin_s=config.pin_confirm_s)
         self.telemetry = Telemetry(config.system_id)
         self.watch = LinkWatch(self.telemetry, config.heartbeat_timeout_s,
                                config.vehicle_lost_s, config.mode_confirm_s)
@@ -312,6 +322,7 @@ class Bridge:
         self._u_s_box = _box(self.art.sets.U_s, self.art.m)
         self._u_saturation = InputSaturation(self.art.U)
         self._last_own_hb, self._wall0, self._clips = -math.inf, time.monotonic(), 0
+        self._contest_told = False
 
     # -- public -------------------------------------------------------------------------------
     @property
@@ -414,8 +425,24 @@ class Bridge:
             yield event, self._detail(event)
             if self.phase in TERMINAL:
                 return
+        yield from self._link_events()
+        if self.phase in TERMINAL:
+            return
         if self.sup.expired(now):
             yield Event.TIMEOUT, f"{self.sup.timeouts[self.phase]:g} s"
+
+    def _link_events(self):
+        """TWO_ENDPOINTS, once, when a second endpoint claimed the autopilot's ids (a port
+        without endpoints has no ``contender``)."""
+        pair = getattr(self.port, "contender", None)
+        if pair is None or self._contest_told:
+            return
+        self._contest_told = True
+        (h1, p1), (h2, p2) = pair
+        system, component = self.config.autopilot
+        yield Event.TWO_ENDPOINTS, (f"system {system}/{component} speaks from {h1}:{p1} and from "
+                                    f"{h2}:{p2} on {self.config.connect}: one is not the "
+                                    "vehicle (sign the link: --signing-key)")
 
     def _detail(self, event: Event) -> str:
         if event is Event.VEHICLE_LOST:
@@ -505,12 +532,12 @@ class Bridge:
 
     def _confirm(self, now: float, command: int, params: tuple, confirmed) -> Event | None:
         """Send ``command`` until accepted, then wait for a fresh HEARTBEAT where
-        ``confirmed()`` holds; CONFIRMED, REFUSED or None (pending)."""
+        ``confirmed()`` holds; CONFIRMED, REFUSED, NO_ACK or None (pending)."""
         s = self.scratch
         if s.await_hb is None:
             status = self.commander.run(command, params, now)
-            if status is Status.FAILED:
-                return Event.REFUSED
+            if status in _COMMAND_EVENTS:
+                return _COMMAND_EVENTS[status]
             if status is Status.ACCEPTED:
                 s.await_hb = self.commander.acked_at
             return None
@@ -570,8 +597,8 @@ class Bridge:
         if s.intervals_done < len(rates):
             msg_id, rate = rates[s.intervals_done]
             status = self.commander.run(_CMD_INTERVAL, (msg_id, 1e6 / rate), now)
-            if status is Status.FAILED:
-                self._dispatch(Event.REFUSED, now, self.commander.last_error)
+            if status in _COMMAND_EVENTS:
+                self._dispatch(_COMMAND_EVENTS[status], now, self.commander.last_error)
             s.intervals_done += status is Status.ACCEPTED
         elif (self.telemetry.prearm_ok
               and now - self.sup.t0 >= self.config.stream_before_offboard_s):
@@ -930,7 +957,8 @@ def _config(args) -> BridgeConfig:
                         max_fallback_steps=args.max_fallback_steps)
 
 
-def _print_summary(s: dict, out=sys.stdout) -> None:
+def _print_summary(s: dict, out=None) -> None:
+    out = out or sys.stdout            # (looked up now: a default would keep the import's)
     p = s["period_ms"]
     out.write(f"apc bridge {s['mission']}: {s['result']}, {s['steps']} steps "
               f"({s['controller_steps']} APC), period p50 {p['p50']:.2f} / p99 {p['p99']:.2f} / "

@@ -3,7 +3,8 @@
 PX4 answers every command with a COMMAND_ACK; ``TEMPORARILY_REJECTED`` (e.g. OFFBOARD before
 the setpoint stream is long enough, a disarm in the air) is worth retrying, the other refusals
 are not. A command without an ACK is re-sent with ``confirmation`` incremented, as the MAVLink
-command protocol asks.
+command protocol asks; one never acknowledged is *unanswered*, which is not a refusal (the
+autopilot said nothing: lost, busy, or not the one listening).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ class Status(enum.Enum):
 
     PENDING = "pending"
     ACCEPTED = "accepted"
-    FAILED = "failed"
+    FAILED = "failed"              # refused by the autopilot
+    UNANSWERED = "unanswered"      # no COMMAND_ACK after every attempt
 
 
 def result_name(result: int) -> str:
@@ -44,6 +46,7 @@ class _InFlight:
     resend_at: float = 0.0
     attempts: int = 0
     confirmation: int = 0
+    first_sent: float = 0.0
 
 
 class Commander:
@@ -80,6 +83,8 @@ class Commander:
         msg = self.port.mav.command_long_encode(self.target[0], self.target[1], cmd.command,
                                                 cmd.confirmation, *p)
         self.port.send(msg)
+        if cmd.attempts == 0:
+            cmd.first_sent = now
         cmd.sent_at, cmd.resend_at, cmd.attempts = now, now + self.ack_timeout, cmd.attempts + 1
 
     def run(self, command: int, params: tuple, now: float) -> Status:
@@ -88,9 +93,9 @@ class Commander:
         Returns
         -------
         Status
-            PENDING until it is accepted, or FAILED (refused, or no ACK after every attempt;
-            :attr:`last_error` says which). :attr:`acked_at` is the arrival number of the last
-            ACK, for :meth:`Telemetry.heartbeat_after`.
+            PENDING until it is accepted, FAILED when refused, UNANSWERED with no ACK after
+            every attempt (:attr:`last_error` says which). :attr:`acked_at` is the arrival
+            number of the last ACK, for :meth:`Telemetry.heartbeat_after`.
         """
         cmd = self._cmd
         if cmd is None or cmd.command != command or cmd.params != tuple(params):
@@ -103,8 +108,9 @@ class Commander:
             return self._on_ack(cmd, ack.msg.result, now)
         if now >= cmd.resend_at:
             if cmd.attempts >= self.max_attempts:
-                return self._fail(cmd, f"{command_name(command)}: no COMMAND_ACK after "
-                                       f"{cmd.attempts} attempts")
+                self._fail(cmd, f"{command_name(command)}: no COMMAND_ACK after "
+                                f"{cmd.attempts} attempts in {now - cmd.first_sent:.1f} s")
+                return Status.UNANSWERED
             cmd.confirmation = min(255, cmd.confirmation + 1)
             self._send(cmd, now)
         return Status.PENDING

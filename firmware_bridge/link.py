@@ -4,12 +4,17 @@
 ``receive``, ``stats`` and ``close`` (:class:`MavlinkPort`) can replace it, as in
 mavlink/c_uart_interface_example. What it guarantees:
 
-- it talks only to the address it is given (``udpout``) or, with ``udpin``, only to the address
-  the configured autopilot (system/component id, and a valid signature when signing is on)
-  first spoke from: that endpoint is *pinned* for the life of the port, and a packet that
+- it talks only to the address it is given (``udpout``) or, with ``udpin``, only to the one
+  address the configured autopilot (system/component id, and a valid signature when signing
+  is on) speaks from: that endpoint is *pinned* for the life of the port once it has sent
+  HEARTBEATs for :data:`PIN_S` (three at PX4's 1 Hz) while no other endpoint claimed those
+  ids (:class:`EndpointPin`; nothing is sent and nothing is returned before). A packet that
   claims the autopilot's ids from any other address or port is dropped (``unpinned``), so a
   spoofed datagram can neither redirect the setpoint stream nor change what the bridge
-  believes about the vehicle (with ``udpout``, only the given address counts);
+  believes about the vehicle (with ``udpout``, only the given address counts). A second
+  endpoint claiming the ids, before or after the pin, is remembered (:attr:`UdpPort.contender`)
+  so that the bridge can refuse to arm: without signing, the pin cannot tell the vehicle from
+  an attacker who spoke first, only that two endpoints claim one vehicle;
 - every datagram is parsed on its own (pymavlink's parser is restarted), so a truncated packet
   cannot swallow the next one, and nothing a datagram holds can raise out of :meth:`receive`;
 - with a signing key it signs what it sends and drops (and counts) unsigned or badly signed
@@ -34,11 +39,19 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.mavlink_io import parse_datagram
 
-__all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH", "frame_problem"]
+__all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH", "frame_problem",
+           "EndpointPin", "PIN_S"]
 
 SIGNING_EPOCH = 1420070400
 """MAVLink 2 signing timestamps count 10 µs from 2015-01-01 00:00 UTC."""
 
+PIN_S = 1.5
+"""Seconds of HEARTBEATs (at most :data:`PIN_GAP_S` apart) from one endpoint before a ``udpin``
+port pins it: three of PX4's 1 Hz HEARTBEATs, more than one packet an attacker must send first
+and a window in which a second endpoint claiming the same ids is seen."""
+PIN_GAP_S = 2.5
+"""A longer pause between the candidate's HEARTBEATs starts its stream anew (the bridge's
+HEARTBEAT time-out)."""
 
 
 @dataclass(frozen=True)
@@ -112,7 +125,8 @@ class LinkStats:
     MAVLink start byte where a packet must begin), ``truncated`` (a packet longer than the
     rest of the datagram), ``unknown_id`` (a message id the dialect does not have, whose CRC
     cannot be checked), ``bad_crc`` (and other parser refusals); ``over_budget`` counts the
-    datagrams dropped unread because the step's receive time was used up.
+    datagrams dropped unread because the step's receive time was used up; ``pinning`` the
+    autopilot's packets dropped while its endpoint was not pinned yet (:class:`EndpointPin`).
     """
 
     datagrams: int = 0
@@ -124,6 +138,7 @@ class LinkStats:
     bad_crc: int = 0
     rejected_signature: int = 0
     foreign: int = 0
+    pinning: int = 0
     unpinned: int = 0
     over_budget: int = 0
     sent: int = 0
@@ -146,7 +161,7 @@ class LinkStats:
 
 
 _CONTENT = ("framing", "truncated", "unknown_id", "bad_crc")
-_REJECTIONS = _CONTENT + ("rejected_signature", "foreign", "unpinned", "over_budget")
+_REJECTIONS = _CONTENT + ("rejected_signature", "foreign", "pinning", "unpinned", "over_budget")
 _V2, _V1 = 0xFD, 0xFE
 _KNOWN_IDS = frozenset(mavlink.mavlink_map)
 _SHED_S = 0.001                  # longest time spent dropping a backlog unread
@@ -176,6 +191,56 @@ def frame_problem(data: bytes) -> str | None:
             return "unknown_id"
         i += size
     return None
+
+
+class EndpointPin:
+    """Which UDP endpoint speaks for the autopilot, and whether another one claims to.
+
+    Parameters
+    ----------
+    peer : tuple, optional
+        An endpoint pinned from the start (``udpout``: the configured address).
+    pin_s, gap_s : float
+        Pin an endpoint once its HEARTBEATs span ``pin_s`` s with no pause over ``gap_s``
+        (:data:`PIN_S`, :data:`PIN_GAP_S`), and no other endpoint claimed the ids before.
+
+    Attributes
+    ----------
+    peer : tuple or None
+        The pinned (host, port).
+    contender : tuple or None
+        ``(first, second)``: the first two endpoints that claimed the autopilot's ids (the
+        first is the pinned one once there is one). Set once, never cleared.
+    """
+
+    def __init__(self, peer: tuple[str, int] | None = None, pin_s: float = PIN_S,
+                 gap_s: float = PIN_GAP_S):
+        self.peer, self.pin_s, self.gap_s = peer, float(pin_s), float(gap_s)
+        self.contender: tuple | None = None
+        self._first: tuple[str, int] | None = peer       # the first endpoint that claimed the ids
+        self._stream: tuple[float, float] | None = None  # its HEARTBEATs: (first, newest) time
+
+    def check(self, msg, source: tuple[str, int], now: float) -> str | None:
+        """None to accept a valid packet carrying the autopilot's ids from ``source`` at
+        monotonic time ``now``, else the rejection reason (``pinning`` or ``unpinned``)."""
+        if self._first is None:
+            self._first = source
+        if source != self._first:
+            if self.contender is None:
+                self.contender = (self._first, source)
+            return "unpinned"
+        if self.peer is not None:
+            return None
+        if msg.get_type() != "HEARTBEAT":
+            return "pinning"
+        first, last = self._stream or (now, now)
+        if now - last > self.gap_s:
+            first = now
+        self._stream = (first, now)
+        if now - first < self.pin_s or self.contender is not None:
+            return "pinning"
+        self.peer = source
+        return None
 
 
 class MavlinkPort(Protocol):
@@ -222,11 +287,14 @@ class UdpPort:
         Signing link id of this port.
     tap : callable, optional
         Called with the raw bytes of every valid packet received and every packet sent.
+    pin_s : float
+        HEARTBEATs needed before a ``udpin`` port pins the autopilot's endpoint (:data:`PIN_S`).
     """
 
     def __init__(self, endpoint: Endpoint | str, system_id: int = 255, component_id: int = 191,
                  autopilot: tuple[int, int] = (1, 1), signing_key: bytes | None = None,
-                 link_id: int = 0, tap: Callable[[bytes], None] | None = None):
+                 link_id: int = 0, tap: Callable[[bytes], None] | None = None,
+                 pin_s: float = PIN_S):
         self.endpoint = Endpoint.parse(endpoint) if isinstance(endpoint, str) else endpoint
         self._id = _Identity(system_id, component_id, tuple(autopilot), signing_key, link_id, tap)
         self.stats = LinkStats()
@@ -239,6 +307,7 @@ class UdpPort:
             self.sock.bind((self.endpoint.host, 0))
             self.peer = (self.endpoint.host, self.endpoint.port)
         self.sock.setblocking(False)
+        self._pin = EndpointPin(self.peer, pin_s)
         self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         if signing_key is not None:
@@ -257,6 +326,12 @@ class UdpPort:
     def autopilot(self) -> tuple[int, int]:
         """The (system, component) id whose messages are accepted."""
         return self._id.autopilot
+
+    @property
+    def contender(self) -> tuple | None:
+        """``(first, second)`` endpoint that claimed the autopilot's ids, or None while only
+        one did (:class:`EndpointPin`)."""
+        return self._pin.contender
 
     # -- sending ------------------------------------------------------------------------------
     def write(self, buf: bytes) -> None:
@@ -341,12 +416,11 @@ class UdpPort:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._id.autopilot:
             self.stats.reject("foreign")
             return False
-        source = (addr[0], addr[1])
-        if self.peer is None and self.endpoint.mode == "udpin":
-            self.peer = source                      # pinned: the first valid autopilot packet
-        if source != self.peer:
-            self.stats.reject("unpinned")
+        reason = self._pin.check(msg, (addr[0], addr[1]), time.monotonic())
+        if reason is not None:
+            self.stats.reject(reason)
             return False
+        self.peer = self._pin.peer
         if self._id.tap is not None:
             self._id.tap(bytes(msg.get_msgbuf()))
         return True

@@ -51,6 +51,9 @@ class Event(enum.Enum):
     READY = "stream rates acknowledged, pre-arm checks passed, setpoints streamed long enough"
     CONFIRMED = "the phase's command acknowledged and confirmed by a fresh HEARTBEAT"
     REFUSED = "the autopilot refused the phase's command"
+    NO_ACK = "no COMMAND_ACK to the phase's command after every attempt (not a refusal)"
+    TWO_ENDPOINTS = ("a second UDP endpoint sent packets with the autopilot's ids (a spoofer, "
+                     "or another vehicle): refused before arming, dropped once armed")
     ENGAGED = "APC took over: inside X with P_N solved"
     MISSION_END = "the last hold of the mission is over"
     TOUCHED_DOWN = "on the ground and the thrust ramped down"
@@ -135,6 +138,8 @@ def _rows() -> dict:
         (P.AUTOPILOT_LAND, E.REFUSED): _t(None, note="ask again", failsafe=False),
         (P.REENGAGE, E.CONFIRMED): _t(RESUME, note="resume"),
         (P.REENGAGE, E.REFUSED): _t(P.YIELDED, "yielded", "yield to the autopilot"),
+        **_unanswered_rows(),
+        **_two_endpoint_rows(),
         (P.HOLD, E.STATE_BACK): _t(RESUME, note="resume"),
         **{(p, E.STATE_LOST): _t(P.HOLD, note="level hover") for p in
            (P.TAKEOFF, P.MISSION, P.LANDING)},
@@ -193,6 +198,34 @@ def _rows() -> dict:
             if p is not P.CONNECTING:
                 rows[p, E.VEHICLE_LOST] = _t(P.FAILED, "vehicle-lost",
                                              "exit (its own failsafe acts)")
+    return rows
+
+
+def _unanswered_rows() -> dict:
+    """NO_ACK: before arming the bridge gives up (exit 7, the autopilot does not answer);
+    later it asks again where REFUSED does, and yields where REFUSED yields."""
+    P, E = Phase, Event
+    gave_up = "exit (the autopilot does not answer)"
+    return {
+        (P.STREAMING, E.NO_ACK): _t(P.FAILED, "gave-up", gave_up),
+        (P.OFFBOARD, E.NO_ACK): _t(P.FAILED, "gave-up", gave_up),
+        (P.ARMING, E.NO_ACK): _t(P.DISARMING, "gave-up", "disarm and exit (no answer to arming)"),
+        (P.DISARMING, E.NO_ACK): _t(None, note="ask again"),
+        (P.AUTOPILOT_LAND, E.NO_ACK): _t(None, note="ask again"),
+        (P.REENGAGE, E.NO_ACK): _t(P.YIELDED, "yielded", "yield to the autopilot"),
+    }
+
+
+def _two_endpoint_rows() -> dict:
+    """TWO_ENDPOINTS: nothing is armed while two endpoints claim the vehicle; once armed, the
+    pinned endpoint (which answered the whole pre-arm sequence) keeps flying it."""
+    P, E = Phase, Event
+    rows = {(p, E.TWO_ENDPOINTS): _t(P.FAILED, "failed", "exit (nothing armed)")
+            for p in _GROUND}
+    rows[P.ARMING, E.TWO_ENDPOINTS] = _t(P.DISARMING, "failed", "disarm and exit")
+    for p in ARMED_PHASES:
+        rows[p, E.TWO_ENDPOINTS] = _t(None, note="go on with the pinned endpoint (the other "
+                                      "is dropped: unpinned)")
     return rows
 
 

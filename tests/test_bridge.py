@@ -689,6 +689,26 @@ def test_no_vehicle_at_all_exits_7(generated, tmp_path):
     assert "no HEARTBEAT from system 1 component 1" in summary["failsafes"][-1]["detail"]
 
 
+def mute_acks(ctx: Ctx):
+    """hook: the mock executes commands but never sends a COMMAND_ACK."""
+    ctx.vehicle._ack = lambda *args: None
+    return None
+
+
+def test_a_command_never_acknowledged_is_not_called_a_refusal(generated, tmp_path):
+    """A vehicle that streams telemetry but acknowledges nothing: the stream-rate command goes
+    unanswered after every attempt, and the bridge gives up (``gave-up``, exit 7, the table's
+    code for an autopilot that does not answer), saying so, not that something was refused."""
+    f = fly(generated, tmp_path, hook=mute_acks)
+    assert f.summary["result"] == "gave-up" and result_exit_code(f.summary["result"]) == 7
+    last = f.summary["failsafes"][-1]
+    assert (last["kind"], last["phase"]) == ("no-ack", "STREAMING")
+    assert "no COMMAND_ACK after 10 attempts" in last["detail"]
+    why = bridge_cli._why(f.summary)
+    assert "refused" not in why and "does not answer" in why, why
+    assert not f.traj["armed"].any()
+
+
 # -- security -----------------------------------------------------------------------------------
 
 def test_spoofed_packets_from_another_system_are_ignored(generated, tmp_path):
@@ -710,9 +730,10 @@ def test_spoofed_packets_from_another_system_are_ignored(generated, tmp_path):
 
 
 def test_a_spoofer_with_the_autopilots_ids_on_another_port_is_ignored(generated, tmp_path):
-    """Issue 12's attack: HEARTBEATs from system 1/1 on another UDP port saying AUTO.LAND and
-    armed, then disarmed, and false positions. The bridge pinned the mock's endpoint at the
-    first valid packet: it neither yields nor exits, and sends nothing to the spoofer."""
+    """HEARTBEATs from system 1/1 on another UDP port, once the vehicle is armed, saying
+    AUTO.LAND and armed, then disarmed, and false positions. The bridge pinned the mock's
+    endpoint before arming: it records the second endpoint, neither yields nor exits, and
+    sends nothing to the spoofer."""
     spoofer = Injector(system=1, component=1)
     land = 4 << 16 | 6 << 24
     armed = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -729,7 +750,9 @@ def test_a_spoofer_with_the_autopilots_ids_on_another_port_is_ignored(generated,
     with pytest.raises(BlockingIOError):
         spoofer.sock.recvfrom(65535)                      # nothing was sent to the spoofer
     spoofer.close()
-    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["result"] == "completed"
+    assert f.events() == ["two-endpoints"]               # told, once; flown on the pinned one
+    assert f.summary["failsafes"][0]["phase"] == "MISSION"
     assert f.summary["link"]["unpinned"] >= 2 * 40
     assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
     assert landed_and_disarmed(f)
@@ -950,3 +973,40 @@ def test_bungee_test_holds_at_the_limit_then_tracks(generated, tmp_path_factory)
     pull = env["rows"][0]
     assert a_max > 1.5 and pull["row"] == "d_v_z <= 0.05", env["rows"]
     assert pull["outside"] > env["steps"] / 3 and pull["scale_max"] >= 0.95 * a_max / 1.5
+
+
+# -- the endpoint pin -------------------------------------------------------------------------
+
+def _hb(source: int = 1):
+    mav = mavlink.MAVLink(None, srcSystem=source, srcComponent=1)
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+
+
+def test_one_packet_does_not_pin_an_endpoint_a_heartbeat_stream_does():
+    from firmware_bridge.link import PIN_S, EndpointPin
+    pin, a = EndpointPin(), ("127.0.0.1", 5000)
+    pos = mavlink.MAVLink_local_position_ned_message(0, 0, 0, 0, 0, 0, 0)
+    assert pin.check(_hb(), a, 0.0) == "pinning" and pin.peer is None
+    assert pin.check(pos, a, 0.5) == "pinning"                    # only HEARTBEATs count
+    assert pin.check(_hb(), a, 1.0) == "pinning"
+    assert pin.check(_hb(), a, PIN_S) is None and pin.peer == a   # the stream spans PIN_S
+    assert pin.check(pos, a, PIN_S + 0.1) is None and pin.contender is None
+
+
+def test_a_gap_in_the_heartbeats_restarts_the_pin_and_a_second_endpoint_blocks_it():
+    from firmware_bridge.link import PIN_GAP_S, PIN_S, EndpointPin
+    pin, a, b = EndpointPin(), ("127.0.0.1", 5000), ("127.0.0.1", 5001)
+    pin.check(_hb(), a, 0.0)
+    assert pin.check(_hb(), a, PIN_GAP_S + 0.1) == "pinning"     # started anew
+    assert pin.check(_hb(), b, PIN_GAP_S + 0.2) == "unpinned"    # a second claimant
+    assert pin.contender == (a, b)
+    assert pin.check(_hb(), a, 10 * PIN_S) == "pinning" and pin.peer is None   # never pinned
+
+
+def test_a_pinned_endpoint_stays_and_a_later_claimant_is_recorded():
+    from firmware_bridge.link import EndpointPin
+    a, b, c = ("127.0.0.1", 5000), ("127.0.0.1", 5001), ("127.0.0.1", 5002)
+    pin = EndpointPin(peer=a)                                     # udpout: given
+    assert pin.check(_hb(), a, 0.0) is None
+    assert pin.check(_hb(), b, 0.1) == "unpinned" and pin.check(_hb(), c, 0.2) == "unpinned"
+    assert pin.contender == (a, b) and pin.peer == a

@@ -187,3 +187,21 @@ def test_a_lost_vehicle_exits_7_from_every_phase_of_a_real_bridge(bridge, phase)
     b._dispatch(Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST, 50.01)
     assert b.phase is Phase.FAILED, phase
     assert result_exit_code(b.result) == 7, (phase, b.result)
+
+
+def test_an_unanswered_command_is_never_a_refusal_and_two_endpoints_arm_nothing():
+    """NO_ACK before arming gives up with exit 7 (not the 6 of a refusal), and its action
+    never says "refused"; TWO_ENDPOINTS ends every phase before arming without arming, and is
+    only noted once armed."""
+    for phase in ACTIVE:
+        row = TABLE[phase, Event.NO_ACK]
+        assert "refused" not in row.note, phase
+        if phase in (Phase.STREAMING, Phase.OFFBOARD, Phase.ARMING):
+            assert result_exit_code(row.result) == 7, phase
+        two = TABLE[phase, Event.TWO_ENDPOINTS]
+        if phase in (Phase.CONNECTING, Phase.STREAMING, Phase.OFFBOARD):
+            assert two.next is Phase.FAILED and result_exit_code(two.result) == 6, phase
+        elif phase is Phase.ARMING:
+            assert two.next is Phase.DISARMING, phase
+        else:
+            assert two.next is None and two.failsafe, phase
