@@ -38,6 +38,7 @@ from typing import Callable, Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.mavlink_io import parse_datagram
+from firmware_bridge.shared import bind_udp
 
 __all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH", "frame_problem",
            "EndpointPin", "PIN_S"]
@@ -300,11 +301,12 @@ class UdpPort:
         self.stats = LinkStats()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        where = f"--connect {self.endpoint}"
         if self.endpoint.mode == "udpin":
-            self.sock.bind((self.endpoint.host, self.endpoint.port))
+            bind_udp(self.sock, (self.endpoint.host, self.endpoint.port), where)
             self.peer: tuple[str, int] | None = None
         else:
-            self.sock.bind((self.endpoint.host, 0))
+            bind_udp(self.sock, (self.endpoint.host, 0), where)
             self.peer = (self.endpoint.host, self.endpoint.port)
         self.sock.setblocking(False)
         self._pin = EndpointPin(self.peer, pin_s)

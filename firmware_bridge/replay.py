@@ -63,6 +63,10 @@ class Flight:
         previous one (what the bridge's state filter took in before that step).
     counts : dict
         Messages per type (all systems).
+    damage : dict or None
+        For a tlog that is not all MAVLink records: ``bytes`` of the file that are in no
+        record, ``bad_records`` that fail their CRC (pymavlink's ``BAD_DATA``), the file's
+        ``size`` (None for an intact log or a ULog).
     """
 
     positions: list = field(default_factory=list)
@@ -70,6 +74,7 @@ class Flight:
     setpoints: list = field(default_factory=list)
     arrivals: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)
+    damage: dict | None = None
 
 
 def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
@@ -82,10 +87,13 @@ def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
         raise ValueError(describe(str(path), "not a readable tlog", f"{type(exc).__name__}: "
                                   f"{short_repr(str(exc))}", "a MAVLink telemetry log")) from None
     flight, pos, att, arrived = Flight(), None, None, []
+    read = 0                                   # bytes of the records read (8-byte stamp each)
     try:
         while (msg := _next_message(conn)) is not None:
             kind = msg.get_type()
             flight.counts[kind] = flight.counts.get(kind, 0) + 1
+            if kind != "BAD_DATA":
+                read += 8 + len(msg.get_msgbuf())
             src = (msg.get_srcSystem(), msg.get_srcComponent())
             if src == tuple(autopilot) and kind == "LOCAL_POSITION_NED":
                 pos = msg
@@ -100,7 +108,21 @@ def read_tlog(path: str | Path, autopilot=(1, 1), bridge=(255, 191)) -> Flight:
                 arrived = []
     finally:
         conn.close()
+    flight.damage = _damage(Path(path).stat().st_size, read, flight.counts.get("BAD_DATA", 0))
     return flight
+
+
+def _damage(size: int, read: int, bad: int) -> dict | None:
+    """What of a tlog of ``size`` bytes is not the ``read`` bytes of its records."""
+    if size == read and bad == 0:
+        return None
+    return {"bytes": size - read, "bad_records": bad, "size": size}
+
+
+def damage_text(damage: dict) -> str:
+    """A tlog's damage in words."""
+    return (f"{damage['bytes']} of its {damage['size']} bytes are in no MAVLink record and "
+            f"{damage['bad_records']} record(s) fail their CRC (BAD_DATA)")
 
 
 def _next_message(conn):
@@ -366,7 +388,7 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     ref = np.array([0.0, 0.0]) if reference is None else \
         np.array([reference[0], -(reference[1] - hover)])
     report = {"log": str(log), "controller": kind, "design": ctrl.art.name,
-              "messages": flight.counts,
+              "messages": flight.counts, "damage": flight.damage,
               "open_loop": open_loop(flight, ctrl, smap(), _reference_fn(steps, ref))}
     report["regression"] = None
     if steps is not None:
@@ -472,14 +494,47 @@ def cmd_replay(args) -> int:
     if args.json:
         print(json.dumps(report, indent=1))
     else:
-        ol = report["open_loop"]
-        st = ol["modules_us"]["step"]
-        print(f"apc replay {args.log}: {ol['steps']} open-loop steps of {ol['samples']} samples,"
-              f" {ol['fallback_steps']} fallbacks, step p50 {st['p50']} µs")
-        if report["regression"] is not None:
-            print(f"  regression: {report['regression']}")
+        _print_report(args.log, report)
     reg = report["regression"]
-    return 0 if reg is None or reg.get("reproduced") else 1
+    if reg is None or reg.get("reproduced"):
+        return 0
+    print(f"apc replay: {args.log}: not reproduced: {_why_not(report)}", file=sys.stderr)
+    return 1
+
+
+def _print_report(log, report: dict) -> None:
+    """The human summary of a replay: rounded numbers, one line per part."""
+    ol = report["open_loop"]
+    p50 = ol["modules_us"]["step"]["p50"]
+    step = "no step timed" if p50 is None else f"step p50 {p50:.1f} µs"
+    print(f"apc replay {log}: {ol['steps']} open-loop steps of {ol['samples']} samples, "
+          f"{ol['fallback_steps']} fallbacks, {step}")
+    if report["damage"] is not None:
+        print(f"  log: damaged: {damage_text(report['damage'])}")
+    reg = report["regression"]
+    if reg is None:
+        return
+    if "error" in reg:
+        print(f"  regression: not run: {reg['error']}")
+        return
+    print(f"  regression: {'reproduced' if reg['reproduced'] else 'NOT reproduced'}: "
+          f"{reg['compared_steps']} APC steps compared of {reg['recorded_setpoints']} "
+          f"setpoints, max roll error {reg['max_roll_error']:.3g} rad, max throttle error "
+          f"{reg['max_throttle_error']:.3g} (tolerance {reg['tolerance']:.0e}), max state "
+          f"error {reg['max_state_error']:.3g}, {reg['misaligned']} misaligned")
+
+
+def _why_not(report: dict) -> str:
+    """Why a regression did not reproduce, on one line (the damage of the log first)."""
+    reg = report["regression"]
+    if report["damage"] is not None:
+        return (f"the tlog is damaged: {damage_text(report['damage'])}, so the state the bridge "
+                "saw there is not in the log")
+    if "error" in reg:
+        return reg["error"]
+    return (f"max roll error {reg['max_roll_error']:.3g} rad, max throttle error "
+            f"{reg['max_throttle_error']:.3g} (tolerance {reg['tolerance']:.0e}), "
+            f"{reg['misaligned']} misaligned setpoints")
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,5 @@
-"""What the bridge and the mocked vehicle both need: attitude quaternions, the signing key.
+"""What the bridge and the mocked vehicle both need: attitude quaternions, the signing key, a
+UDP bind that names its address when it fails.
 
 The bridge never imports :mod:`firmware_bridge.mock`; the mock and the bridge share these.
 """
@@ -7,8 +8,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+import socket
 
-__all__ = ["euler_from_quaternion", "quaternion_from_euler", "parse_signing_key"]
+__all__ = ["euler_from_quaternion", "quaternion_from_euler", "parse_signing_key", "bind_udp"]
 
 
 def euler_from_quaternion(q) -> tuple[float, float, float]:
@@ -75,3 +77,21 @@ def parse_signing_key(text: str | bytes | None) -> bytes | None:
         except ValueError:
             pass
     return hashlib.sha256(s.encode("utf-8")).digest()
+
+
+def bind_udp(sock: socket.socket, address: tuple[str, int], where: str) -> None:
+    """Bind ``sock`` to ``address``; an OSError names the flag and the address.
+
+    Raises
+    ------
+    OSError
+        ``where: cannot bind UDP HOST:PORT (got Address already in use, want ...)``.
+    """
+    try:
+        sock.bind(address)
+    except OSError as exc:
+        sock.close()
+        host, port = address
+        why = exc.strerror or type(exc).__name__
+        raise OSError(f"{where}: cannot bind UDP {host}:{port} (got {why}, want a port no "
+                      "other program holds: another bridge, mock or PX4 may have it)") from None

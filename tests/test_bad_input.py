@@ -849,3 +849,86 @@ def test_an_artifact_whose_predicted_state_names_nothing_exits_2_for_the_bridge(
     art = write_artifact(tmp_path / "a", body)
     code, err = cli(["bridge", "--design", art], capsys)
     assert code == 2 and "vehicle.predicted: names no state of the design" in err, err
+
+
+# -- 10. messages that name what they are about -------------------------------------------------
+@pytest.fixture
+def held_port():
+    """A UDP port on loopback that another program holds."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((LOOPBACK, 0))
+    yield sock.getsockname()[1]
+    sock.close()
+
+
+def test_a_bridge_port_in_use_is_named(capsys, drone_folder, held_port):
+    code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{held_port}", "--design",
+                     drone_folder, "--controller", "python"], capsys)
+    assert code == 2 and "[Errno" not in err, err
+    assert (f"--connect udpin:{LOOPBACK}:{held_port}: cannot bind UDP {LOOPBACK}:{held_port} "
+            "(got Address already in use") in err, err
+
+
+def test_a_mock_port_in_use_is_named(capsys, held_port):
+    code, err = cli(["mock-vehicle", "--listen", f"{LOOPBACK}:{held_port}", "--duration", "0.1"],
+                    capsys)
+    assert code == 2 and "[Errno" not in err, err
+    assert f"--listen: cannot bind UDP {LOOPBACK}:{held_port} (got Address already in use" in err
+
+
+@pytest.fixture(scope="module")
+def hover_log(drone_folder, tmp_path_factory) -> Path:
+    """A short hover of the bridge (Python controller) against the lockstep mock: its tlog,
+    with the step log beside it."""
+    from firmware_bridge.bridge import Bridge, BridgeConfig
+    from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
+    log = tmp_path_factory.mktemp("hover") / "hover.tlog"
+    bridge = Bridge(BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(drone_folder),
+                                 controller="python", duration_scale=0.1, lockstep=True,
+                                 log=str(log), max_wall_s=120.0))
+    vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=bridge.address, lockstep=True))
+    stop = threading.Event()
+    thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        assert bridge.run()["result"] == "completed"
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        vehicle.close()
+    return log
+
+
+def _copy_flight(log: Path, folder: Path, garbage: bytes = b"") -> Path:
+    """The flight's tlog (with ``garbage`` in its middle) and step log in ``folder``."""
+    folder.mkdir()
+    data = log.read_bytes()
+    (folder / log.name).write_bytes(data[:len(data) // 2] + garbage + data[len(data) // 2:])
+    steps = log.with_name(log.stem + ".steps.npz")
+    (folder / steps.name).write_bytes(steps.read_bytes())
+    return folder / log.name
+
+
+def test_a_replay_of_a_tlog_with_garbage_inside_names_the_damage(tmp_path, capsys, hover_log,
+                                                                 drone_folder):
+    """20 KB of garbage in the middle of a bridge's tlog: the replay does not reproduce the
+    flight (exit 1) and says why on one line: the log is damaged, by how much."""
+    log = _copy_flight(hover_log, tmp_path / "bad", np.random.default_rng(1).bytes(20000))
+    code, err = cli(["replay", log, "--design", drone_folder], capsys)
+    assert code == 1
+    assert len(err.splitlines()) == 1 and "not reproduced: the tlog is damaged: 20" in err, err
+    assert "are in no MAVLink record" in err and "(BAD_DATA)" in err, err
+    assert main(["replay", str(log), "--design", str(drone_folder), "--json"]) == 1
+    damage = json.loads(capsys.readouterr().out)["damage"]
+    assert damage["bytes"] >= 19000 and damage["bad_records"] >= 1
+
+
+def test_the_human_replay_summary_prints_no_raw_dict_or_unrounded_number(tmp_path, capsys,
+                                                                          hover_log, drone_folder):
+    log = _copy_flight(hover_log, tmp_path / "good")
+    assert main(["replay", str(log), "--design", str(drone_folder)]) == 0
+    out = capsys.readouterr().out
+    assert "{" not in out and "'" not in out, out
+    assert re.search(r"step p50 \d+\.\d µs", out), out
+    assert not re.search(r"\d\.\d{6,}", out), out
+    assert "regression: reproduced: " in out, out

@@ -62,7 +62,7 @@ from firmware_bridge.mock.physics import (
     VehicleParams,
     Wind,
 )
-from firmware_bridge.shared import euler_from_quaternion, parse_signing_key
+from firmware_bridge.shared import bind_udp, euler_from_quaternion, parse_signing_key
 
 __all__ = [
     "Mode",
@@ -335,7 +335,7 @@ class _UdpLink:
 
     def __init__(self, listen, target, reply_to_sender: bool):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(listen)
+        bind_udp(self.sock, listen, "--listen")
         self.sock.setblocking(False)
         self.target = target
         self.reply_to_sender = reply_to_sender
