@@ -13,6 +13,7 @@ Next to ``--log build/flight.tlog`` the bridge writes
 from __future__ import annotations
 
 import json
+import logging
 import struct
 import time
 from pathlib import Path
@@ -23,6 +24,8 @@ from firmware_bridge.controllers import MODULES
 
 __all__ = ["TlogWriter", "StepLog", "columns", "summarize", "disturbance_envelope",
            "flight_path", "companion_paths", "load_steps"]
+
+log = logging.getLogger(__name__)
 
 #: Per-step columns and their widths. ``u`` is the input flown (always in U), ``u_cmd`` the
 #: control law (12) before any saturation; ``saturated`` (it left U), ``input_excess`` (how far,
@@ -60,8 +63,10 @@ class TlogWriter:
     """Append raw packets with their time to a tlog; a failing disk never stops the caller.
 
     A write that raises (a full disk, a removed medium) ends the log: the error is kept in
-    ``error`` and later packets are counted in ``dropped``, and :meth:`close` never raises. The
-    file is flushed every ``flush_s`` seconds, so a killed process loses at most that much.
+    ``error``, a warning goes to the log (stderr) at once, while the flight can still be landed,
+    later packets are counted in ``dropped``, and :meth:`close` never raises. The file is
+    flushed every ``flush_s`` seconds, so a killed process loses at most that much, and a disk
+    that takes no more is found within ``flush_s`` of the first packet it could not take.
 
     Parameters
     ----------
@@ -93,6 +98,8 @@ class TlogWriter:
             self.error = f"{self.path}: {exc.strerror or exc}"
             self.dropped += 1
             self.errors += 1
+            log.warning("the tlog cannot be written any more (%s): the flight goes on "
+                        "unrecorded; land when you can", self.error)
             return
         self.packets += 1
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import math
 import os
 import signal
@@ -558,16 +559,58 @@ def test_a_touchdown_the_altitude_and_land_detector_miss_is_told_by_the_thrust(g
 
 def test_a_tlog_that_cannot_be_written_never_stops_control(generated, tmp_path):
     """The disk fills mid-flight (issue 12, defect 3): the tlog ends, the flight does not."""
+    told = []
+
+    class Told(logging.Handler):
+        def emit(self, record):                    # the step and phase the warning came at
+            told.append((record.getMessage(), bridge.k, bridge.phase, bridge.tlog.errors))
+
     def fill(c: Ctx) -> None:
+        nonlocal bridge
+        bridge = c.bridge
         c.bridge.tlog._f = _FullDisk(ok=200)
-    f = fly(generated, tmp_path, actions={10: fill})
+    bridge, handler = None, Told(logging.WARNING)
+    logging.getLogger("firmware_bridge.records").addHandler(handler)
+    try:
+        f = fly(generated, tmp_path, actions={10: fill})
+    finally:
+        logging.getLogger("firmware_bridge.records").removeHandler(handler)
     assert f.summary["result"] == "completed" and f.events() == []
+    assert len(told) == 1 and "the tlog cannot be written any more" in told[0][0]
+    _, k, phase, errors = told[0]
+    assert phase is Phase.MISSION and errors == 1             # at the first failed write
     tlog = f.summary["tlog"]
     assert "No space left" in tlog["error"] and tlog["dropped"] > 1000
     assert f.summary["log_errors"] >= 1
     assert json.loads(f.log.with_suffix(".summary.json").read_text())["log_errors"] >= 1
     assert f.summary["controller_steps"] > 0.9 * 0.2 * 60 * 30
     assert landed_and_disarmed(f)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full on this machine")
+def test_a_tlog_on_a_full_disk_is_told_on_stderr_while_the_flight_goes_on(generated, tmp_path):
+    """``--log`` on /dev/full (every write fails with ENOSPC): the bridge says so on stderr
+    while it is still flying, not only in the summary at DONE, and the flight completes."""
+    (tmp_path / "full.tlog").symlink_to("/dev/full")
+    proc, vehicle, stop = _bridge_process(generated, tmp_path, "full", wait_airborne=False)
+    try:
+        deadline = time.monotonic() + 60                 # only to stop the test
+        line = ""
+        while time.monotonic() < deadline and "tlog cannot be written" not in line:
+            line = proc.stderr.readline()
+            if not line:
+                break
+        running_when_told = proc.poll() is None
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+        stop.set()
+        vehicle.close()
+    assert "the tlog cannot be written any more" in line and "No space left" in line, err
+    assert running_when_told
+    assert proc.returncode == 0, err
+    summary = json.loads((tmp_path / "full.summary.json").read_text())
+    assert summary["result"] == "completed" and summary["log_errors"] >= 1
 
 
 def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_path):
@@ -595,9 +638,9 @@ def test_stop_request_lands_then_exits(generated, tmp_path):
     assert landed_and_disarmed(f)
 
 
-def _bridge_process(generated, tmp_path, name: str):
-    """``python -m apc_codegen.cli bridge`` against a mock in this process, once airborne:
-    (process, vehicle, the mock's stop event)."""
+def _bridge_process(generated, tmp_path, name: str, wait_airborne: bool = True):
+    """``python -m apc_codegen.cli bridge`` against a mock in this process, once airborne
+    (unless not ``wait_airborne``): (process, vehicle, the mock's stop event)."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind((LOOPBACK, 0))
     port = probe.getsockname()[1]
@@ -613,7 +656,8 @@ def _bridge_process(generated, tmp_path, name: str):
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     end = time.monotonic() + 60
-    while time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0 and proc.poll() is None:
+    while (wait_airborne and time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0
+           and proc.poll() is None):
         time.sleep(0.05)
     return proc, vehicle, stop
 
