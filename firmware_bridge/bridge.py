@@ -34,7 +34,8 @@ Phases::
   failsafe phases:
     HOLD        no fresh state for > stale_periods periods, or a non-finite one: level hover
                 setpoint; resume when the state is back, AUTO.LAND if it persists
-                state_loss_land_s (0.5 s, shorter than PX4's COM_OF_LOSS_T = 1 s)
+                state_loss_land_s (0.5 s, shorter than PX4's COM_OF_LOSS_T = 1 s), or if it
+                is the fourth loss within 10 s (:data:`.supervisor.STATE_LOSS_LIMIT`)
     AUTOPILOT_LAND  the autopilot lands (AUTO.LAND via DO_SET_MODE); wait for its disarm
     REENGAGE    the HEARTBEAT came back after a loss and the vehicle is no longer in OFFBOARD:
                 request OFFBOARD again, then resume
@@ -621,7 +622,7 @@ class Bridge:
 
     # -- flight -------------------------------------------------------------------------------
     def _state_lost(self, now: float, st) -> Setpoint:
-        return self._next(Event.STATE_LOST, now, st, self.state_problem)
+        return self._next(self.sup.state_loss(now), now, st, self.state_problem)
 
     def _hold_setpoint(self, ref, st: VehicleState) -> Setpoint:
         """Position hold towards ``ref`` = (p_y, altitude), p_x held at 0."""

@@ -13,6 +13,12 @@ bridge's own landing while it flies with a state, AUTO.LAND when it has none or 
 control the vehicle, a disarm on the ground); the second (:attr:`Event.ABORT`) ends the bridge
 at once. No wait is unbounded: :func:`phase_timeouts` gives every phase a time limit, and
 :attr:`Event.VEHICLE_LOST` (nothing from the autopilot for ``vehicle_lost_s``) ends any phase.
+
+Repeated state losses: a state that keeps failing (stale, or non-finite from a vehicle that
+keeps sending NaN) is not a healthy vehicle even when each loss is short. The loss that makes
+more than :data:`STATE_LOSS_LIMIT` within :data:`STATE_LOSS_WINDOW_S` is
+:attr:`Event.STATE_UNRELIABLE` instead of STATE_LOST (:meth:`Supervisor.state_loss`): the
+autopilot lands (AUTO.LAND), which needs none of the bridge's state.
 """
 
 from __future__ import annotations
@@ -22,7 +28,13 @@ import math
 from dataclasses import dataclass
 
 __all__ = ["Phase", "Event", "Transition", "TABLE", "RESUME", "phase_timeouts", "Supervisor",
-           "table_markdown", "TERMINAL", "ARMED_PHASES"]
+           "table_markdown", "TERMINAL", "ARMED_PHASES", "STATE_LOSS_LIMIT", "STATE_LOSS_WINDOW_S"]
+
+STATE_LOSS_LIMIT = 3
+"""State losses within :data:`STATE_LOSS_WINDOW_S` that are still answered by HOLD; the next
+one lands (a loss a second at 30 Hz, the worst that still flies a mission, makes 10 in 10 s)."""
+STATE_LOSS_WINDOW_S = 10.0
+"""The window [s] of :data:`STATE_LOSS_LIMIT` (bridge time)."""
 
 
 class Phase(enum.IntEnum):
@@ -59,6 +71,8 @@ class Event(enum.Enum):
     TOUCHED_DOWN = "on the ground and the thrust ramped down"
     STATE_LOST = "no fresh LOCAL_POSITION_NED/ATTITUDE, or a non-finite state"
     STATE_BACK = "a fresh, finite state again"
+    STATE_UNRELIABLE = ("a state loss that makes more than STATE_LOSS_LIMIT within "
+                        "STATE_LOSS_WINDOW_S: the state keeps failing")
     FALLBACK_LIMIT = "more than max_fallback_steps consecutive controller fallbacks"
     MODEL_MISMATCH = "the roll left the design's attitude model for model_gap_steps steps"
     NOT_ENGAGED = "APC could not take over again within takeoff_timeout_s"
@@ -143,6 +157,8 @@ def _rows() -> dict:
         (P.HOLD, E.STATE_BACK): _t(RESUME, note="resume"),
         **{(p, E.STATE_LOST): _t(P.HOLD, note="level hover") for p in
            (P.TAKEOFF, P.MISSION, P.LANDING)},
+        **{(p, E.STATE_UNRELIABLE): _t(P.AUTOPILOT_LAND, _FAILSAFE, "the autopilot lands "
+                                       "(AUTO.LAND): the state keeps failing") for p in _FLOWN},
         **{(P.MISSION, e): land[P.MISSION] for e in
            (E.FALLBACK_LIMIT, E.MODEL_MISMATCH, E.NOT_ENGAGED)},
     }
@@ -272,6 +288,13 @@ class Supervisor:
         self.result: str | None = None
         self.signals = 0                 # requests counted (from a signal handler's thread)
         self._signals_taken = 0
+        self._losses: list[float] = []   # times of the state losses within the window
+
+    def state_loss(self, now: float) -> Event:
+        """The event of a state loss at ``now``: STATE_LOST, or STATE_UNRELIABLE once more
+        than :data:`STATE_LOSS_LIMIT` came within :data:`STATE_LOSS_WINDOW_S`."""
+        self._losses = [t for t in self._losses if now - t < STATE_LOSS_WINDOW_S] + [now]
+        return Event.STATE_UNRELIABLE if len(self._losses) > STATE_LOSS_LIMIT else Event.STATE_LOST
 
     def take_signal(self) -> Event | None:
         """STOP for the first request, ABORT once there were two; each delivered once."""
@@ -307,6 +330,14 @@ def table_markdown() -> str:
              "`firmware_bridge/supervisor.py`; every (phase, event) pair, rows marked *stay* "
              "change nothing.", "", "## Events", ""]
     lines += [f"- **{e.name}**: {e.value}" for e in Event]
+    lines += ["", "## Repeated state losses", "",
+              f"A state lost more than STATE_LOSS_LIMIT = {STATE_LOSS_LIMIT} times within "
+              f"STATE_LOSS_WINDOW_S = {STATE_LOSS_WINDOW_S:g} s (stale, or non-finite from a "
+              "vehicle that keeps sending NaN) is not a healthy vehicle, however short each "
+              f"loss: loss number {STATE_LOSS_LIMIT + 1} within the window is STATE_UNRELIABLE "
+              "instead of STATE_LOST, and the autopilot lands (AUTO.LAND needs none of the "
+              "bridge's state). Fewer losses are each answered by HOLD, and the flight resumes "
+              "when the state is back."]
     for p in Phase:
         lines += ["", f"## {p.name}", "", "| event | next | result | action |",
                   "|---|---|---|---|"]

@@ -413,6 +413,36 @@ def test_non_finite_state_levels_then_resumes(generated, tmp_path):
     assert landed_and_disarmed(f)
 
 
+def _flapping_attitude(seconds: float = 3.4):
+    """action: every other ATTITUDE of the mock (50 a second at its 100 Hz) carries a NaN for
+    ``seconds`` of vehicle time, then all are good again."""
+    def action(c: Ctx) -> None:
+        v, good, n = c.vehicle, c.vehicle._senders[mavlink.MAVLINK_MSG_ID_ATTITUDE], [0]
+        end = v.t + seconds
+
+        def attitude():
+            n[0] += 1
+            if v.t >= end or n[0] % 2:
+                return good()
+            v.mav.attitude_send(v._time_boot_ms(), math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
+        v._senders[mavlink.MAVLINK_MSG_ID_ATTITUDE] = attitude
+    return action
+
+
+def test_a_state_that_keeps_turning_non_finite_lands(generated, tmp_path):
+    """Intermittent NaN (50 non-finite ATTITUDE a second for 3.4 s): each loss alone would be a
+    short HOLD and a resume, but the loss after STATE_LOSS_LIMIT of them within the window is
+    STATE_UNRELIABLE, and the autopilot lands; the mission is not completed."""
+    from firmware_bridge.supervisor import STATE_LOSS_LIMIT
+    f = fly(generated, tmp_path, scale=0.3, actions={60: _flapping_attitude()})
+    events = f.events()
+    assert events[:2 * STATE_LOSS_LIMIT] == ["state-lost", "state-back"] * STATE_LOSS_LIMIT
+    assert events[2 * STATE_LOSS_LIMIT] == "state-unreliable", events
+    assert f.summary["result"] in ("landed-after-failsafe", "autopilot-landed")
+    assert result_exit_code(f.summary["result"]) == 5
+    assert "AUTO_LAND" in set(f.traj["mode"]) and landed_and_disarmed(f)
+
+
 def test_controller_fallback_is_flown_then_lands(generated, tmp_path):
     f = fly(generated, tmp_path, actions={30: lambda c: c.bridge.controller.set_max_iter("p_n", 1)})
     assert f.summary["result"] == "landed-after-failsafe"

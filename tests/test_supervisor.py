@@ -18,10 +18,13 @@ from firmware_bridge.bridge import Bridge, BridgeConfig
 from firmware_bridge.supervisor import (
     ARMED_PHASES,
     RESUME,
+    STATE_LOSS_LIMIT,
+    STATE_LOSS_WINDOW_S,
     TABLE,
     TERMINAL,
     Event,
     Phase,
+    Supervisor,
     phase_timeouts,
     table_markdown,
 )
@@ -205,3 +208,18 @@ def test_an_unanswered_command_is_never_a_refusal_and_two_endpoints_arm_nothing(
             assert two.next is Phase.DISARMING, phase
         else:
             assert two.next is None and two.failsafe, phase
+
+
+def test_repeated_state_losses_escalate_to_a_landing():
+    """Up to STATE_LOSS_LIMIT losses within the window are each a STATE_LOST (HOLD, then
+    resume); the next one is STATE_UNRELIABLE, which hands the landing to the autopilot from
+    every phase the bridge flies; losses spread wider than the window never escalate."""
+    sup = Supervisor({})
+    events = [sup.state_loss(1.0 + 2.0 * i) for i in range(STATE_LOSS_LIMIT + 1)]
+    assert events == [Event.STATE_LOST] * STATE_LOSS_LIMIT + [Event.STATE_UNRELIABLE]
+    sparse = Supervisor({})
+    step = STATE_LOSS_WINDOW_S / STATE_LOSS_LIMIT + 0.01
+    assert {sparse.state_loss(i * step) for i in range(20)} == {Event.STATE_LOST}
+    for phase in (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING):
+        row = TABLE[phase, Event.STATE_UNRELIABLE]
+        assert row.next is Phase.AUTOPILOT_LAND and result_exit_code(row.result) == 5
