@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import threading
 import traceback
 import warnings
 from pathlib import Path
@@ -280,6 +282,35 @@ def _precheck(args) -> None:
         check_out_dir(args.out)
 
 
+#: The commands whose work runs in a worker thread (:func:`_interruptible`): the long LPs of
+#: a design. The flight commands stay in the main thread, where they set their own signals.
+INTERRUPTIBLE = ("design", "sim", "codegen")
+#: Longest wait of the main thread for the worker [s]: Ctrl-C is answered within it.
+INTERRUPT_POLL_S = 0.1
+
+
+def _interruptible(fn, *args):
+    """``fn(*args)`` in a daemon thread while the main thread waits in slices of
+    :data:`INTERRUPT_POLL_S`, so that Ctrl-C (KeyboardInterrupt, which Python raises in the
+    main thread only) is answered at once even during one HiGHS LP of a minute: HiGHS releases
+    the GIL while it solves, the wait wakes, and the process exits 130 without waiting for the
+    LP. What ``fn`` raises is raised here."""
+    out: dict = {}
+
+    def work():
+        try:
+            out["value"] = fn(*args)
+        except BaseException as exc:                  # handed to the main thread
+            out["error"] = exc
+    worker = threading.Thread(target=work, name="apc-work", daemon=True)
+    worker.start()
+    while worker.is_alive():
+        worker.join(INTERRUPT_POLL_S)
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
 def _one_line(text: str) -> str:
     return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
 
@@ -297,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             check_flags(args, sub.choices[args.command])
             _precheck(args)
+            if args.command in INTERRUPTIBLE:
+                return _interruptible(args.func, args)
             return args.func(args)
         except ApcError as exc:
             print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
@@ -325,8 +358,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console_main() -> None:
-    """Entry point of the ``apc`` console script."""
-    sys.exit(main())
+    """Entry point of the ``apc`` console script. Interrupted (130), it ends the process at
+    once: a worker thread may still be inside an LP, and nothing of it is kept."""
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from apc_codegen.design import sets as S
 from apc_codegen.design.artifact import (
@@ -288,8 +289,31 @@ class Design:
 
 
 # ---------------------------------------------------------------------- the offline stage
-def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) -> dict:
-    """All sets of one channel, in its own coordinates."""
+class _Stages:
+    """The stages of a design as one progress bar on a terminal (nothing elsewhere): the bar
+    names the stage under way, e.g. ``S_K channel 2/2``."""
+
+    PER_CHANNEL = 5
+
+    def __init__(self, name: str, channels: int):
+        self.bar = tqdm(total=2 + self.PER_CHANNEL * channels, desc=f"apc design {name}",
+                        unit=" stage", leave=False, disable=None, dynamic_ncols=True)
+        self.started = False
+
+    def __call__(self, what: str) -> None:
+        """The stage ``what`` begins (the previous one is done)."""
+        if self.started:
+            self.bar.update(1)
+        self.started = True
+        self.bar.set_postfix_str(what)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str,
+                  stage=lambda what: None) -> dict:
+    """All sets of one channel, in its own coordinates (``stage(name)`` before each)."""
     x, u, d = list(ch.states), list(ch.inputs), list(ch.dists)
     A, B, Bd = spec.A[np.ix_(x, x)], spec.B[np.ix_(x, u)], spec.Bd[np.ix_(x, d)]
     K, Kb, L = spec.K[np.ix_(u, x)], K_bar[np.ix_(u, x)], spec.L[np.ix_(d, x)]
@@ -297,12 +321,17 @@ def _channel_sets(spec: DesignSpec, K_bar: np.ndarray, ch: Channel, tag: str) ->
     D1, D2 = restrict(spec.D1, ch.dists), restrict(spec.D2, ch.dists)
     f = spec.template_facets
 
+    stage(f"D_L {tag}")
     D_L = S.estimation_error_set(L, Bd, D2, f)
     D_s = S.steady_disturbance_set(D1, D_L.set)
     W_L = S.tube_disturbance_set(Bd, D1, D_L.set)
+    stage(f"S_K {tag}")
     S_K = S.tube_set(A, B, K, W_L, f, spec.tube_template)
+    stage(f"S_K's excess {tag}")
     S_K_excess = excess_max(A + B @ K, W_L, S_K.set)
+    stage(f"X̄, Ū {tag}")
     X_bar, U_bar = S.tightened_sets(X, U, S_K.set, K)
+    stage(f"Θ {tag}")
     Theta, steps = S.invariant_set_for_tracking(A, B, Kb, X_bar, U_bar, spec.lam,
                                                 desc=f"Θ {tag}")
     return {"D_L": D_L, "D_s": D_s, "W_L": W_L, "S_K": S_K, "S_K_excess_max": S_K_excess,
@@ -350,9 +379,17 @@ def _build_design(spec: DesignSpec) -> Design:
     seconds = {}
     gains = compute_gains(spec)
     channels = find_channels(spec, gains.K_bar)
-    n, m, nd = spec.n, spec.m, spec.nd
+    stages = _Stages(spec.name, len(channels))
+    try:
+        return _build_sets(spec, gains, channels, stages, t0, seconds)
+    finally:
+        stages.close()
 
-    per = [_channel_sets(spec, gains.K_bar, ch, f"channel {i + 1}/{len(channels)}")
+
+def _build_sets(spec: DesignSpec, gains: Gains, channels: list, stage, t0: float,
+                seconds: dict) -> Design:
+    n, m, nd = spec.n, spec.m, spec.nd
+    per = [_channel_sets(spec, gains.K_bar, ch, f"channel {i + 1}/{len(channels)}", stage)
            for i, ch in enumerate(channels)]
     seconds["sets"] = time.perf_counter() - t0
 
@@ -374,7 +411,9 @@ def _build_design(spec: DesignSpec) -> Design:
         X_f0=S.terminal_set(Theta, U_s, np.zeros(n), n))
 
     t1 = time.perf_counter()
+    stage("the LP checks of the sets")
     checks = _verify(spec, gains, sets)
+    stage("Assumption 7")
     a7 = S.assumption7(spec.A, spec.B, spec.Bd, sets.X_s, sets.U_s, sets.D_s)
     seconds["checks"] = time.perf_counter() - t1
     seconds["total"] = time.perf_counter() - t0

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
+from tqdm import tqdm
 
 from apc_codegen.design import gains
 from apc_codegen.design.artifact import Artifact
@@ -328,7 +329,8 @@ def unimplied_rows(qp: ParametricQP) -> np.ndarray:
                    for side, bound, bound_inf in ((1, qp.u0[i], qp.u0[i] >= INF / 2),
                                                    (-1, qp.l0[i], qp.l0[i] <= -INF / 2)))
 
-    for i in np.flatnonzero(fixed):
+    for i in tqdm(np.flatnonzero(fixed), desc="P_N's implied rows", unit=" row", leave=False,
+                  disable=None, dynamic_ncols=True):
         keep[i] = not implied(i)
     return np.flatnonzero(keep)
 

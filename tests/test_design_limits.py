@@ -1,0 +1,82 @@
+"""The largest accepted design parameters: `apc design` shows its progress on a terminal and
+stops on Ctrl-C at once, even inside one HiGHS LP of a minute (its work runs in a worker
+thread; HiGHS releases the GIL while it solves).
+
+Each case runs ``apc design`` in a pseudo-terminal (so that the progress bar is drawn, as for
+a user), waits until the bar names a long stage, sends SIGINT and expects exit 130 before that
+stage has ended. The timeouts only stop a test whose process does not end.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pty
+import select
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import DESIGNS, ROOT
+
+APC = str(Path(sys.executable).with_name("apc"))
+DRONE = (DESIGNS / "drone.toml").read_text()
+
+
+def _read(master: int, buf: bytearray, timeout: float) -> None:
+    ready, _, _ = select.select([master], [], [], timeout)
+    if ready:
+        try:
+            buf += os.read(master, 65536)
+        except OSError:                       # the child closed the terminal
+            pass
+
+
+def _interrupt_at(design: Path, stage: str, later: str) -> tuple[int, str]:
+    """``apc design DESIGN`` on a terminal; SIGINT once the progress names ``stage``. Returns
+    the exit status and what the terminal showed; ``later`` (the next stage) must not show."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 160, 0, 0))
+    proc = subprocess.Popen([APC, "design", str(design)], cwd=ROOT, stdin=slave, stdout=slave,
+                            stderr=slave, close_fds=True)
+    os.close(slave)
+    buf = bytearray()
+    try:
+        deadline = time.monotonic() + 300               # only to stop a test that hangs
+        while stage.encode() not in buf and proc.poll() is None and time.monotonic() < deadline:
+            _read(master, buf, 0.2)
+        assert stage.encode() in buf, bytes(buf[-400:])
+        _read(master, buf, 2.0)                          # well inside the stage's LP
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=20)
+        _read(master, buf, 0.5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+    shown = buf.decode(errors="replace")
+    assert later not in shown, "the stage ended before the interrupt"
+    return code, shown
+
+
+@pytest.mark.parametrize("old, new, stage, later", [
+    ("template_facets = 24", "template_facets = 256", "S_K channel 1/2",
+     "S_K's excess channel 1/2"),
+    ("\nN = 3\n", "\nN = 200\n", "P_N's implied rows", "verified:"),
+], ids=["template_facets-256", "N-200"])
+def test_the_largest_accepted_design_shows_progress_and_stops_on_ctrl_c(tmp_path, old, new,
+                                                                          stage, later):
+    assert old in DRONE
+    design = tmp_path / "drone.toml"
+    design.write_text(DRONE.replace(old, new))
+    code, shown = _interrupt_at(design, stage, later)
+    assert code == 130, shown[-400:]
+    assert "apc design: interrupted" in shown
+    assert "apc design drone:" in shown and "stage" in shown          # the progress bar
