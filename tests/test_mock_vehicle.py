@@ -299,7 +299,7 @@ def test_heartbeat_uses_px4_encoding(fly):
     assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    assert hb.custom_mode == 3 << 16 == Mode.POSCTL.custom_mode          # POSCTL at boot
+    assert hb.custom_mode == Mode.AUTO_LOITER.custom_mode    # HOLD at boot, as PX4 SIH
     assert hb.system_status == mavlink.MAV_STATE_STANDBY
     assert Mode.AUTO_LOITER.custom_mode == 4 << 16 | 3 << 24
     assert Mode.AUTO_LAND.custom_mode == 4 << 16 | 6 << 24
@@ -354,14 +354,14 @@ def test_set_message_interval_changes_the_position_rate(fly):
 def test_offboard_needs_a_setpoint_stream_and_arming_needs_prearm(fly):
     vehicle, client = fly(lockstep=True)
     assert client.wait("HEARTBEAT") is not None                            # lockstep announces
-    assert client.command(CMD_SET_MODE, *OFFBOARD).result == TEMP_REJECTED
+    assert client.command(CMD_SET_MODE, *OFFBOARD).result == TEMP_REJECTED  # no setpoint yet
     assert client.command(CMD_ARM, 1).result == TEMP_REJECTED              # prearm not ready
-    for _ in range(15):
+    client.step(0.0)
+    assert client.command(CMD_SET_MODE, *OFFBOARD).result == ACCEPTED      # one, as PX4 SIH
+    assert client.command(CMD_SET_MODE, 1, 4, 3).result == ACCEPTED        # back to HOLD
+    for _ in range(30):
         client.step(0.0)
-    assert client.command(CMD_SET_MODE, *OFFBOARD).result == TEMP_REJECTED  # only 0.5 s
-    for _ in range(16):
-        client.step(0.0)
-    assert client.command(CMD_SET_MODE, *OFFBOARD).result == ACCEPTED      # > 1 s at 30 Hz
+    assert client.command(CMD_SET_MODE, *OFFBOARD).result == ACCEPTED
     assert client.command(CMD_ARM, 1).result == ACCEPTED
     for _ in range(31):                              # past the next 1 Hz heartbeat (t = 2 s)
         client.step(0.0)
@@ -485,7 +485,7 @@ def test_offboard_loss_holds_then_lands_and_disarms(tmp_path):
     assert mavlink.MAV_LANDED_STATE_LANDING in states
     assert states[-1] == mavlink.MAV_LANDED_STATE_ON_GROUND
     assert not snap["armed"] and snap["landed"] and snap["p"][2] == 0.0
-    t_hold = traj["t"][np.argmax(traj["mode"] == "AUTO_LOITER")]
+    t_hold = traj["t"][np.argmax((traj["t"] > t_loss) & (traj["mode"] == "AUTO_LOITER"))]
     t_land = traj["t"][np.argmax(traj["mode"] == "AUTO_LAND")]
     t_disarm = traj["t"][np.argmax((traj["t"] > t_land) & ~traj["armed"])]
     assert t_hold - t_loss == pytest.approx(1.0, abs=0.03)                # COM_OF_LOSS_T
@@ -589,3 +589,32 @@ def test_disturbance_is_applied_in_the_mock():
     expect = Disturbance(Wind("large")).acceleration(ned(1.0, 1.0), 0.0, MASS)
     np.testing.assert_allclose(a, expect)
     assert -a[1] == pytest.approx(0.285, abs=0.003)
+
+
+def test_nan_in_unused_command_parameters_is_accepted_as_by_px4(fly):
+    """MAVSDK fills the parameters a command does not use with NaN, as MAVLink allows; PX4 SIH
+    ACKs such commands ACCEPTED, and so does the mock. A NaN where the command needs a value,
+    or an infinity, is DENIED."""
+    nan, inf = math.nan, math.inf
+    unused = (nan,) * 6
+    denied = mavlink.MAV_RESULT_DENIED
+    lpn, request = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAV_CMD_REQUEST_MESSAGE
+    vehicle, client = fly()
+    assert client.wait("HEARTBEAT") is not None
+    assert client.command(CMD_ARM, 0, *unused).result == ACCEPTED
+    assert client.command(request, mavlink.MAVLINK_MSG_ID_HEARTBEAT, *unused).result == ACCEPTED
+    assert client.command(CMD_INTERVAL, lpn, 20000, *unused[:5]).result == ACCEPTED
+    assert client.command(CMD_ARM, nan).result == denied
+    assert client.command(CMD_INTERVAL, lpn, nan).result == denied
+    assert client.command(CMD_ARM, 0, inf).result == denied
+
+
+def test_home_position_once_ready(fly):
+    """HOME_POSITION at 1 Hz once the pre-arm checks pass (MAVSDK's is_home_position_ok),
+    at PX4 SIH's default location."""
+    from firmware_bridge.mock.vehicle import HOME_LAT_LON_ALT
+    vehicle, client = fly()
+    home = client.wait("HOME_POSITION", timeout=4.0)
+    assert home is not None and vehicle.ready
+    assert (home.latitude, home.longitude) == (round(HOME_LAT_LON_ALT[0] * 1e7),
+                                               round(HOME_LAT_LON_ALT[1] * 1e7))

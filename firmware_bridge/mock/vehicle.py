@@ -5,13 +5,16 @@ The mock is the embedded default peer of the bridge. It binds ``127.0.0.1:14580`
 replies to whoever sends it valid MAVLink. It is system 1, component 1 (AUTOPILOT1), reports
 PX4's custom-mode encoding and behaves like PX4 where the bridge can see it:
 
-- HEARTBEAT, SYS_STATUS (with ``MAV_SYS_STATUS_PREARM_CHECK`` healthy once ready) and
-  EXTENDED_SYS_STATE at 1 Hz, LOCAL_POSITION_NED at 30 Hz, ATTITUDE at 100 Hz; rates change
-  with ``MAV_CMD_SET_MESSAGE_INTERVAL``.
+- HEARTBEAT, SYS_STATUS (with ``MAV_SYS_STATUS_PREARM_CHECK`` healthy once ready),
+  EXTENDED_SYS_STATE and, once ready, HOME_POSITION at 1 Hz, LOCAL_POSITION_NED at 30 Hz,
+  ATTITUDE at 100 Hz; rates change with ``MAV_CMD_SET_MESSAGE_INTERVAL``.
 - A COMMAND_ACK for every COMMAND_LONG / COMMAND_INT addressed to it (PX4's result codes:
   refused transitions are ``TEMPORARILY_REJECTED``, malformed requests ``DENIED``, unknown
-  commands ``UNSUPPORTED``).
-- OFFBOARD needs a stream of SET_ATTITUDE_TARGET at > 2 Hz for the last second; in OFFBOARD
+  commands ``UNSUPPORTED``). A NaN in a parameter the command does not need means "unused"
+  (MAVLink allows it, MAVSDK sends it, PX4 accepts it); a NaN in one it needs, or an infinity
+  anywhere, is ``DENIED`` (:data:`_NEEDED_PARAMS`).
+- OFFBOARD needs a setpoint (SET_ATTITUDE_TARGET) within the last ``offboard_loss_s`` (1 s),
+  as PX4 SIH does (it accepted OFFBOARD right after MAVSDK's first setpoint); in OFFBOARD
   and armed the setpoint's attitude (quaternion) and throttle drive the attitude loop and the
   thrust curve. Offboard loss (no setpoint for 1 s) holds position (AUTO.LOITER), then lands
   (AUTO.LAND, 0.5 m/s) 2 s later and disarms on the ground.
@@ -91,6 +94,9 @@ _ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 _TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 _DENIED = mavlink.MAV_RESULT_DENIED
 _UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+
+#: Home of the mock (HOME_POSITION): PX4 SIH's default location, where it boots.
+HOME_LAT_LON_ALT = (47.397742, 8.545594, 488.0)
 
 _AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
@@ -406,6 +412,7 @@ class MockVehicle:
             _Stream(mavlink.MAVLINK_MSG_ID_HEARTBEAT, status),
             _Stream(mavlink.MAVLINK_MSG_ID_SYS_STATUS, status),
             _Stream(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status),
+            _Stream(mavlink.MAVLINK_MSG_ID_HOME_POSITION, status),
             _Stream(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _interval(cfg.position_rate_hz)),
             _Stream(mavlink.MAVLINK_MSG_ID_ATTITUDE, _interval(cfg.attitude_rate_hz)),
         )}
@@ -413,12 +420,13 @@ class MockVehicle:
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._send_heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._send_sys_status,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._send_extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._send_home_position,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._send_local_position,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._send_attitude,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
         }
         # autopilot state
-        self.mode = Mode.POSCTL
+        self.mode = Mode.AUTO_LOITER                  # PX4 SIH boots in HOLD (AUTO.LOITER)
         self.armed = False
         self.failsafe = False
         self._failsafe_since = 0.0
@@ -431,7 +439,6 @@ class MockVehicle:
         self._sp_att = np.zeros(3)
         self._sp_throttle = 0.0
         self._sp_last: float | None = None
-        self._sp_stream_start = 0.0
         self._sp_wall_last = -math.inf
         # clocks and recording
         self._wall0 = time.monotonic()
@@ -639,10 +646,9 @@ class MockVehicle:
 
     # -- autopilot state machine --------------------------------------------------------------
     def _offboard_signal_ok(self) -> bool:
-        """Setpoints at > 2 Hz (no gap over 0.5 s) for at least the last second."""
-        if self._sp_last is None or self.t - self._sp_last > 0.5 + _EPS:
-            return False
-        return self.t - self._sp_stream_start >= 1.0 - 1e-6
+        """A setpoint within the last ``offboard_loss_s`` (PX4: COM_OF_LOSS_T)."""
+        return (self._sp_last is not None
+                and self.t - self._sp_last <= self.config.offboard_loss_s + _EPS)
 
     def _set_mode(self, mode: Mode, reason: str, failsafe: bool = False) -> None:
         if mode is not self.mode:
@@ -790,8 +796,6 @@ class MockVehicle:
                 self.stats["invalid_setpoints"] += 1
                 return
             throttle = min(1.0, max(0.0, float(msg.thrust)))
-        if self._sp_last is None or self.t - self._sp_last > 0.5 + _EPS:
-            self._sp_stream_start = self.t
         self._sp_att, self._sp_throttle, self._sp_last = att, throttle, self.t
         self._sp_wall_last = time.monotonic()
         self.stats["setpoints"] += 1
@@ -816,9 +820,10 @@ class MockVehicle:
             mavlink.MAV_CMD_NAV_LAND: lambda p: self._cmd_set_mode((1, 4, 6)),
         }
         handler = handlers.get(command)
+        params = _used_params(command, params)
         if handler is None:
             result = _UNSUPPORTED
-        elif not all(math.isfinite(p) for p in params[:4]):
+        elif params is None:
             result = _DENIED
         else:
             result = handler(params)
@@ -924,6 +929,16 @@ class MockVehicle:
         health = sensors | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if self.ready else 0)
         self.mav.sys_status_send(sensors, sensors, health, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
 
+    def _send_home_position(self) -> None:
+        """Where the vehicle booted (PX4 sends it once its position is valid: here, ready)."""
+        if not self.ready:
+            return
+        lat, lon, alt = HOME_LAT_LON_ALT
+        x, y, z = self.config.initial_position
+        self.mav.home_position_send(int(lat * 1e7), int(lon * 1e7), int(alt * 1e3), x, y, z,
+                                    [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                    int(self.t * 1e6))
+
     def _send_extended_sys_state(self) -> None:
         self.mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
 
@@ -942,6 +957,27 @@ class MockVehicle:
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
         self.mav.autopilot_version_send(caps, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+
+
+#: The parameters (0-based) each command needs; the others may be NaN ("unused").
+_NEEDED_PARAMS = {
+    mavlink.MAV_CMD_DO_SET_MODE: (0, 1), mavlink.MAV_CMD_COMPONENT_ARM_DISARM: (0,),
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (0, 1), mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: (0,),
+    mavlink.MAV_CMD_REQUEST_MESSAGE: (0,),
+}
+
+
+def _used_params(command: int, params: tuple) -> tuple | None:
+    """The parameters with each NaN the command does not need read as 0, or None (DENIED)
+    when a needed one is NaN or any one is infinite."""
+    needed = _NEEDED_PARAMS.get(command, ())
+    out = []
+    for i, p in enumerate(params):
+        p = float(p)
+        if math.isinf(p) or (math.isnan(p) and i in needed):
+            return None
+        out.append(0.0 if math.isnan(p) else p)
+    return tuple(out)
 
 
 # -- command line -------------------------------------------------------------------------------
