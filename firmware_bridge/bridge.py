@@ -7,9 +7,11 @@ one SET_ATTITUDE_TARGET and record the step (:mod:`.records`).
 
 Where the flight goes next is decided in one place, the transition table of
 :mod:`.supervisor` ((phase, event) -> next phase, result, action; docs/supervisor.md). The
-events come from the operator (SIGINT/SIGTERM: the first lands, the second aborts), from
-:mod:`.watch` (HEARTBEAT loss, vehicle loss, mode and arming changes believed only when
-consistent), from each phase's time limit, and from the phase handlers below (a command
+events come from the operator (SIGINT/SIGTERM: the first lands, the second aborts; every
+wait of the loop lasts at most one period, or 0.3 s in lockstep, so a signal is acted on at
+the next step, within 0.5 s, in every phase, CONNECTING included), from :mod:`.watch`
+(HEARTBEAT loss, vehicle loss, mode and arming changes believed only when consistent), from
+each phase's time limit, and from the phase handlers below (a command
 confirmed or refused, APC engaged, the mission over, a state lost, a controller failsafe).
 The handlers compute setpoints; the entry actions (``_ON_ENTRY``) prepare a phase.
 

@@ -1,5 +1,6 @@
 """Shared fixtures: each reference design is built once per test session."""
 
+import socket
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,15 @@ from apc_codegen.pipeline import certify
 
 ROOT = Path(__file__).resolve().parents[1]
 DESIGNS = ROOT / "designs"
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port on ``host`` that was free a moment ago (bound, read and released)."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind((host, 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    return port
 
 
 @pytest.fixture(scope="session")

@@ -21,7 +21,7 @@ from apc_codegen.cli import main
 from apc_codegen.design.artifact import content_hash
 from apc_codegen.design.config import NAME_PATTERN, load_design_file
 from apc_codegen.errors import DesignFileError
-from tests.conftest import DESIGNS, ROOT
+from tests.conftest import DESIGNS, ROOT, free_udp_port
 
 PAPER = (DESIGNS / "paper_example.toml").read_text()
 
@@ -692,14 +692,6 @@ def test_sigint_stops_a_bridge_waiting_for_its_first_heartbeat(tmp_path, drone_d
 LOOPBACK = "127.0.0.1"
 
 
-def _free_port() -> int:
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind((LOOPBACK, 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    return port
-
-
 def _wait_bound(port: int, deadline: float) -> None:
     """Until someone (the bridge) has bound ``port``."""
     while time.monotonic() < deadline:
@@ -749,7 +741,7 @@ def _race(port: int, key: bytes | None, seen: dict, stop: threading.Event) -> No
 
 
 def _race_flight(folder, capsys, *argv, key=None) -> tuple[int, str, dict]:
-    port, seen, stop = _free_port(), {}, threading.Event()
+    port, seen, stop = free_udp_port(), {}, threading.Event()
     thread = threading.Thread(target=_race, args=(port, key, seen, stop), daemon=True)
     thread.start()
     try:

@@ -7,12 +7,12 @@ load."""
 
 from __future__ import annotations
 
-import socket
 import threading
 
 import pytest
 
 from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
+from tests.conftest import free_udp_port
 from tests.mavsdk_sequence import PX4_SIH, fly_offboard
 
 LOOPBACK = "127.0.0.1"
@@ -26,17 +26,9 @@ def _mavsdk_or_skip() -> None:
                     "pip install '.[test]' installs mavsdk==4.1.0")
 
 
-def _free_port() -> int:
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind((LOOPBACK, 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    return port
-
-
 def test_mavsdk_flies_the_mock_through_its_offboard_sequence_as_it_flies_px4():
     _mavsdk_or_skip()
-    port = _free_port()
+    port = free_udp_port()
     vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=(LOOPBACK, port)))
     stop = threading.Event()
     thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)

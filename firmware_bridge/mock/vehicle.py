@@ -527,7 +527,8 @@ class MockVehicle:
         Parameters
         ----------
         stop_event : threading.Event, optional
-            Set it from another thread (or a signal handler) to stop.
+            Set it from another thread (or a signal handler) to stop; it is looked at every
+            50 ms at most (each socket wait and each catch-up of the clock is that short).
         duration : float, optional
             Stop after this many wall-clock seconds.
         """
