@@ -891,11 +891,26 @@ def hover_log(drone_folder, tmp_path_factory) -> Path:
     return log
 
 
+def _middle_setpoint(data: bytes) -> int:
+    """Offset of the middle of a SET_ATTITUDE_TARGET packet near the middle of a tlog (records:
+    an 8-byte time, then one MAVLink 2 packet)."""
+    i = 0
+    while i < len(data):
+        size = 12 + data[i + 9] + (13 if data[i + 10] & 0x01 else 0)
+        msg_id = data[i + 15] | data[i + 16] << 8 | data[i + 17] << 16
+        if msg_id == 82 and i > len(data) // 2:
+            return i + 8 + size // 2
+        i += 8 + size
+    raise AssertionError("no SET_ATTITUDE_TARGET in the second half of the log")
+
+
 def _copy_flight(log: Path, folder: Path, garbage: bytes = b"") -> Path:
-    """The flight's tlog (with ``garbage`` in its middle) and step log in ``folder``."""
+    """The flight's tlog (with ``garbage`` inside a setpoint near its middle) and step log in
+    ``folder``."""
     folder.mkdir()
     data = log.read_bytes()
-    (folder / log.name).write_bytes(data[:len(data) // 2] + garbage + data[len(data) // 2:])
+    cut = _middle_setpoint(data)
+    (folder / log.name).write_bytes(data[:cut] + garbage + data[cut:])
     steps = log.with_name(log.stem + ".steps.npz")
     (folder / steps.name).write_bytes(steps.read_bytes())
     return folder / log.name
@@ -903,8 +918,8 @@ def _copy_flight(log: Path, folder: Path, garbage: bytes = b"") -> Path:
 
 def test_a_replay_of_a_tlog_with_garbage_inside_names_the_damage(tmp_path, capsys, hover_log,
                                                                  drone_folder):
-    """20 KB of garbage in the middle of a bridge's tlog: the replay does not reproduce the
-    flight (exit 1) and says why on one line: the log is damaged, by how much."""
+    """20 KB of garbage inside a bridge's tlog (in a setpoint's packet): the replay does not
+    reproduce the flight (exit 1) and says why on one line: the log is damaged, by how much."""
     log = _copy_flight(hover_log, tmp_path / "bad", np.random.default_rng(1).bytes(20000))
     code, err = cli(["replay", log, "--design", drone_folder], capsys)
     assert code == 1
