@@ -836,8 +836,8 @@ def test_a_cross_reference_between_fields_exits_2_before_any_work(tmp_path, caps
 
 def test_an_artifact_whose_predicted_state_names_nothing_exits_2_for_the_bridge(
         tmp_path, capsys, drone_design):
-    body = drone_design.to_dict()
-    body["extra"]["vehicle"]["predicted"] = ["nosuchstate"]
+    body = modified(drone_design.to_dict(),      # (a copy: the design is the session's)
+                    lambda b: b["extra"]["vehicle"].__setitem__("predicted", ["nosuchstate"]))
     art = write_artifact(tmp_path / "a", body)
     code, err = cli(["bridge", "--design", art], capsys)
     assert code == 2 and "vehicle.predicted: names no state of the design" in err, err
