@@ -385,7 +385,7 @@ def test_stale_state_that_persists_makes_the_autopilot_land(generated, tmp_path)
     t_hold = f.steps["t"][f.rows(Phase.HOLD)[0]]
     t_land = f.steps["t"][f.rows(Phase.AUTOPILOT_LAND)[0]]
     assert 0.45 <= t_land - t_hold < 1.0                     # shorter than COM_OF_LOSS_T
-    modes = set(f.traj["mode"])
+    modes = set(f.traj["mode"][f.traj["armed"]])             # (HOLD at boot, unarmed)
     assert "AUTO_LAND" in modes and "AUTO_LOITER" not in modes   # PX4's own failsafe not needed
     assert landed_and_disarmed(f)
 
