@@ -2,11 +2,14 @@
 
 import copy
 import json
+import os
 import re
 import signal
+import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -18,7 +21,7 @@ from apc_codegen.cli import main
 from apc_codegen.design.artifact import content_hash
 from apc_codegen.design.config import NAME_PATTERN, load_design_file
 from apc_codegen.errors import DesignFileError
-from tests.conftest import DESIGNS, ROOT
+from tests.conftest import DESIGNS, ROOT, free_udp_port
 
 PAPER = (DESIGNS / "paper_example.toml").read_text()
 
@@ -626,3 +629,313 @@ def test_build_failure_is_one_line(tmp_path, capsys, paper_art):
         build(tmp_path / "broken")
     assert "\n" not in str(info.value) and "error: nope" in str(info.value)
     assert "x.c:1" in info.value.detail
+
+
+# -- 7. Ctrl-C reaches every wait ----------------------------------------------------------------
+APC = str(Path(sys.executable).with_name("apc"))
+
+
+def _background(argv, marker: str):
+    """``argv`` started as a job of a non-interactive shell, ``apc ... &`` in a script: such a
+    job inherits SIGINT *ignored*. Returns (the shell, the job's pid) once the job has written
+    ``marker`` on stderr."""
+    script = " ".join(f"'{a}'" for a in argv) + " & echo $!; wait $!"
+    shell = subprocess.Popen(["bash", "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    pid = int(shell.stdout.readline())
+    deadline = time.monotonic() + 60                 # only to stop the test if it never starts
+    while time.monotonic() < deadline:
+        line = shell.stderr.readline()
+        if marker in line or not line:
+            break
+    return shell, pid
+
+
+def _interrupt(shell, pid) -> tuple[int, str, str]:
+    """SIGINT to the job; its exit status (the shell's ``wait``), stdout and stderr. The
+    timeout only stops the test: the job must exit because of the signal."""
+    os.kill(pid, signal.SIGINT)
+    try:
+        out, err = shell.communicate(timeout=30)
+    finally:
+        if shell.poll() is None:
+            os.kill(pid, signal.SIGKILL)
+            shell.kill()
+            shell.communicate()
+    return shell.returncode, out, err
+
+
+def test_sigint_stops_a_mock_started_in_the_background_with_no_bridge():
+    """`apc mock-vehicle & ...; kill -INT $!`: the mock sets its own SIGINT handler (a shell's
+    background job starts with SIGINT ignored) and stops cleanly with no bridge connected."""
+    shell, pid = _background([APC, "mock-vehicle", "--listen", "127.0.0.1:0"], "listening")
+    code, _, err = _interrupt(shell, pid)
+    assert code == 0, err
+    assert "Traceback" not in err
+
+
+def test_sigint_stops_a_bridge_waiting_for_its_first_heartbeat(tmp_path, drone_design):
+    """A bridge with no vehicle, waiting in CONNECTING: SIGINT ends the wait, and the flight
+    is ``stopped`` (exit 0), not the connect time-out 30 s later."""
+    folder = tmp_path / "drone"
+    drone_design.save(folder)
+    shell, pid = _background([APC, "bridge", "--connect", "udpin:127.0.0.1:0", "--design",
+                              folder, "--controller", "python", "--no-plots", "-v"],
+                             "waiting for the HEARTBEAT")
+    code, out, err = _interrupt(shell, pid)
+    assert code == 0, err
+    assert "apc bridge hover: stopped" in out, out
+    assert "Traceback" not in err
+
+
+# -- 8. two endpoints claiming the vehicle ----------------------------------------------------
+LOOPBACK = "127.0.0.1"
+
+
+def _wait_bound(port: int, deadline: float) -> None:
+    """Until someone (the bridge) has bound ``port``."""
+    while time.monotonic() < deadline:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind((LOOPBACK, port))
+        except OSError:
+            return
+        finally:
+            probe.close()
+        time.sleep(0.02)
+
+
+def _race(port: int, key: bytes | None, seen: dict, stop: threading.Event) -> None:
+    """The attack: 15 HEARTBEATs of system 1/1 at 5 Hz at the bridge's port from another
+    socket, then the real (mocked) vehicle starts and serves until ``stop``."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
+    _wait_bound(port, time.monotonic() + 60)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    attacker.bind((LOOPBACK, 0))
+    seen["attacker"] = attacker.getsockname()
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for _ in range(15):
+        hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                  mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3 << 16,
+                                  mavlink.MAV_STATE_STANDBY)
+        attacker.sendto(hb.pack(mav), (LOOPBACK, port))
+        time.sleep(0.2)
+    vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=(LOOPBACK, port),
+                                     signing_key=key, record_period_s=0.05))
+    seen["vehicle"], seen["vehicle_address"] = vehicle, vehicle.address
+    try:
+        vehicle.serve_forever(stop)
+    finally:
+        vehicle.close()
+        attacker.setblocking(False)
+        seen["sent_to_attacker"] = 0
+        while True:
+            try:
+                attacker.recvfrom(65535)
+            except OSError:
+                break
+            seen["sent_to_attacker"] += 1
+        attacker.close()
+
+
+def _race_flight(folder, capsys, *argv, key=None) -> tuple[int, str, dict]:
+    port, seen, stop = free_udp_port(), {}, threading.Event()
+    thread = threading.Thread(target=_race, args=(port, key, seen, stop), daemon=True)
+    thread.start()
+    try:
+        code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{port}", "--design", folder,
+                         "--controller", "python", "--no-plots", *argv], capsys)
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    return code, err, seen
+
+
+@pytest.fixture(scope="module")
+def drone_folder(drone_design, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("race") / "drone"
+    drone_design.save(folder)
+    return folder
+
+
+def test_an_attacker_who_speaks_first_cannot_have_the_vehicle_armed(drone_folder, capsys):
+    """The race for the pinned endpoint: an attacker's HEARTBEATs with the vehicle's ids
+    reach the bridge before the vehicle does. The bridge sees two endpoints claim system
+    1/1 before anything is armed and refuses, on one line naming both, with exit 6."""
+    code, err, seen = _race_flight(drone_folder, capsys)
+    lines = [line for line in err.splitlines() if line.startswith("apc bridge:")]
+    assert code == 6, err
+    assert len(lines) == 1 and "two-endpoints" in lines[0], err
+    a_host, a_port = seen["attacker"]
+    v_host, v_port = seen["vehicle_address"]
+    assert f"{a_host}:{a_port}" in lines[0] and f"{v_host}:{v_port}" in lines[0], lines[0]
+    assert "refused" not in lines[0] and "COMMAND_ACK" not in lines[0]
+    assert not seen["vehicle"].trajectory()["armed"].any()          # nothing was armed
+
+
+def test_with_signing_the_attacker_is_dropped_and_the_flight_completes(drone_folder, capsys,
+                                                                       tmp_path):
+    """The same race on a signed link: the attacker's unsigned HEARTBEATs are rejected
+    (``rejected_signature``), the vehicle is pinned, and the mission completes."""
+    key = "c0ffee" * 10 + "0123"
+    code, err, seen = _race_flight(drone_folder, capsys, "--signing-key", key,
+                                   "--duration-scale", "0.1", "--log", tmp_path / "f.tlog",
+                                   key=bytes.fromhex(key))
+    assert code == 0, err
+    summary = json.loads((tmp_path / "f.summary.json").read_text())
+    assert summary["result"] == "completed"
+    assert summary["rejected_datagrams"]["rejected_signature"] >= 15
+    assert summary["link"]["unpinned"] == 0 and seen["sent_to_attacker"] == 0
+
+
+# -- 9. cross-references between the fields of a design file -----------------------------------
+DRONE = (DESIGNS / "drone.toml").read_text()
+DRONE_PREDICTED = 'predicted = ["roll", "roll_rate", "roll_cmd_prev"]'
+DRONE_STATES = 'states = ["p_y", "p_z", "v_y", "v_z", "roll", "roll_rate", "roll_cmd_prev"]'
+ALLOWED = "['p_y', 'p_z', 'v_y', 'v_z', 'roll', 'roll_rate', 'roll_cmd_prev']"
+
+
+def drone_edit(old, new, count=-1):
+    assert old in DRONE, old
+    return DRONE.replace(old, new, count)
+
+
+@pytest.mark.parametrize("text, words", [
+    (drone_edit(DRONE_PREDICTED, 'predicted = ["roll", "nosuchstate"]'),
+     f"vehicle.predicted: names no state of the design (got 'nosuchstate', want one of "
+     f"{ALLOWED})"),
+    (drone_edit(DRONE_PREDICTED, 'predicted = ["roll", "roll_rate", "roll"]'),
+     "vehicle.predicted: names repeat"),
+    (drone_edit(DRONE_PREDICTED, 'predicted = ["roll", "roll_rate"]'),
+     "vehicle.predicted: the model row of 'roll' involves the measured state 'roll_cmd_prev'"),
+    (drone_edit(DRONE_STATES, 'states = ["p_y", "p_z", "v_y", "v_z", "roll", "roll_rate"]'),
+     "vehicle.states: expected 7 names, one per row of model.A"),
+    (drone_edit(DRONE_STATES, 'states = ["p_y", "p_z", "v_y", "v_z", "roll", "roll", "x"]'),
+     "vehicle.states: names repeat"),
+    (drone_edit('"roll_cmd_prev"]\ninputs', '"roll_cmd"]\ninputs'),
+     "signals.states: differs from [vehicle] states"),
+    (drone_edit('outputs = ["p_y", "p_z"]', 'outputs = ["p_y"]'),
+     "signals.outputs: expected 2 names"),
+])
+def test_a_cross_reference_between_fields_exits_2_before_any_work(tmp_path, capsys, monkeypatch,
+                                                                  text, words):
+    """A field naming what another field does not have is bad input (exit 2), reported with
+    the field and the names it may use, before any design work (``certify`` is never
+    reached): no longer an internal error after the sets were computed."""
+    import apc_codegen.cli as cli_module
+
+    def no_work(spec):
+        raise AssertionError("the design was worked on before its fields were checked")
+    monkeypatch.setattr(cli_module, "certify", no_work)
+    code, err = design_case(tmp_path, capsys, text)
+    assert code == 2, err
+    assert words in err, err
+
+
+def test_an_artifact_whose_predicted_state_names_nothing_exits_2_for_the_bridge(
+        tmp_path, capsys, drone_design):
+    body = modified(drone_design.to_dict(),      # (a copy: the design is the session's)
+                    lambda b: b["extra"]["vehicle"].__setitem__("predicted", ["nosuchstate"]))
+    art = write_artifact(tmp_path / "a", body)
+    code, err = cli(["bridge", "--design", art], capsys)
+    assert code == 2 and "vehicle.predicted: names no state of the design" in err, err
+
+
+# -- 10. messages that name what they are about -------------------------------------------------
+@pytest.fixture
+def held_port():
+    """A UDP port on loopback that another program holds."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((LOOPBACK, 0))
+    yield sock.getsockname()[1]
+    sock.close()
+
+
+def test_a_bridge_port_in_use_is_named(capsys, drone_folder, held_port):
+    code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{held_port}", "--design",
+                     drone_folder, "--controller", "python"], capsys)
+    assert code == 2 and "[Errno" not in err, err
+    assert (f"--connect udpin:{LOOPBACK}:{held_port}: cannot bind UDP {LOOPBACK}:{held_port} "
+            "(got Address already in use") in err, err
+
+
+def test_a_mock_port_in_use_is_named(capsys, held_port):
+    code, err = cli(["mock-vehicle", "--listen", f"{LOOPBACK}:{held_port}", "--duration", "0.1"],
+                    capsys)
+    assert code == 2 and "[Errno" not in err, err
+    assert f"--listen: cannot bind UDP {LOOPBACK}:{held_port} (got Address already in use" in err
+
+
+@pytest.fixture(scope="module")
+def hover_log(drone_folder, tmp_path_factory) -> Path:
+    """A short hover of the bridge (Python controller) against the lockstep mock: its tlog,
+    with the step log beside it."""
+    from firmware_bridge.bridge import Bridge, BridgeConfig
+    from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
+    log = tmp_path_factory.mktemp("hover") / "hover.tlog"
+    bridge = Bridge(BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(drone_folder),
+                                 controller="python", duration_scale=0.1, lockstep=True,
+                                 log=str(log), max_wall_s=120.0))
+    vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=bridge.address, lockstep=True))
+    stop = threading.Event()
+    thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        assert bridge.run()["result"] == "completed"
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        vehicle.close()
+    return log
+
+
+def _middle_setpoint(data: bytes) -> int:
+    """Offset of the middle of a SET_ATTITUDE_TARGET packet near the middle of a tlog (records:
+    an 8-byte time, then one MAVLink 2 packet)."""
+    i = 0
+    while i < len(data):
+        size = 12 + data[i + 9] + (13 if data[i + 10] & 0x01 else 0)
+        msg_id = data[i + 15] | data[i + 16] << 8 | data[i + 17] << 16
+        if msg_id == 82 and i > len(data) // 2:
+            return i + 8 + size // 2
+        i += 8 + size
+    raise AssertionError("no SET_ATTITUDE_TARGET in the second half of the log")
+
+
+def _copy_flight(log: Path, folder: Path, garbage: bytes = b"") -> Path:
+    """The flight's tlog (with ``garbage`` inside a setpoint near its middle) and step log in
+    ``folder``."""
+    folder.mkdir()
+    data = log.read_bytes()
+    cut = _middle_setpoint(data)
+    (folder / log.name).write_bytes(data[:cut] + garbage + data[cut:])
+    steps = log.with_name(log.stem + ".steps.npz")
+    (folder / steps.name).write_bytes(steps.read_bytes())
+    return folder / log.name
+
+
+def test_a_replay_of_a_tlog_with_garbage_inside_names_the_damage(tmp_path, capsys, hover_log,
+                                                                 drone_folder):
+    """20 KB of garbage inside a bridge's tlog (in a setpoint's packet): the replay does not
+    reproduce the flight (exit 1) and says why on one line: the log is damaged, by how much."""
+    log = _copy_flight(hover_log, tmp_path / "bad", np.random.default_rng(1).bytes(20000))
+    code, err = cli(["replay", log, "--design", drone_folder], capsys)
+    assert code == 1
+    assert len(err.splitlines()) == 1 and "not reproduced: the tlog is damaged: 20" in err, err
+    assert "are in no MAVLink record" in err and "(BAD_DATA)" in err, err
+    assert main(["replay", str(log), "--design", str(drone_folder), "--json"]) == 1
+    damage = json.loads(capsys.readouterr().out)["damage"]
+    assert damage["bytes"] >= 19000 and damage["bad_records"] >= 1
+
+
+def test_the_human_replay_summary_prints_no_raw_dict_or_unrounded_number(tmp_path, capsys,
+                                                                          hover_log, drone_folder):
+    log = _copy_flight(hover_log, tmp_path / "good")
+    assert main(["replay", str(log), "--design", str(drone_folder)]) == 0
+    out = capsys.readouterr().out
+    assert "{" not in out and "'" not in out, out
+    assert re.search(r"step p50 \d+\.\d µs", out), out
+    assert not re.search(r"\d\.\d{6,}", out), out
+    assert "regression: reproduced: " in out, out

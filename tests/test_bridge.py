@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import math
 import os
 import signal
@@ -27,6 +28,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from apc_codegen.errors import result_exit_code
 from firmware_bridge import bridge as bridge_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
@@ -139,8 +141,9 @@ def in_mission(actions: dict, ctx: Ctx):
 
 
 def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=False,
-        controller="c", actions=None, mock=None, name="flight", **config) -> Flight:
-    """One flight of the bridge against the lockstep mock, in this process."""
+        controller="c", actions=None, mock=None, name="flight", hook=None, **config) -> Flight:
+    """One flight of the bridge against the lockstep mock, in this process (``hook(ctx)``
+    makes the bridge's ``on_step`` instead of ``actions``)."""
     log = tmp_path / f"{name}.tlog"
     cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), mission=mission,
                        duration_scale=scale, controller=controller, lockstep=True, log=str(log),
@@ -151,7 +154,7 @@ def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=Fal
                                      **(mock or {})))
     stop = threading.Event()
     ctx = Ctx(bridge, vehicle, Injector().to(vehicle.address), stop)
-    bridge.on_step = in_mission(actions, ctx) if actions else None
+    bridge.on_step = hook(ctx) if hook else in_mission(actions, ctx) if actions else None
     thread = threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True)
     thread.start()
     try:
@@ -382,7 +385,7 @@ def test_stale_state_that_persists_makes_the_autopilot_land(generated, tmp_path)
     t_hold = f.steps["t"][f.rows(Phase.HOLD)[0]]
     t_land = f.steps["t"][f.rows(Phase.AUTOPILOT_LAND)[0]]
     assert 0.45 <= t_land - t_hold < 1.0                     # shorter than COM_OF_LOSS_T
-    modes = set(f.traj["mode"])
+    modes = set(f.traj["mode"][f.traj["armed"]])             # (HOLD at boot, unarmed)
     assert "AUTO_LAND" in modes and "AUTO_LOITER" not in modes   # PX4's own failsafe not needed
     assert landed_and_disarmed(f)
 
@@ -408,6 +411,36 @@ def test_non_finite_state_levels_then_resumes(generated, tmp_path):
     stepped = f.steps["stepped"] == 1
     assert np.all(np.isfinite(f.steps["x"][stepped]))        # the controller never saw a NaN
     assert landed_and_disarmed(f)
+
+
+def _flapping_attitude(seconds: float = 3.4):
+    """action: every other ATTITUDE of the mock (50 a second at its 100 Hz) carries a NaN for
+    ``seconds`` of vehicle time, then all are good again."""
+    def action(c: Ctx) -> None:
+        v, good, n = c.vehicle, c.vehicle._senders[mavlink.MAVLINK_MSG_ID_ATTITUDE], [0]
+        end = v.t + seconds
+
+        def attitude():
+            n[0] += 1
+            if v.t >= end or n[0] % 2:
+                return good()
+            v.mav.attitude_send(v._time_boot_ms(), math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
+        v._senders[mavlink.MAVLINK_MSG_ID_ATTITUDE] = attitude
+    return action
+
+
+def test_a_state_that_keeps_turning_non_finite_lands(generated, tmp_path):
+    """Intermittent NaN (50 non-finite ATTITUDE a second for 3.4 s): each loss alone would be a
+    short HOLD and a resume, but the loss after STATE_LOSS_LIMIT of them within the window is
+    STATE_UNRELIABLE, and the autopilot lands; the mission is not completed."""
+    from firmware_bridge.supervisor import STATE_LOSS_LIMIT
+    f = fly(generated, tmp_path, scale=0.3, actions={60: _flapping_attitude()})
+    events = f.events()
+    assert events[:2 * STATE_LOSS_LIMIT] == ["state-lost", "state-back"] * STATE_LOSS_LIMIT
+    assert events[2 * STATE_LOSS_LIMIT] == "state-unreliable", events
+    assert f.summary["result"] in ("landed-after-failsafe", "autopilot-landed")
+    assert result_exit_code(f.summary["result"]) == 5
+    assert "AUTO_LAND" in set(f.traj["mode"]) and landed_and_disarmed(f)
 
 
 def test_controller_fallback_is_flown_then_lands(generated, tmp_path):
@@ -556,16 +589,58 @@ def test_a_touchdown_the_altitude_and_land_detector_miss_is_told_by_the_thrust(g
 
 def test_a_tlog_that_cannot_be_written_never_stops_control(generated, tmp_path):
     """The disk fills mid-flight (issue 12, defect 3): the tlog ends, the flight does not."""
+    told = []
+
+    class Told(logging.Handler):
+        def emit(self, record):                    # the step and phase the warning came at
+            told.append((record.getMessage(), bridge.k, bridge.phase, bridge.tlog.errors))
+
     def fill(c: Ctx) -> None:
+        nonlocal bridge
+        bridge = c.bridge
         c.bridge.tlog._f = _FullDisk(ok=200)
-    f = fly(generated, tmp_path, actions={10: fill})
+    bridge, handler = None, Told(logging.WARNING)
+    logging.getLogger("firmware_bridge.records").addHandler(handler)
+    try:
+        f = fly(generated, tmp_path, actions={10: fill})
+    finally:
+        logging.getLogger("firmware_bridge.records").removeHandler(handler)
     assert f.summary["result"] == "completed" and f.events() == []
+    assert len(told) == 1 and "the tlog cannot be written any more" in told[0][0]
+    _, k, phase, errors = told[0]
+    assert phase is Phase.MISSION and errors == 1             # at the first failed write
     tlog = f.summary["tlog"]
     assert "No space left" in tlog["error"] and tlog["dropped"] > 1000
     assert f.summary["log_errors"] >= 1
     assert json.loads(f.log.with_suffix(".summary.json").read_text())["log_errors"] >= 1
     assert f.summary["controller_steps"] > 0.9 * 0.2 * 60 * 30
     assert landed_and_disarmed(f)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full on this machine")
+def test_a_tlog_on_a_full_disk_is_told_on_stderr_while_the_flight_goes_on(generated, tmp_path):
+    """``--log`` on /dev/full (every write fails with ENOSPC): the bridge says so on stderr
+    while it is still flying, not only in the summary at DONE, and the flight completes."""
+    (tmp_path / "full.tlog").symlink_to("/dev/full")
+    proc, vehicle, stop = _bridge_process(generated, tmp_path, "full", wait_airborne=False)
+    try:
+        deadline = time.monotonic() + 60                 # only to stop the test
+        line = ""
+        while time.monotonic() < deadline and "tlog cannot be written" not in line:
+            line = proc.stderr.readline()
+            if not line:
+                break
+        running_when_told = proc.poll() is None
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+        stop.set()
+        vehicle.close()
+    assert "the tlog cannot be written any more" in line and "No space left" in line, err
+    assert running_when_told
+    assert proc.returncode == 0, err
+    summary = json.loads((tmp_path / "full.summary.json").read_text())
+    assert summary["result"] == "completed" and summary["log_errors"] >= 1
 
 
 def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_path):
@@ -593,9 +668,9 @@ def test_stop_request_lands_then_exits(generated, tmp_path):
     assert landed_and_disarmed(f)
 
 
-def _bridge_process(generated, tmp_path, name: str):
-    """``python -m apc_codegen.cli bridge`` against a mock in this process, once airborne:
-    (process, vehicle, the mock's stop event)."""
+def _bridge_process(generated, tmp_path, name: str, wait_airborne: bool = True):
+    """``python -m apc_codegen.cli bridge`` against a mock in this process, once airborne
+    (unless not ``wait_airborne``): (process, vehicle, the mock's stop event)."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind((LOOPBACK, 0))
     port = probe.getsockname()[1]
@@ -611,7 +686,8 @@ def _bridge_process(generated, tmp_path, name: str):
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     end = time.monotonic() + 60
-    while time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0 and proc.poll() is None:
+    while (wait_airborne and time.monotonic() < end and -vehicle.snapshot()["p"][2] < 1.0
+           and proc.poll() is None):
         time.sleep(0.05)
     return proc, vehicle, stop
 
@@ -654,6 +730,59 @@ def test_a_lost_vehicle_is_one_line_and_exit_7_from_the_command(generated, tmp_p
     assert kinds[-1] == "vehicle-lost"
 
 
+def silence_in(phase: Phase):
+    """hook: the mock stops serving (a vehicle lost) at the first step of ``phase``."""
+    def hook(ctx: Ctx):
+        def on_step(b: Bridge) -> None:
+            if b.phase is phase:
+                ctx.kill.set()
+        return on_step
+    return hook
+
+
+@pytest.mark.parametrize("phase", [Phase.STREAMING, Phase.OFFBOARD, Phase.ARMING, Phase.TAKEOFF,
+                                   Phase.MISSION, Phase.LANDING], ids=lambda p: p.name)
+def test_a_vehicle_lost_in_any_phase_exits_7(generated, tmp_path, phase):
+    """One cause, one code: the vehicle goes silent in each phase of a real flight, and every
+    flight ends FAILED with ``vehicle-lost`` and exit 7, the table's code for it."""
+    f = fly(generated, tmp_path, hook=silence_in(phase), vehicle_lost_s=1.0)
+    assert phase.name in f.phases()
+    assert f.summary["result"] == "vehicle-lost", f.summary["result"]
+    assert f.events()[-1] == "vehicle-lost"
+    assert result_exit_code(f.summary["result"]) == 7
+    assert f.summary["failsafes"][-1]["phase"] in (phase.name, "HOLD")
+
+
+def test_no_vehicle_at_all_exits_7(generated, tmp_path):
+    """Nobody answers: CONNECTING's time limit ends the flight with ``no-vehicle``, exit 7
+    (the same code as a vehicle lost later; no longer 6)."""
+    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), lockstep=True,
+                       connect_timeout_s=0.5, max_wall_s=30.0)
+    summary = Bridge(cfg).run()
+    assert summary["result"] == "no-vehicle" and result_exit_code(summary["result"]) == 7
+    assert "no HEARTBEAT from system 1 component 1" in summary["failsafes"][-1]["detail"]
+
+
+def mute_acks(ctx: Ctx):
+    """hook: the mock executes commands but never sends a COMMAND_ACK."""
+    ctx.vehicle._ack = lambda *args: None
+    return None
+
+
+def test_a_command_never_acknowledged_is_not_called_a_refusal(generated, tmp_path):
+    """A vehicle that streams telemetry but acknowledges nothing: the stream-rate command goes
+    unanswered after every attempt, and the bridge gives up (``gave-up``, exit 7, the table's
+    code for an autopilot that does not answer), saying so, not that something was refused."""
+    f = fly(generated, tmp_path, hook=mute_acks)
+    assert f.summary["result"] == "gave-up" and result_exit_code(f.summary["result"]) == 7
+    last = f.summary["failsafes"][-1]
+    assert (last["kind"], last["phase"]) == ("no-ack", "STREAMING")
+    assert "no COMMAND_ACK after 10 attempts" in last["detail"]
+    why = bridge_cli._why(f.summary)
+    assert "refused" not in why and "does not answer" in why, why
+    assert not f.traj["armed"].any()
+
+
 # -- security -----------------------------------------------------------------------------------
 
 def test_spoofed_packets_from_another_system_are_ignored(generated, tmp_path):
@@ -675,9 +804,10 @@ def test_spoofed_packets_from_another_system_are_ignored(generated, tmp_path):
 
 
 def test_a_spoofer_with_the_autopilots_ids_on_another_port_is_ignored(generated, tmp_path):
-    """Issue 12's attack: HEARTBEATs from system 1/1 on another UDP port saying AUTO.LAND and
-    armed, then disarmed, and false positions. The bridge pinned the mock's endpoint at the
-    first valid packet: it neither yields nor exits, and sends nothing to the spoofer."""
+    """HEARTBEATs from system 1/1 on another UDP port, once the vehicle is armed, saying
+    AUTO.LAND and armed, then disarmed, and false positions. The bridge pinned the mock's
+    endpoint before arming: it records the second endpoint, neither yields nor exits, and
+    sends nothing to the spoofer."""
     spoofer = Injector(system=1, component=1)
     land = 4 << 16 | 6 << 24
     armed = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -694,7 +824,9 @@ def test_a_spoofer_with_the_autopilots_ids_on_another_port_is_ignored(generated,
     with pytest.raises(BlockingIOError):
         spoofer.sock.recvfrom(65535)                      # nothing was sent to the spoofer
     spoofer.close()
-    assert f.summary["result"] == "completed" and f.events() == []
+    assert f.summary["result"] == "completed"
+    assert f.events() == ["two-endpoints"]               # told, once; flown on the pinned one
+    assert f.summary["failsafes"][0]["phase"] == "MISSION"
     assert f.summary["link"]["unpinned"] >= 2 * 40
     assert np.nanmax(np.abs(f.steps["p_ned"][:, 1])) < 3.0
     assert landed_and_disarmed(f)
@@ -923,3 +1055,40 @@ def test_bungee_test_holds_at_the_limit_then_tracks(generated, tmp_path_factory)
     down = D1.b[row] / D1.A[row, 3] / f.bridge.period          # [m/s²]
     assert a_max > down and pull["row"] == f"d_v_z <= {D1.b[row] / D1.A[row, 3]:.4g}", env
     assert pull["outside"] > env["steps"] / 3 and pull["scale_max"] >= 0.95 * a_max / down
+
+
+# -- the endpoint pin -------------------------------------------------------------------------
+
+def _hb(source: int = 1):
+    mav = mavlink.MAVLink(None, srcSystem=source, srcComponent=1)
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+
+
+def test_one_packet_does_not_pin_an_endpoint_a_heartbeat_stream_does():
+    from firmware_bridge.link import PIN_S, EndpointPin
+    pin, a = EndpointPin(), ("127.0.0.1", 5000)
+    pos = mavlink.MAVLink_local_position_ned_message(0, 0, 0, 0, 0, 0, 0)
+    assert pin.check(_hb(), a, 0.0) == "pinning" and pin.peer is None
+    assert pin.check(pos, a, 0.5) == "pinning"                    # only HEARTBEATs count
+    assert pin.check(_hb(), a, 1.0) == "pinning"
+    assert pin.check(_hb(), a, PIN_S) is None and pin.peer == a   # the stream spans PIN_S
+    assert pin.check(pos, a, PIN_S + 0.1) is None and pin.contender is None
+
+
+def test_a_gap_in_the_heartbeats_restarts_the_pin_and_a_second_endpoint_blocks_it():
+    from firmware_bridge.link import PIN_GAP_S, PIN_S, EndpointPin
+    pin, a, b = EndpointPin(), ("127.0.0.1", 5000), ("127.0.0.1", 5001)
+    pin.check(_hb(), a, 0.0)
+    assert pin.check(_hb(), a, PIN_GAP_S + 0.1) == "pinning"     # started anew
+    assert pin.check(_hb(), b, PIN_GAP_S + 0.2) == "unpinned"    # a second claimant
+    assert pin.contender == (a, b)
+    assert pin.check(_hb(), a, 10 * PIN_S) == "pinning" and pin.peer is None   # never pinned
+
+
+def test_a_pinned_endpoint_stays_and_a_later_claimant_is_recorded():
+    from firmware_bridge.link import EndpointPin
+    a, b, c = ("127.0.0.1", 5000), ("127.0.0.1", 5001), ("127.0.0.1", 5002)
+    pin = EndpointPin(peer=a)                                     # udpout: given
+    assert pin.check(_hb(), a, 0.0) is None
+    assert pin.check(_hb(), b, 0.1) == "unpinned" and pin.check(_hb(), c, 0.2) == "unpinned"
+    assert pin.contender == (a, b) and pin.peer == a
