@@ -82,6 +82,7 @@ from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
 from firmware_bridge.controllers import CONTROLLER_KINDS, StepResult, make_controller
 from firmware_bridge.estimator import MOCAP_FILTER, FilterConfig
+from firmware_bridge.gcs import GcsLink, apc_values
 from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
 from firmware_bridge.link import PIN_S, Endpoint, UdpPort
 from firmware_bridge.missions import load_mission
@@ -93,8 +94,10 @@ from firmware_bridge.mocap import (
     odometry_message,
 )
 from firmware_bridge.records import StepLog, TlogWriter, companion_paths, summarize
+from firmware_bridge.serial_link import SerialEndpoint, SerialPort, is_serial
 from firmware_bridge.shared import parse_signing_key
 from firmware_bridge.state import StateConfig, StateMap, VehicleState
+from firmware_bridge.streams import plan_streams
 from firmware_bridge.supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
 from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
 from firmware_bridge.watch import LinkWatch
@@ -186,6 +189,13 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         Take-off climb and landing descent [m/s]; thrust ramp-down after touchdown [s].
     max_wall_s : float, optional
         Wall-clock guard: stop (land) after this long, abort at 1.5 times it.
+    baud : int, optional
+        The baud rate of a serial ``connect`` given as a device path (``/dev/ttyUSB0``); a
+        ``serial://DEVICE:BAUD`` string carries its own.
+    gcs : str, optional
+        A ground station beside the bridge (``udpout:HOST:PORT`` or ``udpin:HOST:PORT``): the
+        vehicle's traffic is forwarded to it and its traffic to the vehicle, and APC's values
+        go to it (:mod:`.gcs`).
     mocap : str, optional
         A motion-capture source (:class:`.mocap.MocapSpec`: ``sih`` or a lab system): its
         poses are forwarded to the autopilot as ODOMETRY (external vision for EKF2).
@@ -240,6 +250,8 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
     descent_rate: float = 0.4
     landing_ramp_s: float = 1.0
     max_wall_s: float | None = None
+    baud: int | None = None
+    gcs: str | None = None
     mocap: str | None = None
     state_source: str = "auto"
     truth: bool = False
@@ -273,6 +285,15 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         if self.state_source not in STATE_SOURCES:
             raise ValueError(f"--state {self.state_source!r}: want one of "
                              f"{', '.join(STATE_SOURCES)}")
+        if is_serial(self.connect):
+            SerialEndpoint.parse(self.connect, self.baud)    # a ValueError names what is wrong
+            if self.lockstep:
+                raise ValueError("--lockstep needs a simulator's datagram link, not a serial line")
+        elif self.baud is not None:
+            raise ValueError(f"--baud {self.baud}: --connect {self.connect!r} is not a serial "
+                             "device")
+        if self.gcs is not None:
+            Endpoint.parse(self.gcs, self.allow_remote)
         if self.mocap is not None:
             MocapSpec.parse(self.mocap)                  # a ValueError names what is wrong
             if self.lockstep:
@@ -302,6 +323,8 @@ class _PhaseData:
     land: dict | None = None                 # LANDING: start, touchdown, thrust ratio
     hold_at: tuple | None = None             # REENGAGE, YIELDED, AUTOPILOT_LAND: (p_y, altitude)
     mode_asked: bool = False                 # AUTOPILOT_LAND: AUTO.LAND confirmed
+    optional_done: int = 0                   # STREAMING: optional rates and turned-off streams
+    quiet: list | None = None                # ... the streams to turn off (narrow line)
     origin_sent: int = 0                     # STREAMING: SET_GPS_GLOBAL_ORIGIN sent so often
     origin_t: float = -math.inf              # ... last at
 
@@ -345,13 +368,9 @@ class Bridge:
         self.g = float(vehicle.get("g", 9.8))
         self.period = self.art.require_ts("apc bridge")
         self.tlog = TlogWriter(config.log) if config.log else None
-        endpoint = Endpoint.parse(config.connect, config.allow_remote)
-        if config.signing_key is None and not endpoint.loopback:
-            log.warning("the link to %s is not signed: anyone on that network can send the "
-                        "bridge telemetry (pass --signing-key)", endpoint)
-        self.port = UdpPort(endpoint, config.system_id, config.component_id,
-                            config.autopilot, config.signing_key, tap=self.tlog,
-                            pin_s=config.pin_confirm_s)
+        self.port = self._open_port(config)
+        self.gcs = (GcsLink(config.gcs, config.allow_remote, config.system_id,
+                            config.component_id) if config.gcs else None)
         self.telemetry = Telemetry(config.system_id)
         self.watch = LinkWatch(self.telemetry, config.heartbeat_timeout_s,
                                config.vehicle_lost_s, config.mode_confirm_s)
@@ -363,6 +382,11 @@ class Bridge:
             self.art, dataclasses.replace(MOCAP_FILTER,
                                           position_noise=self.mocap.spec.position_noise())
             if self.use_mocap else FilterConfig()))
+        self.turned_off: list[int] = []                  # streams off on a narrow line
+        self.streams = plan_streams(getattr(getattr(self.port, "endpoint", None), "capacity",
+                                            None), config.position_rate_hz,
+                                    config.attitude_rate_hz, self.truth is not None,
+                                    config.lockstep, self.period)
         self.guide = PositionHold(self.curve, self.g)
         self.steps = StepLog(self.art.n, self.art.nd)
         self.sup = Supervisor({})
@@ -414,6 +438,8 @@ class Bridge:
             self.port.close()
             if self.mocap is not None:
                 self.mocap.close()
+            if self.gcs is not None:
+                self.gcs.close()
             if self.tlog is not None:
                 self.tlog.close()
                 if self.tlog.error:
@@ -440,6 +466,19 @@ class Bridge:
                           summary["records_error"])
         return summary
 
+    def _open_port(self, config: BridgeConfig):
+        """The link to the autopilot: a serial line or UDP (pinned, loopback unless allowed)."""
+        if is_serial(config.connect):
+            return SerialPort(SerialEndpoint.parse(config.connect, config.baud),
+                              config.system_id, config.component_id, config.autopilot,
+                              config.signing_key, tap=self.tlog)
+        endpoint = Endpoint.parse(config.connect, config.allow_remote)
+        if config.signing_key is None and not endpoint.loopback:
+            log.warning("the link to %s is not signed: anyone on that network can send the "
+                        "bridge telemetry (pass --signing-key)", endpoint)
+        return UdpPort(endpoint, config.system_id, config.component_id, config.autopilot,
+                       config.signing_key, tap=self.tlog, pin_s=config.pin_confirm_s)
+
     def _open_mocap(self, config: BridgeConfig) -> None:
         """The mocap source and the ground truth the configuration asks for."""
         spec = MocapSpec.parse(config.mocap) if config.mocap else None
@@ -455,6 +494,8 @@ class Bridge:
     def _pump(self, timeout: float) -> list:
         msgs = self.port.receive(timeout)
         tel = self.telemetry
+        if self.gcs is not None:
+            self._route(msgs)
         for msg in msgs:
             t = self.clock.stamp(msg)
             tel.update(msg, t)
@@ -466,6 +507,14 @@ class Bridge:
         if self.mocap is not None:
             self._forward_poses()
         return msgs
+
+    def _route(self, msgs: list) -> None:
+        """The ground station beside the bridge: the vehicle's packets to it, its packets to
+        the vehicle (:mod:`.gcs`)."""
+        for msg in msgs:
+            self.gcs.from_vehicle(msg.get_msgbuf())
+        for packet in self.gcs.to_vehicle():
+            self.port.write(packet)
 
     def _mocap_message(self, msg, t: float) -> None:
         """SIH's ground truth (and the mocap frames made from it); without a mocap, the EKF's
@@ -506,6 +555,8 @@ class Bridge:
             self._send_setpoint(sp, state, now)
         self._own_heartbeat(now)
         self.row["phase"] = int(phase)
+        if self.gcs is not None:
+            self.gcs.send_values(apc_values(self.row, self.period, self.hover_altitude), now)
         self.steps.append(**self.row)
         self.k += 1
 
@@ -543,8 +594,9 @@ class Bridge:
     def _detail(self, event: Event) -> str:
         if event is Event.VEHICLE_LOST:
             system, component = self.config.autopilot
+            line = getattr(self.port, "error", None)
             return (f"nothing from system {system}/{component} on {self.config.connect} for "
-                    f"{self.config.vehicle_lost_s:g} s")
+                    f"{self.config.vehicle_lost_s:g} s" + (f": {line}" if line else ""))
         return ""
 
     def _guard_wall(self) -> None:
@@ -719,18 +771,15 @@ class Bridge:
         return None
 
     def _streaming(self, now: float, st) -> Setpoint:
-        position_rate = 1.0 / self.period if self.config.lockstep else self.config.position_rate_hz
-        rates = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate),
-                 (mavlink.MAVLINK_MSG_ID_ATTITUDE, self.config.attitude_rate_hz))
-        if self.truth is not None:
-            rates += tuple(GroundTruth.messages.items())
         s = self.scratch
-        if s.intervals_done < len(rates):
-            msg_id, rate = rates[s.intervals_done]
+        if s.intervals_done < len(self.streams.required):
+            msg_id, rate = self.streams.required[s.intervals_done]
             status = self.commander.run(_CMD_INTERVAL, (msg_id, 1e6 / rate), now)
             if status in _COMMAND_EVENTS:
                 self._dispatch(_COMMAND_EVENTS[status], now, self.commander.last_error)
             s.intervals_done += status is Status.ACCEPTED
+        elif not self._optional_streams(now):
+            pass
         elif self.mocap is not None and not self._mocap_ready(now):
             pass
         elif self.truth is not None and self.mocap is None and not self._truth_origin(now):
@@ -739,6 +788,28 @@ class Bridge:
               and now - self.sup.t0 >= self.config.stream_before_offboard_s):
             self._dispatch(Event.READY, now)
         return self._idle()
+
+    def _optional_streams(self, now: float) -> bool:
+        """The optional rates, then (on a narrow line) every other stream turned off, one
+        command at a time; a refusal or no answer is logged and the next one goes. True when
+        all are done."""
+        s = self.scratch
+        if s.quiet is None:
+            s.quiet = [(i, -1.0) for i in self.streams.turn_off(self.telemetry.counts)]
+            self.turned_off = [int(i) for i, _ in s.quiet]
+        todo = list(self.streams.optional) + s.quiet
+        if s.optional_done >= len(todo):
+            return True
+        msg_id, rate = todo[s.optional_done]
+        status = self.commander.run(_CMD_INTERVAL, (msg_id, 1e6 / rate if rate > 0 else -1),
+                                    now)
+        if status is Status.PENDING:
+            return False
+        if status is not Status.ACCEPTED:
+            log.info("stream %d: %s (going on without it)", msg_id, self.commander.last_error)
+        self.commander.cancel()
+        s.optional_done += 1
+        return False
 
     def _mocap_ready(self, now: float) -> bool:
         """STREAMING with a mocap source: poses flow (else, after ``mocap_wait_s``, the flight
@@ -949,7 +1020,11 @@ class Bridge:
         if step.fallback_count > self.config.max_fallback_steps:
             return self._next(Event.FALLBACK_LIMIT, now, st,
                               f"{step.fallback_count - 1} consecutive fallback steps")
-        h.gap_steps = h.gap_steps + 1 if abs(st.model_gap) > self.config.max_model_gap else 0
+        # A roll off the model while the newest mode report already says "not OFFBOARD" is
+        # the pilot's (a takeover being confirmed), not the model's.
+        off_model = abs(st.model_gap) > self.config.max_model_gap
+        h.gap_steps = h.gap_steps + 1 if off_model and self.telemetry.newest_mode_offboard() \
+            is not False else 0
         if h.gap_steps >= self.config.model_gap_steps:
             return self._next(Event.MODEL_MISMATCH, now, st,
                               f"the roll left the design's attitude model by more than "
@@ -1047,6 +1122,9 @@ class Bridge:
                 "design": self.art.name, "design_hash": self.art.hash[:16],
                 "lockstep": self.config.lockstep, "period_design_ms": self.period * 1e3,
                 "link": self.port.stats.as_dict(),
+                "link_load": self.port.load() if hasattr(self.port, "load") else None,
+                "gcs": None if self.gcs is None else dict(self.gcs.counts),
+                "streams_turned_off": self.turned_off,
                 "rejected_datagrams": self.port.stats.rejected(),
                 "log_errors": 0 if self.tlog is None else self.tlog.errors,
                 "received": self.telemetry.counts,
@@ -1094,8 +1172,15 @@ _ON_ENTRY = {
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     d = BridgeConfig
     p.add_argument("--connect", default=d.connect,
-                   help="udpin:HOST:PORT (PX4 SITL's offboard port) or udpout:HOST:PORT; "
-                        "loopback only unless --allow-remote (default %(default)s)")
+                   help="udpin:HOST:PORT (PX4 SITL's offboard port) or udpout:HOST:PORT, "
+                        "loopback only unless --allow-remote (default %(default)s); or a "
+                        "serial line: serial:///dev/ttyACM0:921600, or /dev/ttyUSB0 with --baud")
+    p.add_argument("--baud", type=int, default=None,
+                   help="baud rate of a serial --connect given as a device path")
+    p.add_argument("--gcs", default=None, metavar="ENDPOINT",
+                   help="a ground station beside the bridge (udpout:127.0.0.1:14550): the "
+                        "vehicle's traffic forwarded to it, its traffic to the vehicle, APC's "
+                        "values (NAMED_VALUE_FLOAT, DEBUG_FLOAT_ARRAY) to it")
     p.add_argument("--allow-remote", action="store_true",
                    help="accept a --connect host that is not loopback (a real vehicle)")
     p.add_argument("--design", default=d.design, help="generated controller folder")
@@ -1152,6 +1237,7 @@ def _config(args) -> BridgeConfig:
                         autopilot=(args.target_system, args.target_component),
                         signing_key=args.signing_key,
                         max_fallback_steps=args.max_fallback_steps, mocap=args.mocap,
+                        baud=args.baud, gcs=args.gcs,
                         state_source=args.state_source, truth=args.truth)
 
 

@@ -117,6 +117,7 @@ class Commander:
 
     def _on_ack(self, cmd: _InFlight, result: int, now: float) -> Status:
         self.log.append({"t": now, "command": command_name(cmd.command),
+                         "param1": float(cmd.params[0]) if cmd.params else 0.0,
                          "result": result_name(result)})
         if result == mavlink.MAV_RESULT_ACCEPTED:
             self._cmd = None

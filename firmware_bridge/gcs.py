@@ -24,7 +24,6 @@ from __future__ import annotations
 import math
 import select
 import socket
-import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -96,7 +95,7 @@ class GcsLink:
         self.counts = {"to_gcs": 0, "from_gcs": 0, "apc_values": 0, "dropped": 0,
                        "send_errors": 0}
         self._last_values = -math.inf
-        self._t0 = time.monotonic()
+        self._t0: float | None = None
 
     def write(self, buf: bytes) -> None:
         """pymavlink's file interface: one packet to the station."""
@@ -141,10 +140,14 @@ class GcsLink:
                 self.counts["from_gcs"] += 1
 
     def send_values(self, values: dict, now: float) -> None:
-        """APC's values to the station, at most :data:`TELEMETRY_HZ` (``now`` monotonic)."""
+        """APC's values to the station, at most :data:`TELEMETRY_HZ` of the bridge's clock
+        ``now`` [s] (which is the vehicle's in lockstep); their time stamps count from the
+        first."""
         if now - self._last_values < 1.0 / TELEMETRY_HZ - 1e-3:
             return
         self._last_values = now
+        if self._t0 is None:
+            self._t0 = now
         boot_ms = int((now - self._t0) * 1000) & 0xFFFFFFFF
         keys = dict(zip(VALUE_NAMES, ("d_hat_y", "d_hat_z", "r_f_y", "r_f_alt", "fallback",
                                       "saturated", "step_us", "phase")))

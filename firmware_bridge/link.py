@@ -35,7 +35,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import development as mavlink  # common + CURRENT_MODE
 
 from firmware_bridge.mavlink_io import parse_datagram
 from firmware_bridge.shared import bind_udp

@@ -476,6 +476,21 @@ def _stop_all() -> None:
 
 # -- make sitl -----------------------------------------------------------------------------------
 
+def _run_bridge(args: list[str]) -> int:
+    """``apc bridge ARGS`` as a child process, its exit code. A Ctrl-C reaches the bridge (the
+    terminal's whole process group) and is its to answer: it lands first, so PX4 is not
+    stopped under it; a SIGTERM to this process is passed on."""
+    import sys as _sys
+    run = "import sys; from apc_codegen.cli import main; sys.exit(main(['bridge', *sys.argv[1:]]))"
+    proc = subprocess.Popen([_sys.executable, "-c", run, *args])
+    previous = (signal.signal(signal.SIGINT, signal.SIG_IGN),
+                signal.signal(signal.SIGTERM, lambda *_: proc.send_signal(signal.SIGTERM)))
+    try:
+        return proc.wait()
+    finally:
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
+
 def fly_main(argv=None) -> int:
     """``python -m firmware_bridge.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS``: start PX4
     SITL (the shared build, ``$APC_PX4_SITL`` or ``$PX4_DIR``; the mocap rig's parameters with
@@ -485,7 +500,6 @@ def fly_main(argv=None) -> int:
     import argparse
     import sys as _sys
 
-    from apc_codegen.cli import main as apc_main
     p = argparse.ArgumentParser(prog="python -m firmware_bridge.px4_sitl fly")
     p.add_argument("--rig", choices=("mocap", "gps"), default="mocap")
     p.add_argument("--mocap", default="sih", help="the mocap source on the rig (default sih)")
@@ -510,7 +524,7 @@ def fly_main(argv=None) -> int:
         print(f"make sitl: PX4 SITL (pid {sitl.pid}) from {sitl.build}, "
               f"{'the mocap rig' if rig else 'GPS'}; its log {sitl.log_path}", flush=True)
         extra = ["--mocap", a.mocap] if rig else ["--truth"]
-        return apc_main(["bridge", *bridge, *extra])
+        return _run_bridge([*bridge, *extra])
     finally:
         sitl.stop()
         print(f"make sitl: PX4 SITL (pid {sitl.last_pid}) stopped"

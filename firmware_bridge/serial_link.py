@@ -30,8 +30,9 @@ import termios
 import time
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import development as mavlink  # common + CURRENT_MODE
 
+from apc_codegen.errors import UsageError
 from firmware_bridge.link import LinkStats
 
 __all__ = ["SerialEndpoint", "SerialPort", "is_serial"]
@@ -115,8 +116,8 @@ class SerialPort:
         try:
             self.fd = os.open(endpoint.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as exc:
-            raise OSError(exc.errno, f"--connect {endpoint}: cannot open {endpoint.device}: "
-                                     f"{exc.strerror}") from None
+            raise UsageError(f"--connect {endpoint}: cannot open {endpoint.device}: "
+                             f"{exc.strerror}") from None
         self._raw(endpoint.baud)
         self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True

@@ -79,7 +79,8 @@ class Event(enum.Enum):
     HEARTBEAT_LOST = "no HEARTBEAT for heartbeat_timeout_s (the rest of the link may be fine)"
     HEARTBEAT_BACK = "the HEARTBEAT returned, the vehicle still in OFFBOARD"
     HEARTBEAT_BACK_ELSEWHERE = "the HEARTBEAT returned, armed but no longer in OFFBOARD"
-    MODE_LEFT = "two consecutive HEARTBEATs: armed, not in OFFBOARD (someone took over)"
+    TAKEOVER = ("someone else switched the armed vehicle out of OFFBOARD: the pilot's "
+                "takeover (consecutive CURRENT_MODE or HEARTBEAT reports say it)")
     OFFBOARD_AGAIN = "two consecutive HEARTBEATs: armed and in OFFBOARD again"
     DISARMED = "two consecutive HEARTBEATs disarmed, consistent with being on the ground"
     CONTRADICTION = "HEARTBEATs say disarmed while EXTENDED_SYS_STATE or the altitude say flying"
@@ -167,7 +168,8 @@ def _rows() -> dict:
         rows[p, E.HEARTBEAT_BACK] = _t(None, note="continue")
     for p in _OURS:
         rows[p, E.HEARTBEAT_BACK_ELSEWHERE] = _t(P.REENGAGE, note="re-engage OFFBOARD")
-        rows[p, E.MODE_LEFT] = _t(P.YIELDED, "yielded", "yield to the autopilot")
+        rows[p, E.TAKEOVER] = _t(P.YIELDED, "yielded",
+                                 "yield to the pilot: never resume; wait for the disarm")
         rows[p, E.CONTRADICTION] = _t(P.LANDING, _FAILSAFE, "land (link integrity)")
     rows[P.LANDING, E.CONTRADICTION] = _t(None, note="go on landing")
     for p in (P.TAKEOFF, P.MISSION, P.HOLD, P.REENGAGE):

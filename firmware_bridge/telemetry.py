@@ -23,7 +23,7 @@ OFFBOARD_MAIN_MODE = 6
 
 _KEPT = {"HEARTBEAT": "heartbeat", "SYS_STATUS": "sys_status",
          "EXTENDED_SYS_STATE": "ext_state", "LOCAL_POSITION_NED": "position",
-         "ATTITUDE": "attitude"}
+         "ATTITUDE": "attitude", "CURRENT_MODE": "current_mode"}
 
 
 def px4_main_mode(custom_mode: int) -> int:
@@ -70,6 +70,7 @@ class Telemetry:
         self.ext_state: Stamped | None = None
         self.position: Stamped | None = None
         self.attitude: Stamped | None = None
+        self.current_mode: Stamped | None = None    # PX4 sends it at once on a mode change
         self.acks: list[Stamped] = []
         self.received = 0
         self.last_wall = -math.inf          # time.monotonic() of the newest message
@@ -106,6 +107,15 @@ class Telemetry:
     def offboard(self) -> bool:
         """The newest HEARTBEAT reports OFFBOARD."""
         return self.heartbeat is not None and VehicleReport.of(self.heartbeat.msg).offboard
+
+    def newest_mode_offboard(self) -> bool | None:
+        """Whether the newest mode report (HEARTBEAT or CURRENT_MODE) says OFFBOARD (None
+        before any): the earliest word of a switch, not yet a believed one."""
+        reports = [s for s in (self.heartbeat, self.current_mode) if s is not None]
+        if not reports:
+            return None
+        newest = max(reports, key=lambda s: s.n)
+        return px4_main_mode(newest.msg.custom_mode) == OFFBOARD_MAIN_MODE
 
     @property
     def prearm_ok(self) -> bool:

@@ -6,13 +6,17 @@
   ``heartbeat_timeout_s`` and came back (in OFFBOARD or not);
 - VEHICLE_LOST: nothing at all from the autopilot for ``vehicle_lost_s`` of wall-clock time (in
   lockstep the vehicle's time stops with the vehicle, so only the wall clock can tell);
-- MODE_LEFT, OFFBOARD_AGAIN, DISARMED, CONTRADICTION: a change of the vehicle's mode or
-  arming, believed only once it is *consistent*. A report is one HEARTBEAT (from the pinned
-  endpoint: :mod:`.link` drops every other); a change is believed when at least two
-  consecutive HEARTBEATs spanning ``confirm_s`` say it, so one forged or corrupted report is
-  outvoted by the next real one. A disarm is believed only when the vehicle is also on the
-  ground (EXTENDED_SYS_STATE ON_GROUND, or the altitude below ``ground_altitude``); a disarm
-  reported while it is flying is a CONTRADICTION, a link-integrity failure.
+- TAKEOVER, OFFBOARD_AGAIN, DISARMED, CONTRADICTION: a change of the vehicle's mode or
+  arming, believed only once it is *consistent*. A report is one HEARTBEAT or one
+  CURRENT_MODE (from the pinned endpoint: :mod:`.link` drops every other; PX4 sends
+  CURRENT_MODE at once on a mode change, 2 ms after a ground station's switch on PX4 SIH,
+  and the bridge asks for it at 10 Hz; the armed flag is the newest HEARTBEAT's); a change is
+  believed when at least two consecutive reports spanning ``confirm_s`` say it, or three in a
+  row, so one forged or corrupted report is outvoted by the next real one. A switch out of
+  OFFBOARD by someone else while the link is fine is the pilot's TAKEOVER. A disarm is
+  believed only when the vehicle is also on the ground (EXTENDED_SYS_STATE ON_GROUND, or the
+  altitude below ``ground_altitude``); a disarm reported while it is flying is a
+  CONTRADICTION, a link-integrity failure.
 """
 
 from __future__ import annotations
@@ -22,7 +26,12 @@ import time
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.supervisor import Event
-from firmware_bridge.telemetry import Telemetry, VehicleReport
+from firmware_bridge.telemetry import (
+    OFFBOARD_MAIN_MODE,
+    Telemetry,
+    VehicleReport,
+    px4_main_mode,
+)
 
 __all__ = ["LinkWatch"]
 
@@ -55,8 +64,9 @@ class LinkWatch:
     def believe(self, report: VehicleReport) -> None:
         """Start watching from a report the bridge confirmed itself (after arming)."""
         self.believed, self._run, self._contradiction = report, None, False
-        if self.tel.heartbeat is not None:
-            self._seen_n = self.tel.heartbeat.n
+        seen = [st.n for st in (self.tel.heartbeat, self.tel.current_mode) if st is not None]
+        if seen:
+            self._seen_n = max(seen)
 
     def events(self, now: float, altitude: float | None) -> list[Event]:
         """Events of this step (bridge time ``now``; the state's altitude if there is one)."""
@@ -84,23 +94,35 @@ class LinkWatch:
             return [Event.HEARTBEAT_BACK]          # (a disarm in it is voted on as usual)
         return []
 
+    def _reports(self) -> list:
+        """The mode reports that arrived since the last look, in their order: (report, t, n)."""
+        tel, out = self.tel, []
+        armed = VehicleReport.of(tel.heartbeat.msg).armed
+        for st in (tel.heartbeat, tel.current_mode):
+            if st is None or st.n <= self._seen_n:
+                continue
+            offboard = px4_main_mode(st.msg.custom_mode) == OFFBOARD_MAIN_MODE
+            rep = VehicleReport.of(st.msg) if st is tel.heartbeat else VehicleReport(armed,
+                                                                                     offboard)
+            out.append((rep, st.t, st.n))
+        return sorted(out, key=lambda r: r[2])
+
     def _mode_events(self, altitude: float | None) -> list[Event]:
-        hb = self.tel.heartbeat
-        if self.believed is None or hb.n == self._seen_n:
+        if self.believed is None:
             return []
-        self._seen_n = hb.n
-        report = VehicleReport.of(hb.msg)
-        if report == self.believed:
-            self._run = None
-            return []
-        if self._run is None or self._run[0] != report:
-            self._run = (report, hb.t, 1)
-        else:
-            self._run = (report, self._run[1], self._run[2] + 1)
-        seen, since, count = self._run
-        if count < 2 or hb.t - since < self.confirm_s:
-            return []
-        return self._changed(self.believed, seen, altitude)
+        for report, t, n in self._reports():
+            self._seen_n = n
+            if report == self.believed:
+                self._run = None
+                continue
+            if self._run is None or self._run[0] != report:
+                self._run = (report, t, 1)
+            else:
+                self._run = (report, self._run[1], self._run[2] + 1)
+            seen, since, count = self._run
+            if count >= 3 or (count >= 2 and t - since >= self.confirm_s):
+                return self._changed(self.believed, seen, altitude)
+        return []
 
     def _changed(self, old: VehicleReport, new: VehicleReport, altitude) -> list[Event]:
         if old.armed and not new.armed:
@@ -114,7 +136,7 @@ class LinkWatch:
         self.believed, self._run = new, None
         if not new.armed:
             return []
-        return [Event.OFFBOARD_AGAIN if new.offboard else Event.MODE_LEFT]
+        return [Event.OFFBOARD_AGAIN if new.offboard else Event.TAKEOVER]
 
     def _on_ground(self, altitude: float | None) -> bool:
         ext = self.tel.ext_state

@@ -4,6 +4,7 @@ import copy
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import struct
@@ -829,6 +830,7 @@ def test_a_cross_reference_between_fields_exits_2_before_any_work(tmp_path, caps
     def no_work(spec):
         raise AssertionError("the design was worked on before its fields were checked")
     monkeypatch.setattr(cli_module, "certify", no_work)
+    shutil.copy(DESIGNS / "drone.sets.toml", tmp_path)       # the file it reads D_1 from
     code, err = design_case(tmp_path, capsys, text)
     assert code == 2, err
     assert words in err, err

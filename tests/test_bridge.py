@@ -33,6 +33,7 @@ from firmware_bridge import bridge as bridge_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
 from firmware_bridge.controllers import make_controller
+from firmware_bridge.gcs import ARRAY_FIELDS, VALUE_NAMES
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
 from firmware_bridge.link_bench import tlog_bad_records
@@ -43,11 +44,13 @@ from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
 from firmware_bridge.replay import open_loop, read_tlog, read_ulog, replay
 from firmware_bridge.shared import parse_signing_key, quaternion_from_euler
 from firmware_bridge.state import StateConfig, StateMap
+from tests.ground_station import Station
 from tests.ulog_writer import write_ulog
 
 LOOPBACK = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]
 CMD_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+CURRENT_MODE = 436.0                   # the development dialect's CURRENT_MODE id
 LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 TOL = 0.05                                       # |y - r| at the end of a hold [m]
@@ -207,13 +210,17 @@ def test_full_sequence_arms_enters_offboard_flies_and_lands(middle):
     assert f.summary["result"] == "completed" and f.events() == []
     assert f.phases() == ["CONNECTING", "STREAMING", "OFFBOARD", "ARMING", "TAKEOFF", "MISSION",
                           "LANDING", "DISARMING"]
-    commands = [(c["command"], c["result"]) for c in f.summary["commands"]]
+    # the optional CURRENT_MODE stream aside (the mock does not have it: UNSUPPORTED)
+    commands = [(c["command"], c["result"]) for c in f.summary["commands"]
+                if c.get("param1") != CURRENT_MODE]
     accepted = [c for c, r in commands if r == "MAV_RESULT_ACCEPTED"]
     assert accepted == ["MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_SET_MESSAGE_INTERVAL",
                         "MAV_CMD_DO_SET_MODE", "MAV_CMD_COMPONENT_ARM_DISARM",
                         "MAV_CMD_COMPONENT_ARM_DISARM"]
     assert all(r in ("MAV_RESULT_ACCEPTED", "MAV_RESULT_TEMPORARILY_REJECTED")
                for _, r in commands)
+    optional = [c["result"] for c in f.summary["commands"] if c.get("param1") == CURRENT_MODE]
+    assert optional == ["MAV_RESULT_UNSUPPORTED"]
     t = f.steps["t"]
     assert t[f.rows(Phase.OFFBOARD)[0]] - t[f.rows(Phase.STREAMING)[0]] >= 1.0
     modes = set(f.traj["mode"][f.traj["armed"]])
@@ -354,6 +361,59 @@ def test_bad_configuration_is_a_clear_error(tmp_path):
     m = load_mission(str(good), duration_scale=0.5)
     assert m.name == "box" and m.holds[0].duration == 5.0
     assert BUILTIN_MISSIONS["wind-test"].duration == 120.0
+
+
+# -- a ground station beside the bridge -----------------------------------------------------------
+
+def test_a_ground_station_sees_the_vehicle_and_apc_and_is_heard_by_the_vehicle(generated,
+                                                                             tmp_path):
+    """``--gcs``: the vehicle's packets reach the station as they came, APC's values at 10 Hz
+    (one per three steps), the station's command reaches the vehicle and its answer comes
+    back; neither the bridge's setpoints nor the station's own packets are echoed to it."""
+    station = Station()
+    asked = {}
+
+    def ask(c: Ctx):
+        def hook(bridge):
+            if bridge.phase is Phase.MISSION and not asked and station.heartbeats:
+                station.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                   mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+                                                   0, 0, 0, 0, 0, 0)
+                asked["k"] = bridge.k
+        return hook
+
+    try:
+        f = fly(generated, tmp_path, hook=ask, gcs=f"udpout:{LOOPBACK}:{station.port}")
+        time.sleep(0.3)                                   # the last datagrams in flight
+    finally:
+        station.close()
+    assert f.summary["result"] == "completed" and asked
+    gcs = f.summary["gcs"]
+    assert gcs["from_gcs"] >= 1 and gcs["to_gcs"] > 100
+    steps = f.summary["steps"]
+    for name in VALUE_NAMES:
+        n = len(station.times[f"NAMED_VALUE_FLOAT:{name}"])
+        assert n >= 0.9 * steps / 3, (name, n, steps)
+    assert len(station.times["DEBUG_FLOAT_ARRAY"]) >= 0.9 * steps / 3
+    for kind in ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED"):
+        assert station.sources[kind] == {(1, 1)}, kind            # the vehicle's, as it came
+    acks = [m for m in station.received if m.get_type() == "COMMAND_ACK"
+            and m.command == mavlink.MAV_CMD_REQUEST_MESSAGE]
+    assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED]
+    assert "SET_ATTITUDE_TARGET" not in station.times and "COMMAND_LONG" not in station.times
+    # The values are the step records' (d̂ lateral as an acceleration).
+    dhat = [m.value for m in station.received if m.get_type() == "NAMED_VALUE_FLOAT"
+            and m.name == "apc_dhat_y"]
+    recorded = f.steps["d_hat"][:, 2] / f.bridge.period
+    recorded = recorded[np.isfinite(recorded)]
+    assert np.isfinite(dhat).any() and max(abs(np.nanmax(dhat)), abs(np.nanmin(dhat))) \
+        <= np.abs(recorded).max() + 1e-6
+
+
+def test_the_values_for_the_ground_station_are_listed_in_the_docs():
+    text = (ROOT / "docs" / "real-vehicle.md").read_text()
+    for name in (*VALUE_NAMES, *ARRAY_FIELDS):
+        assert f"`{name}`" in text, name
 
 
 # -- failsafes ----------------------------------------------------------------------------------
@@ -869,7 +929,7 @@ def test_a_takeover_yields_with_a_closed_loop_hold_and_offboard_again_lands(gene
     it lands under its own control and exits with the vehicle disarmed on the ground."""
     f = fly(generated, tmp_path, scale=0.35, actions={30: _set_mode(4, 3), 150: _set_mode(6)})
     assert f.summary["result"] == "landed-after-failsafe"
-    assert f.events() == ["mode-left", "offboard-again"]
+    assert f.events() == ["takeover", "offboard-again"]
     yielded = f.rows(Phase.YIELDED)
     assert yielded.size > 60
     sent = yielded[f.steps["sent"][yielded] == 1]

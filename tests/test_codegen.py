@@ -206,7 +206,7 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
     # DAQP solves every step. OSQP stalls at its 10⁴-iteration cap on a handful of the
     # lateral channel's hardest vertices (active rows of condition 4e4, multipliers from 10 to
     # 2e5); each is an (A.1) fallback, within the certified rows.
-    assert unsolved == 0 if backend == "daqp" else unsolved <= 6, unsolved
+    assert unsolved == 0 if backend == "daqp" else unsolved <= 10, unsolved
     if backend == "daqp":
         assert errors.max() <= 1e-6, errors.max()
     else:

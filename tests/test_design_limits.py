@@ -13,6 +13,7 @@ import fcntl
 import os
 import pty
 import select
+import shutil
 import signal
 import struct
 import subprocess
@@ -76,6 +77,7 @@ def test_the_largest_accepted_design_shows_progress_and_stops_on_ctrl_c(tmp_path
     assert old in DRONE
     design = tmp_path / "drone.toml"
     design.write_text(DRONE.replace(old, new))
+    shutil.copy(DESIGNS / "drone.sets.toml", tmp_path)          # the file it reads D_1 from
     code, shown = _interrupt_at(design, stage, later)
     assert code == 130, shown[-400:]
     assert "apc design: interrupted" in shown

@@ -15,8 +15,11 @@ flight test is skipped with one line naming docs/sitl.md.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import struct
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -182,16 +185,25 @@ def test_missing_build_is_a_skip_reason_naming_the_docs(tmp_path, monkeypatch):
     assert "\n" not in reason                                 # one line in pytest's summary
     (tmp_path / "half").mkdir()
     ok, reason = available(tmp_path / "half")
-    assert not ok and "lacks run, bin/px4, etc/" in reason and "docs/sitl.md" in reason
+    assert not ok and "lacks bin/px4, etc/" in reason and "docs/sitl.md" in reason
+    fake_build(tmp_path / "stale", "true")
+    (tmp_path / "stale" / "run").chmod(0o644)                 # a run that cannot be started
+    ok, reason = available(tmp_path / "stale")
+    assert not ok and "lacks an executable run" in reason
     with pytest.raises(Px4SitlError, match="docs/sitl.md"):
         Px4Sitl(tmp_path / "no-such-build", lock_path=tmp_path / "lock").start()
 
 
 def test_the_bridge_does_not_depend_on_the_launcher():
-    package = Path(__file__).resolve().parents[1] / "firmware_bridge"
-    users = [p.name for p in package.glob("*.py")
-             if p.name != "px4_sitl.py" and "px4_sitl" in p.read_text()]
-    assert users == []
+    """The flight path (the bridge and what it imports) never loads the SITL tooling."""
+    code = ("import json, sys, firmware_bridge.bridge; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.startswith('firmware_bridge.'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, cwd=Path(__file__).resolve().parents[1], check=True)
+    loaded = json.loads(out.stdout)
+    assert "firmware_bridge.link" in loaded                   # the closure was really walked
+    tooling = {"firmware_bridge.px4_sitl", "firmware_bridge.rig", "firmware_bridge.px4_baseline"}
+    assert tooling.isdisjoint(loaded), sorted(tooling & set(loaded))
 
 
 def fake_build(root: Path, script: str) -> Path:
@@ -274,8 +286,8 @@ def test_offboard_sequence_against_px4(hover, px4):
     commands = [(c["command"], c["result"]) for c in summary["commands"]]
     accepted = [c for c, r in commands if r == "MAV_RESULT_ACCEPTED"]
     assert accepted == ["MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_SET_MESSAGE_INTERVAL",
-                        "MAV_CMD_DO_SET_MODE", "MAV_CMD_COMPONENT_ARM_DISARM",
-                        "MAV_CMD_COMPONENT_ARM_DISARM"], commands
+                        "MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_DO_SET_MODE",
+                        "MAV_CMD_COMPONENT_ARM_DISARM", "MAV_CMD_COMPONENT_ARM_DISARM"], commands
     t, phase = steps["t"], steps["phase"].astype(int)
     mission = t[phase == int(Phase.MISSION)]
     assert mission[-1] - mission[0] >= 0.95 * SCALE * 60.0, why   # the whole hold was flown

@@ -88,7 +88,7 @@ def test_a_takeover_is_never_answered_by_open_loop_flight():
     """Leaving OFFBOARD yields; OFFBOARD again while yielded lands under closed-loop
     control; a disarm is believed only on the ground (a contradiction lands)."""
     for phase in (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING, Phase.HOLD):
-        assert TABLE[phase, Event.MODE_LEFT].next is Phase.YIELDED
+        assert TABLE[phase, Event.TAKEOVER].next is Phase.YIELDED
         assert TABLE[phase, Event.CONTRADICTION].next in (Phase.LANDING, None)
     assert TABLE[Phase.YIELDED, Event.OFFBOARD_AGAIN].next is Phase.LANDING
 
