@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test design codegen bench sitl help clean
+.PHONY: setup demo test design codegen bench results sitl help clean
 
 setup: $(STAMP)
 
@@ -103,6 +103,14 @@ endif
 	    $(foreach v,$(B_RUNS),--command '$(strip $($(v)))') \
 	    $(addprefix --figure $(BENCH)/,$(B_FIGURES))
 
+# APC beside the offset-free baselines, measured into docs/controllers.json (the named
+# scenarios of `apc sim`, safety campaigns of `apc campaign` on both designs, certified afresh
+# from their files; the campaigns' own output goes to build/controllers/), then
+# docs/controllers.md from that JSON alone. Under an hour on 2 cores; run it on an idle machine.
+results: setup
+	$(BIN)/python -m apc_codegen.scale.results measure --out docs/controllers.json
+	$(BIN)/python -m apc_codegen.scale.results page docs/controllers.json > docs/controllers.md
+
 # ruff first (the lint rules are in pyproject.toml). pytest exits 5 when it collected nothing;
 # that must fail, and it does (non-zero).
 # In a loopback-only network namespace where the machine allows it (tests/isolated.sh). DAQP's
@@ -122,6 +130,8 @@ help:
 	@echo "make codegen   generate and build both controllers into generated/"
 	@echo "make bench     time the generated C (host, peers, Cortex-M4F) and the bridge under a"
 	@echo "               flood into build/bench/, write docs/benchmarks.md (about 10 minutes)"
+	@echo "make results   APC beside the baselines (closed loops, safety campaigns) into"
+	@echo "               docs/controllers.json, write docs/controllers.md (under an hour)"
 	@echo "make sitl      start PX4 SITL, fly it, stop it (docs/sitl.md) into build/sitl/"
 	@echo "               MISSION=$(MISSION) (hover, wind-test, bungee-test or a file)"
 	@echo "               SCALE=$(SCALE) (factor on every hold)  RIG=$(RIG) (mocap or gps)"

@@ -86,23 +86,21 @@ def test_the_controllers_json_measured_the_plan(committed):
 
 
 def test_measuring_a_short_plan_gives_a_consistent_json_and_its_page(paper_design, tmp_path):
-    """The measuring path end to end on the paper example: two scenarios, the three
-    controllers in a 3-run × 20-step campaign (APC by the Python reference and the C)."""
+    """The measuring path end to end on the paper example: one scenario and the three
+    controllers in a 3-run × 20-step campaign on one worker (APC by the Python reference;
+    the generated C in a campaign is tests/test_campaign.py's)."""
     plan = R.Plan(
         sims=tuple(R.SimSpec("feasibility", "paper_example", "edge-of-reach", c)
                    for c in R.BASELINES),
-        campaigns=R.scaled(R.Plan((), R._side_by_side("paper_example", "paper_example",
-                                                      200, 300, 7, 1)
-                                  + (R.CampaignSpec("drone-c", "paper_example", "apc", 2000,
-                                                    600, 1, 1),)), 3, 20).campaigns)
+        campaigns=R._side_by_side("paper_example", "paper_example", 3, 20, 7, 1))
     results = R.measure(plan, tmp_path / "work", {"paper_example": paper_design.artifact()},
                         show_progress=False)
     results = json.loads(json.dumps(results))                  # what the file holds
     assert set(results["designs"]) == {"paper_example"}
     _check_commands(results)
     _check_figures(results)
-    assert [c["runs"] * c["steps"] for c in results["campaigns"]] == [60] * 4
-    assert results["campaigns"][-1]["backend"] == "daqp"
+    assert [(c["controller"], c["runs"] * c["steps"], c["workers"])
+            for c in results["campaigns"]] == [(c, 60, 1) for c in R.BASELINES]
     # The conventional MPC loses feasibility on edge-of-reach (r beyond the edge of Y_s(d)).
     by = {s["controller"]: s for s in results["sims"]}
     assert by["conventional"]["infeasible_steps"] > 0 == by["apc"]["infeasible_steps"]
@@ -113,4 +111,8 @@ def test_measuring_a_short_plan_gives_a_consistent_json_and_its_page(paper_desig
                    f"{by['tracking-offset-free']['infeasible_steps']} |")
     for c in results["campaigns"]:
         assert f"    {c['command']}" in page
+        row = next(line for line in page.splitlines()
+                   if line.startswith(f"| {R.LABELS[c['controller']]} |"))
+        assert row.split(" | ")[1:5] == [R._count(c[k]) for k in (
+            "infeasible_steps", "runs_with_infeasible", "violations", "runs_with_violation")]
     assert "`zero-estimate` |" not in page                     # no offsets measured, no rows

@@ -19,7 +19,8 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from apc_codegen.bench.markdown import machine_line
 from apc_codegen.design.artifact import Artifact
 from apc_codegen.pipeline import load_any_design
 from apc_codegen.scale.campaign import campaign
+from apc_codegen.scale.cluster import dask_client
 from apc_codegen.sim import scenario, simulate
 
 __all__ = ["DESIGN_FILES", "BASELINES", "SimSpec", "CampaignSpec", "Plan", "PLAN", "measure",
@@ -134,10 +136,11 @@ def _sim(spec: SimSpec, art: Artifact) -> dict:
             "hold_end_offsets": [float(np.linalg.norm(art.C @ x[k] - r[k])) for k in ends]}
 
 
-def _campaign(spec: CampaignSpec, art: Artifact, work: Path, show: bool) -> dict:
+def _campaign(spec: CampaignSpec, art: Artifact, work: Path, scheduler: str,
+              show: bool) -> dict:
     out = work / f"{spec.design}-{spec.controller}-{'python' if spec.python else 'c'}"
     s = campaign(art, spec.runs, spec.steps, spec.seed, spec.controller,
-                 use_python_reference=spec.python, n_workers=spec.workers, out_dir=out,
+                 use_python_reference=spec.python, scheduler=scheduler, out_dir=out,
                  show_progress=show)
     return {**asdict(spec), "command": spec.command(), "certified": art.verified,
             **{k: s[k] for k in CAMPAIGN_FIGURES}}
@@ -174,9 +177,15 @@ def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
         _say(show_progress, spec.command())
         sims.append(_sim(spec, arts[spec.design]))
     campaigns = []
-    for spec in plan.campaigns:
-        _say(show_progress, spec.command())
-        campaigns.append(_campaign(spec, arts[spec.design], Path(work), show_progress))
+    with ExitStack() as clusters:
+        scheduler = {}                          # one LocalCluster per worker count, reused
+        for spec in plan.campaigns:
+            if spec.workers not in scheduler:
+                client = clusters.enter_context(dask_client(None, spec.workers))
+                scheduler[spec.workers] = client.scheduler.address
+            _say(show_progress, spec.command())
+            campaigns.append(_campaign(spec, arts[spec.design], Path(work),
+                                       scheduler[spec.workers], show_progress))
     m = machine()
     return {"date": m.pop("date"), "machine": m, "python": m["python"],
             "commands": ["python -m apc_codegen.scale.results measure --out "
@@ -187,13 +196,6 @@ def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
                             "certified": arts[n].verified} for n in plan.designs()},
             "seconds": round(time.perf_counter() - started, 1),
             "sims": sims, "campaigns": campaigns}
-
-
-def scaled(plan: Plan, runs: int, steps: int, workers: int | None = None) -> Plan:
-    """``plan`` with every campaign cut to ``runs`` × ``steps`` (a quick run of the same)."""
-    return replace(plan, campaigns=tuple(replace(c, runs=runs, steps=steps,
-                                                 workers=workers or c.workers)
-                                         for c in plan.campaigns))
 
 
 # -- the page -----------------------------------------------------------------------------------
