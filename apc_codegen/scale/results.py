@@ -96,6 +96,7 @@ class Plan:
 
 
 def _side_by_side(table: str, design: str, runs: int, steps: int, seed: int, workers: int):
+    """The campaigns of :data:`BASELINES` on the same draws (APC by the Python reference)."""
     return tuple(CampaignSpec(table, design, c, runs, steps, seed, workers, c == "apc")
                  for c in BASELINES)
 
@@ -138,7 +139,8 @@ def _sim(spec: SimSpec, art: Artifact) -> dict:
 
 def _campaign(spec: CampaignSpec, art: Artifact, work: Path, scheduler: str,
               show: bool) -> dict:
-    out = work / f"{spec.design}-{spec.controller}-{'python' if spec.python else 'c'}"
+    in_c = spec.controller == "apc" and not spec.python
+    out = work / f"{spec.design}-{spec.controller}-{'c' if in_c else 'python'}"
     s = campaign(art, spec.runs, spec.steps, spec.seed, spec.controller,
                  use_python_reference=spec.python, scheduler=scheduler, out_dir=out,
                  show_progress=show)
