@@ -97,7 +97,7 @@ from firmware_bridge.records import StepLog, TlogWriter, companion_paths, summar
 from firmware_bridge.serial_link import SerialEndpoint, SerialPort, is_serial
 from firmware_bridge.shared import parse_signing_key
 from firmware_bridge.state import StateConfig, StateMap, VehicleState
-from firmware_bridge.streams import plan_streams
+from firmware_bridge.streams import CURRENT_MODE_ID, plan_streams
 from firmware_bridge.supervisor import TERMINAL, Event, Phase, Supervisor, phase_timeouts
 from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
 from firmware_bridge.watch import LinkWatch
@@ -373,7 +373,8 @@ class Bridge:
                             config.component_id) if config.gcs else None)
         self.telemetry = Telemetry(config.system_id)
         self.watch = LinkWatch(self.telemetry, config.heartbeat_timeout_s,
-                               config.vehicle_lost_s, config.mode_confirm_s)
+                               config.vehicle_lost_s, config.mode_confirm_s,
+                               ask=self._ask_current_mode)
         self.clock = LockstepClock(self.period) if config.lockstep else RealTimeClock(self.period)
         self.commander = Commander(self.port, self.telemetry, config.autopilot)
         self.curve = ThrustCurve(config.hover_thrust, config.thrust_model_factor)
@@ -848,6 +849,13 @@ class Bridge:
                 mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0))
             s.origin_t = now
         return False
+
+    def _ask_current_mode(self) -> None:
+        """One CURRENT_MODE now (MAV_CMD_REQUEST_MESSAGE): the fresh report that confirms or
+        outvotes the first report of a mode change (:class:`.watch.LinkWatch`)."""
+        self.port.send(self.port.mav.command_long_encode(
+            *self.config.autopilot, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+            CURRENT_MODE_ID, 0, 0, 0, 0, 0, 0))
 
     def _mocap_missing(self) -> str:
         """Why no pose came within ``mocap_wait_s``."""

@@ -1,4 +1,4 @@
-"""How the bridge's 30 Hz loop holds up under a datagram flood (issue 12's figures), as JSON.
+"""How the bridge's 30 Hz loop holds up under a datagram flood, as JSON.
 
 ``python -m firmware_bridge.link_bench --design generated/drone`` flies the hover mission in
 real time against ``apc mock-vehicle`` (its own process) and, in mid-mission, floods the

@@ -6,7 +6,10 @@ The bridge asks for exactly what it uses (MAV_CMD_SET_MESSAGE_INTERVAL, in STREA
   lockstep; the state without a mocap, and PX4's view beside it with one) and ATTITUDE (100
   Hz: the measured roll, the yaw); with a ground truth, HIL_STATE_QUATERNION at 100 Hz;
 - *optional* (a refusal is logged): CURRENT_MODE at 10 Hz, which PX4 sends at once on a mode
-  change, so that a pilot's takeover is seen within a few steps (the mock does not have it);
+  change and then whenever its vehicle state is published (about 2 Hz on PX4 SIH, whatever
+  the rate asked); with the fresh report the bridge requests on a change
+  (:mod:`.watch`), a pilot's takeover is believed within a few steps (the mock does not have
+  it);
 
 and takes HEARTBEAT, SYS_STATUS and EXTENDED_SYS_STATE at the autopilot's 1 Hz.
 
@@ -31,6 +34,7 @@ __all__ = ["StreamPlan", "plan_streams", "KEPT", "NARROW_BYTES_S", "message_id"]
 #: Below this capacity [B/s] a line is narrow (see the module doc).
 NARROW_BYTES_S = 20000.0
 _M = mavlink
+CURRENT_MODE_ID = _M.MAVLINK_MSG_ID_CURRENT_MODE       # not in pymavlink's common dialect
 #: Messages the bridge never turns off.
 KEPT = frozenset({_M.MAVLINK_MSG_ID_HEARTBEAT, _M.MAVLINK_MSG_ID_SYS_STATUS,
                   _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, _M.MAVLINK_MSG_ID_COMMAND_ACK,

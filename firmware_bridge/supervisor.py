@@ -80,8 +80,9 @@ class Event(enum.Enum):
     HEARTBEAT_BACK = "the HEARTBEAT returned, the vehicle still in OFFBOARD"
     HEARTBEAT_BACK_ELSEWHERE = "the HEARTBEAT returned, armed but no longer in OFFBOARD"
     TAKEOVER = ("someone else switched the armed vehicle out of OFFBOARD: the pilot's "
-                "takeover (consecutive CURRENT_MODE or HEARTBEAT reports say it)")
-    OFFBOARD_AGAIN = "two consecutive HEARTBEATs: armed and in OFFBOARD again"
+                "takeover (consecutive reports say it, or one and the fresh CURRENT_MODE "
+                "the bridge asked for)")
+    OFFBOARD_AGAIN = "consistent reports: armed and in OFFBOARD again"
     DISARMED = "two consecutive HEARTBEATs disarmed, consistent with being on the ground"
     CONTRADICTION = "HEARTBEATs say disarmed while EXTENDED_SYS_STATE or the altitude say flying"
     VEHICLE_LOST = "nothing at all from the autopilot for vehicle_lost_s"

@@ -10,9 +10,13 @@
   arming, believed only once it is *consistent*. A report is one HEARTBEAT or one
   CURRENT_MODE (from the pinned endpoint: :mod:`.link` drops every other; PX4 sends
   CURRENT_MODE at once on a mode change, 2 ms after a ground station's switch on PX4 SIH,
-  and the bridge asks for it at 10 Hz; the armed flag is the newest HEARTBEAT's); a change is
-  believed when at least two consecutive reports spanning ``confirm_s`` say it, or three in a
-  row, so one forged or corrupted report is outvoted by the next real one. A switch out of
+  and otherwise as often as its state is published, about 2 Hz on PX4 SIH, whatever rate is
+  asked; the armed flag is the newest HEARTBEAT's); a change is believed when at least two
+  consecutive reports say it and the second one answered the bridge's request for a fresh
+  report (MAV_CMD_REQUEST_MESSAGE, sent by ``ask`` when the first report of a change arrives:
+  PX4 answers in about 6 ms) or the two span ``confirm_s``, or three in a row, so one forged
+  or corrupted report is outvoted by the next real one. Arming and mode are voted on
+  separately, since only HEARTBEAT carries the arming flag. A switch out of
   OFFBOARD by someone else while the link is fine is the pilot's TAKEOVER. A disarm is
   believed only when the vehicle is also on the ground (EXTENDED_SYS_STATE ON_GROUND, or the
   altitude below ``ground_altitude``); a disarm reported while it is flying is a
@@ -21,6 +25,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -47,23 +52,27 @@ class LinkWatch:
         See the module docstring.
     ground_altitude : float
         Below this altitude [m] a disarm is consistent with being on the ground.
+    ask : callable, optional
+        ``ask()`` requests one CURRENT_MODE of the autopilot now; called when the first report
+        of a change arrives from a vehicle that sends CURRENT_MODE.
     """
 
     def __init__(self, telemetry: Telemetry, heartbeat_timeout_s: float, vehicle_lost_s: float,
-                 confirm_s: float = 0.5, ground_altitude: float = 0.3):
-        self.tel = telemetry
+                 confirm_s: float = 0.5, ground_altitude: float = 0.3, ask=None):
+        self.tel, self.ask = telemetry, ask
+        self._asked_n: int | None = None                 # message count when ``ask`` was sent
         self.heartbeat_timeout_s, self.vehicle_lost_s = heartbeat_timeout_s, vehicle_lost_s
         self.confirm_s, self.ground_altitude = confirm_s, ground_altitude
         self.heartbeat_lost = False
         self._lost_at_n = 0
         self.believed: VehicleReport | None = None      # None until the vehicle is armed
         self._seen_n = 0                                  # newest HEARTBEAT looked at
-        self._run: tuple[VehicleReport, float, int] | None = None   # report, since, count
+        self._runs: dict[str, tuple[float, int]] = {}  # field -> (since, count) of a change
         self._contradiction = False
 
     def believe(self, report: VehicleReport) -> None:
         """Start watching from a report the bridge confirmed itself (after arming)."""
-        self.believed, self._run, self._contradiction = report, None, False
+        self.believed, self._runs, self._contradiction = report, {}, False
         seen = [st.n for st in (self.tel.heartbeat, self.tel.current_mode) if st is not None]
         if seen:
             self._seen_n = max(seen)
@@ -86,7 +95,7 @@ class LinkWatch:
             self.heartbeat_lost, self._lost_at_n = True, tel.received
             return [Event.HEARTBEAT_LOST]
         if self.heartbeat_lost and tel.heartbeat_after(self._lost_at_n) is not None:
-            self.heartbeat_lost, self._run = False, None
+            self.heartbeat_lost, self._runs = False, {}
             report = VehicleReport.of(tel.heartbeat.msg)
             if self.believed is not None and report.armed and not report.offboard:
                 self.believed, self._seen_n = report, tel.heartbeat.n
@@ -95,48 +104,71 @@ class LinkWatch:
         return []
 
     def _reports(self) -> list:
-        """The mode reports that arrived since the last look, in their order: (report, t, n)."""
-        tel, out = self.tel, []
-        armed = VehicleReport.of(tel.heartbeat.msg).armed
-        for st in (tel.heartbeat, tel.current_mode):
+        """The reports that arrived since the last look, in their order: (fields, t, n), with
+        the fields each carries: a HEARTBEAT ``armed`` and ``offboard``, a CURRENT_MODE only
+        ``offboard`` (it has no arming flag)."""
+        out = []
+        for st in (self.tel.heartbeat, self.tel.current_mode):
             if st is None or st.n <= self._seen_n:
                 continue
             offboard = px4_main_mode(st.msg.custom_mode) == OFFBOARD_MAIN_MODE
-            rep = VehicleReport.of(st.msg) if st is tel.heartbeat else VehicleReport(armed,
-                                                                                     offboard)
-            out.append((rep, st.t, st.n))
+            fields = (dataclasses.asdict(VehicleReport.of(st.msg)) if st is self.tel.heartbeat
+                      else {"offboard": offboard})
+            out.append((fields, st.t, st.n))
         return sorted(out, key=lambda r: r[2])
 
     def _mode_events(self, altitude: float | None) -> list[Event]:
+        """Arming and mode are voted on separately: only HEARTBEATs say whether the vehicle is
+        armed, and a fresh CURRENT_MODE that answered the bridge's request confirms a mode."""
         if self.believed is None:
             return []
-        for report, t, n in self._reports():
+        for fields, t, n in self._reports():
             self._seen_n = n
-            if report == self.believed:
-                self._run = None
-                continue
-            if self._run is None or self._run[0] != report:
-                self._run = (report, t, 1)
-            else:
-                self._run = (report, self._run[1], self._run[2] + 1)
-            seen, since, count = self._run
-            if count >= 3 or (count >= 2 and t - since >= self.confirm_s):
-                return self._changed(self.believed, seen, altitude)
+            for field, value in fields.items():
+                if self._vote(field, value, t, n):
+                    events = self._changed(field, value, altitude)
+                    if events:
+                        return events
         return []
 
-    def _changed(self, old: VehicleReport, new: VehicleReport, altitude) -> list[Event]:
-        if old.armed and not new.armed:
+    def _vote(self, field: str, value: bool, t: float, n: int) -> bool:
+        """Count one report of ``field``; True once a change of it is consistent."""
+        if value == getattr(self.believed, field):
+            self._runs.pop(field, None)
+            return False
+        run = self._runs.get(field)
+        if run is None:
+            self._runs[field] = run = (t, 1)
+            if field == "offboard":
+                self._ask_again()
+        else:
+            self._runs[field] = run = (run[0], run[1] + 1)
+        since, count = run
+        answered = field == "offboard" and self._asked_n is not None and n > self._asked_n
+        return count >= 3 or (count >= 2 and (answered or t - since >= self.confirm_s))
+
+    def _ask_again(self) -> None:
+        """Ask for a fresh report of the mode (only from a vehicle that sends CURRENT_MODE)."""
+        self._asked_n = None
+        if self.ask is not None and self.tel.current_mode is not None:
+            self._asked_n = self.tel.received
+            self.ask()
+
+    def _changed(self, field: str, value: bool, altitude) -> list[Event]:
+        """Believe a consistent change of ``field``; the events it raises."""
+        if field == "armed" and not value:
             if not self._on_ground(altitude):
                 if self._contradiction:
                     return []
                 self._contradiction = True
                 return [Event.CONTRADICTION]
-            self.believed, self._run = new, None
+            self.believed, self._runs = dataclasses.replace(self.believed, armed=False), {}
             return [Event.DISARMED]
-        self.believed, self._run = new, None
-        if not new.armed:
+        self.believed = dataclasses.replace(self.believed, **{field: value})
+        self._runs.pop(field, None)
+        if field == "armed" or not self.believed.armed:
             return []
-        return [Event.OFFBOARD_AGAIN if new.offboard else Event.TAKEOVER]
+        return [Event.OFFBOARD_AGAIN if value else Event.TAKEOVER]
 
     def _on_ground(self, altitude: float | None) -> bool:
         ext = self.tel.ext_state

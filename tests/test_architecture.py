@@ -1,4 +1,4 @@
-"""The package structure (issue 14): stages import one way, the bridge never imports the mock.
+"""The package structure: stages import one way, the bridge never imports the mock.
 
 The import graph is read from the sources (every ``import``, module level or inside a
 function), so a lazy import cannot hide a cycle.

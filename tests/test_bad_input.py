@@ -113,7 +113,7 @@ def test_assumption17_failure_exits_3(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------
-# Issue 13: every defect found by probing the commands from outside, one test each.
+# Every defect found by probing the commands from outside, one test each.
 # The CLI runs in-process (``main(argv)``); each case asserts the exit code, one line on
 # stderr, no traceback and the words of the message.
 

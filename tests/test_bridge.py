@@ -210,17 +210,15 @@ def test_full_sequence_arms_enters_offboard_flies_and_lands(middle):
     assert f.summary["result"] == "completed" and f.events() == []
     assert f.phases() == ["CONNECTING", "STREAMING", "OFFBOARD", "ARMING", "TAKEOFF", "MISSION",
                           "LANDING", "DISARMING"]
-    # the optional CURRENT_MODE stream aside (the mock does not have it: UNSUPPORTED)
-    commands = [(c["command"], c["result"]) for c in f.summary["commands"]
-                if c.get("param1") != CURRENT_MODE]
+    commands = [(c["command"], c["result"]) for c in f.summary["commands"]]
     accepted = [c for c, r in commands if r == "MAV_RESULT_ACCEPTED"]
-    assert accepted == ["MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_SET_MESSAGE_INTERVAL",
-                        "MAV_CMD_DO_SET_MODE", "MAV_CMD_COMPONENT_ARM_DISARM",
-                        "MAV_CMD_COMPONENT_ARM_DISARM"]
+    assert accepted == ["MAV_CMD_SET_MESSAGE_INTERVAL"] * 3 + [
+        "MAV_CMD_DO_SET_MODE", "MAV_CMD_COMPONENT_ARM_DISARM", "MAV_CMD_COMPONENT_ARM_DISARM"]
     assert all(r in ("MAV_RESULT_ACCEPTED", "MAV_RESULT_TEMPORARILY_REJECTED")
                for _, r in commands)
-    optional = [c["result"] for c in f.summary["commands"] if c.get("param1") == CURRENT_MODE]
-    assert optional == ["MAV_RESULT_UNSUPPORTED"]
+    intervals = [c["param1"] for c in f.summary["commands"]
+                 if c["command"] == "MAV_CMD_SET_MESSAGE_INTERVAL"]
+    assert intervals[-1] == CURRENT_MODE                       # the optional stream, asked last
     t = f.steps["t"]
     assert t[f.rows(Phase.OFFBOARD)[0]] - t[f.rows(Phase.STREAMING)[0]] >= 1.0
     modes = set(f.traj["mode"][f.traj["armed"]])
@@ -648,7 +646,7 @@ def test_a_touchdown_the_altitude_and_land_detector_miss_is_told_by_the_thrust(g
 
 
 def test_a_tlog_that_cannot_be_written_never_stops_control(generated, tmp_path):
-    """The disk fills mid-flight (issue 12, defect 3): the tlog ends, the flight does not."""
+    """The disk fills mid-flight: the tlog ends, the flight does not."""
     told = []
 
     class Told(logging.Handler):
@@ -704,15 +702,21 @@ def test_a_tlog_on_a_full_disk_is_told_on_stderr_while_the_flight_goes_on(genera
 
 
 def test_lost_heartbeat_keeps_streaming_and_reengages_offboard(generated, tmp_path):
+    """The vehicle's status messages stop (HEARTBEAT and CURRENT_MODE) while it switches to
+    AUTO.LOITER; when they come back, the bridge re-engages OFFBOARD."""
     def lose(c: Ctx) -> None:
-        c.mock.command(CMD_INTERVAL, HEARTBEAT, -1)
+        for msg_id in (HEARTBEAT, CURRENT_MODE):
+            c.mock.command(CMD_INTERVAL, msg_id, -1)
         c.mock.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)
 
     def restore(c: Ctx) -> None:
-        c.mock.command(CMD_INTERVAL, HEARTBEAT, 0)
+        for msg_id in (HEARTBEAT, CURRENT_MODE):
+            c.mock.command(CMD_INTERVAL, msg_id, 0)
     f = fly(generated, tmp_path, scale=0.3, actions={30: lose, 150: restore})
     assert f.summary["result"] == "completed"
-    assert f.events() == ["heartbeat-lost", "heartbeat-back-elsewhere", "confirmed"]
+    # The re-engagement is confirmed by the vehicle's own report of OFFBOARD (CURRENT_MODE at
+    # once, and the fresh one the bridge asks for), before the command's HEARTBEAT check.
+    assert f.events() == ["heartbeat-lost", "heartbeat-back-elsewhere", "offboard-again"]
     modes = f.traj["mode"][f.traj["armed"]]
     changes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
     assert changes == ["OFFBOARD", "AUTO_LOITER", "OFFBOARD"]
@@ -900,7 +904,7 @@ def _forged_heartbeat(base_mode: int, custom_mode: int) -> bytes:
 
 
 def test_one_forged_heartbeat_from_the_vehicles_own_endpoint_is_outvoted(generated, tmp_path):
-    """Issue 12's spoof, sent from the pinned endpoint itself (where pinning cannot help): a
+    """A spoof sent from the pinned endpoint itself (where pinning cannot help): a
     forged AUTO.LAND-and-armed HEARTBEAT, later a forged disarmed one. A mode or arming change
     is believed only when consecutive HEARTBEATs say it, and the next real one contradicts
     each. The mission completes."""
@@ -924,13 +928,15 @@ def _set_mode(main: int, sub: int = 0):
 
 
 def test_a_takeover_yields_with_a_closed_loop_hold_and_offboard_again_lands(generated, tmp_path):
-    """Someone switches the vehicle to AUTO.LOITER (confirmed by two HEARTBEATs): the bridge
-    yields, streaming a closed-loop hold, never open-loop setpoints. Switched back to OFFBOARD,
+    """Someone switches the vehicle to AUTO.LOITER: the vehicle reports it at once in
+    CURRENT_MODE, the bridge asks for a fresh one, believes the two and yields within a few
+    steps, streaming a closed-loop hold, never open-loop setpoints. Switched back to OFFBOARD,
     it lands under its own control and exits with the vehicle disarmed on the ground."""
     f = fly(generated, tmp_path, scale=0.35, actions={30: _set_mode(4, 3), 150: _set_mode(6)})
     assert f.summary["result"] == "landed-after-failsafe"
     assert f.events() == ["takeover", "offboard-again"]
     yielded = f.rows(Phase.YIELDED)
+    assert yielded[0] - f.rows(Phase.MISSION)[0] - 30 <= 3          # not the 1 Hz HEARTBEAT's
     assert yielded.size > 60
     sent = yielded[f.steps["sent"][yielded] == 1]
     assert np.all(np.isfinite(f.steps["x"][sent]))          # a state behind every setpoint
@@ -959,8 +965,8 @@ def test_signing_drops_unsigned_and_badly_signed_packets(generated, tmp_path):
 
 
 def test_frames_of_unknown_message_ids_stay_out_of_the_tlog(generated, tmp_path):
-    """pymavlink returns MAVLink_unknown for an unknown id before any CRC or signature check
-    (issue 12, defect 5): such frames are garbage to the bridge, not flight-log records."""
+    """pymavlink returns MAVLink_unknown for an unknown id before any CRC or signature check:
+    such frames are garbage to the bridge, not flight-log records."""
     noise = Injector()
     frame = bytes([0xFD, 4, 0, 0, 7, 1, 1, 0xF0, 0xFF, 0x00, 1, 2, 3, 4, 0xAB, 0xCD])
 
@@ -980,7 +986,7 @@ def test_frames_of_unknown_message_ids_stay_out_of_the_tlog(generated, tmp_path)
 
 
 def test_ten_thousand_random_datagrams_do_not_stop_it(generated, tmp_path):
-    """Issue 12's flood (its timing is measured by firmware_bridge.link_bench): 10⁴ random
+    """A flood (its timing is measured by firmware_bridge.link_bench): 10⁴ random
     datagrams, half of them 1400 bytes, half short ones starting like MAVLink frames. No
     failsafe, every rejection counted by reason, a tlog of CRC-valid records only, and the
     replay of that tlog reproduces the flight."""

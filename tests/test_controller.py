@@ -108,7 +108,7 @@ def test_conventional_loses_feasibility_where_apc_does_not(art):
     ("paper_design", "estimate-ramp"), ("paper_design", "estimate-steps"),
     ("paper_design", "edge-of-reach"), ("drone_design", "edge-of-reach")])
 def test_with_the_strict_target_a_moving_estimate_costs_feasibility(design, name, request):
-    """Issue 15's scenarios (exact d̂(0), the vehicle at rest on target): the classical
+    """The scenarios of an exact d̂(0) with the vehicle at rest on target: the classical
     strict-target MPC becomes infeasible where APC never does (the README table has the
     tracking peer's figures). Assumption 3 holds for the true d in every scenario. (On the
     drone, Y_s(d) is the whole position box for every d that U_s can hold, so only the edge

@@ -163,7 +163,7 @@ def test_find_channels_keeps_a_coupled_system_whole(paper_spec, paper_design):
 
 
 def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(paper_design):
-    """Issue 15: S_K's excess over Raković's outer approximation, the largest over 2000+
+    """S_K's excess over Raković's outer approximation, the largest over 2000+
     directions, is reported, and the refined template keeps it below 3 % in every direction:
     along (1, -1), which the plain template missed by 22 %, and on a dense independent
     sample of 20000 directions (support by HiGHS LPs along (1, -1), independent of the
@@ -187,7 +187,7 @@ def test_the_tube_excess_is_measured_in_every_direction_not_only_the_templates(p
 
 
 def test_the_drone_tube_is_tight_along_k_and_within_its_facet_budget(drone_design):
-    """Issue 15 on the drone: each channel's S_K has at most 8 facets more than the plain
+    """On the drone, each channel's S_K has at most 8 facets more than the plain
     template's set (102 lateral, 20 vertical); the vertical one is within 3 % of Raković's
     outer approximation in every sampled direction. The lateral 5-D channel is not (about
     81 %: 110 facets cannot follow that set in 5-D), but the images K A_K^i in its template
@@ -244,7 +244,7 @@ def test_a_compact_tube_template_halves_the_lateral_tube_and_keeps_u_bar(drone_d
 
 
 def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
-    """``[signals]`` (issue 14): the names reach the artifact; a wrong count, a name that is
+    """``[signals]``: the names reach the artifact; a wrong count, a name that is
     not a C identifier, a repeat, or states that differ from ``[vehicle] states`` are errors."""
     import tomllib
 
@@ -267,7 +267,7 @@ def test_signals_name_every_vector_and_bad_names_are_refused(drone_design):
 
 
 def test_a_design_that_stops_early_is_a_design_with_its_failed_check(paper_spec):
-    """build_design returns, never raises, for a design that does not certify (issue 14): an
+    """build_design returns, never raises, for a design that does not certify: an
     unstable K stops it before any set, as one failed check with its margin."""
     from dataclasses import replace
 

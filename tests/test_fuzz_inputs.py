@@ -1,4 +1,4 @@
-"""Property-based tests (Hypothesis) of every entry point that reads user input (issue 13).
+"""Property-based tests (Hypothesis) of every entry point that reads user input.
 
 Each target gets at least 300 examples (``EXAMPLES``):
 

@@ -241,10 +241,11 @@ def test_the_pilots_takeover_is_recognised_yielded_to_and_the_bridge_exits_after
         pilot.close()
     print(f"\ntakeover: {s['result']}, failsafes {s['failsafes']}")
     kinds = [f["kind"] for f in s["failsafes"]]
-    assert kinds == ["takeover"] and "model-mismatch" not in kinds
+    assert kinds == ["takeover", "disarmed"], kinds       # never a model mismatch
     assert s["result"] == "yielded"
     # PX4 switched when it accepted the pilot's command (its ACK to the station).
     switched = next(t for t in pilot.times["COMMAND_ACK"] if t > events["switch"])
+    print(f"  yielded {events['yielded'] - switched:.3f} s after PX4's ACK of the switch")
     assert events["yielded"] - switched <= 0.5, (events, switched)
     # No request for OFFBOARD after the switch: PX4 never took a setpoint of ours again.
     modes = [c for c in s["commands"] if c["command"] == "MAV_CMD_DO_SET_MODE"]
@@ -252,6 +253,7 @@ def test_the_pilots_takeover_is_recognised_yielded_to_and_the_bridge_exits_after
     assert pilot.mode_change(switched, offboard=True) is None
     disarmed = next(t for t, hb in pilot.heartbeats
                     if t > events["land"] and not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    print(f"  exited {exited - disarmed:.3f} s after the disarm")
     assert exited - disarmed <= 5.0
 
 

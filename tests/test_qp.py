@@ -97,7 +97,7 @@ def test_shifted_candidate_is_feasible(qps, art):
 
 
 def test_the_artifact_records_p_n_rows_and_later_stages_read_them(drone_design, monkeypatch):
-    """The pipeline computes P_N's kept rows once (issue 14); P_N is then built from the
+    """The pipeline computes P_N's kept rows once; P_N is then built from the
     artifact without an LP, and a row index beyond P_N is a design-file error."""
     from dataclasses import replace
 
@@ -150,7 +150,7 @@ def _block_qp(qp: problems.ParametricQP, blk) -> problems.ParametricQP:
 
 
 def test_the_drone_p_n_splits_into_its_channels_with_the_same_minimiser(drone_design, art):
-    """The embedded target solves P_N's independent blocks one by one (issue 16): on the drone
+    """The embedded target solves P_N's independent blocks one by one: on the drone
     they are the lateral (14 variables) and the vertical channel (8); every variable and row is
     in exactly one block, and the blocks' minimisers are the joint QP's. The paper example's
     P_N and the small QPs do not split."""

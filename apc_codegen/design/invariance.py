@@ -118,7 +118,7 @@ def rakovic_support(A: np.ndarray, W: Polytope, directions: np.ndarray,
 
 
 #: The largest excess over Raković's outer approximation in any direction that the template
-#: refinement of :func:`rpi_set` aims for (issue 15: 3 %).
+#: refinement of :func:`rpi_set` aims for (3 %).
 EXCESS_TARGET = 0.03
 
 

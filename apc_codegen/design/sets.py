@@ -40,7 +40,7 @@ def tube_disturbance_set(Bd: np.ndarray, D1: Polytope, D_L: Polytope | None) -> 
     return (W if D_L is None else W.minkowski_sum(D_L)).linear_map(Bd)
 
 
-#: Facets that the template refinement of S_K may add to the plain template's set (issue 15).
+#: Facets that the template refinement of S_K may add to the plain template's set.
 TUBE_EXTRA_FACETS = 8
 
 

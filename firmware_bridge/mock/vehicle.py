@@ -6,8 +6,9 @@ replies to whoever sends it valid MAVLink. It is system 1, component 1 (AUTOPILO
 PX4's custom-mode encoding and behaves like PX4 where the bridge can see it:
 
 - HEARTBEAT, SYS_STATUS (with ``MAV_SYS_STATUS_PREARM_CHECK`` healthy once ready),
-  EXTENDED_SYS_STATE and, once ready, HOME_POSITION at 1 Hz, LOCAL_POSITION_NED at 30 Hz,
-  ATTITUDE at 100 Hz; rates change with ``MAV_CMD_SET_MESSAGE_INTERVAL``.
+  EXTENDED_SYS_STATE and, once ready, HOME_POSITION at 1 Hz, CURRENT_MODE at 2 Hz and at once
+  on a mode change, LOCAL_POSITION_NED at 30 Hz, ATTITUDE at 100 Hz; rates change with
+  ``MAV_CMD_SET_MESSAGE_INTERVAL``, MAV_CMD_REQUEST_MESSAGE sends one now.
 - A COMMAND_ACK for every COMMAND_LONG / COMMAND_INT addressed to it (PX4's result codes:
   refused transitions are ``TEMPORARILY_REJECTED``, malformed requests ``DENIED``, unknown
   commands ``UNSUPPORTED``). A NaN in a parameter the command does not need means "unused"
@@ -50,7 +51,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import development as mavlink   # common + CURRENT_MODE
 
 from firmware_bridge.mavlink_io import parse_datagram
 from firmware_bridge.mock.physics import (
@@ -103,6 +104,9 @@ _TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 _DENIED = mavlink.MAV_RESULT_DENIED
 _UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 
+#: CURRENT_MODE's rate [Hz] besides the report at once on a change: PX4 SIH sends it with each
+#: publication of its vehicle status, about twice a second, whatever rate is asked.
+CURRENT_MODE_HZ = 2.0
 #: Home of the mock (HOME_POSITION): PX4 SIH's default location, where it boots.
 HOME_LAT_LON_ALT = (47.397742, 8.545594, 488.0)
 
@@ -421,6 +425,7 @@ class MockVehicle:
             _Stream(mavlink.MAVLINK_MSG_ID_SYS_STATUS, status),
             _Stream(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status),
             _Stream(mavlink.MAVLINK_MSG_ID_HOME_POSITION, status),
+            _Stream(mavlink.MAVLINK_MSG_ID_CURRENT_MODE, _interval(CURRENT_MODE_HZ)),
             _Stream(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _interval(cfg.position_rate_hz)),
             _Stream(mavlink.MAVLINK_MSG_ID_ATTITUDE, _interval(cfg.attitude_rate_hz)),
             _Stream(mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, None),     # off until asked
@@ -430,6 +435,7 @@ class MockVehicle:
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._send_sys_status,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._send_extended_sys_state,
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._send_home_position,
+            mavlink.MAVLINK_MSG_ID_CURRENT_MODE: self._send_current_mode,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._send_local_position,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._send_attitude,
             mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._send_ground_truth,
@@ -662,9 +668,12 @@ class MockVehicle:
                 and self.t - self._sp_last <= self.config.offboard_loss_s + _EPS)
 
     def _set_mode(self, mode: Mode, reason: str, failsafe: bool = False) -> None:
-        if mode is not self.mode:
+        changed = mode is not self.mode
+        if changed:
             log.info("t=%.3f mode %s -> %s (%s)", self.t, self.mode.name, mode.name, reason)
         self.mode = mode
+        if changed and self._streams[mavlink.MAVLINK_MSG_ID_CURRENT_MODE].interval is not None:
+            self._send_current_mode()                     # as PX4: at once on a change
         self.failsafe = failsafe
         self._failsafe_since = self.t
         self._hold_target = self.quad.p.copy()
@@ -925,6 +934,9 @@ class MockVehicle:
         state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
         self.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
                                 self.mode.custom_mode, state)
+
+    def _send_current_mode(self) -> None:
+        self.mav.current_mode_send(0, self.mode.custom_mode, self.mode.custom_mode)
 
     def _send_sys_status(self) -> None:
         sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
