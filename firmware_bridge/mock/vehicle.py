@@ -51,7 +51,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import development as mavlink   # common + CURRENT_MODE
+from pymavlink.dialects.v20 import development as mavlink  # common + CURRENT_MODE
 
 from firmware_bridge.mavlink_io import parse_datagram
 from firmware_bridge.mock.physics import (
