@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import atexit
 import fcntl
+import logging
 import os
 import re
 import shutil
@@ -44,6 +45,8 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Px4Sitl", "Px4SitlError", "available", "find_build", "load_params", "DEFAULT_LOCK",
            "ENV_VAR", "READY_TEXT", "STARTED_TEXT", "PX4_SOCKET", "MOCAP_RIG_PARAMS"]
@@ -372,13 +375,17 @@ class Px4Sitl:
         """Take the lock, then wait for a PX4 started without it; returns the deadline."""
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
         t0 = time.monotonic()
-        deadline = t0 + self.lock_timeout_s
+        deadline, waited = t0 + self.lock_timeout_s, False
         try:
             while True:
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
                 except BlockingIOError:
+                    if not waited:
+                        log.info("waiting up to %.0f s for another PX4 SITL to stop (%s)",
+                                 self.lock_timeout_s, self.lock_path)
+                        waited = True
                     if time.monotonic() > deadline:
                         holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
                         raise Px4SitlError(
@@ -504,16 +511,19 @@ def fly_main(argv=None) -> int:
     p.add_argument("--rig", choices=("mocap", "gps"), default="mocap")
     p.add_argument("--mocap", default="sih", help="the mocap source on the rig (default sih)")
     p.add_argument("--keep", action="store_true", help="keep PX4's work folder (its ULog)")
+    p.add_argument("--wait", type=float, default=120.0, metavar="S",
+                   help="wait this long for another PX4 SITL of this machine to stop (120 s)")
     p.add_argument("bridge", nargs=argparse.REMAINDER, help="-- then apc bridge's arguments")
     a = p.parse_args(argv)
     bridge = [x for x in a.bridge if x != "--"]
+    logging.basicConfig(level=logging.INFO, format="make sitl: %(message)s")
     ok, why = available()
     if not ok:
         print(f"make sitl: error: {why}", file=_sys.stderr)
         return 10
     rig = a.rig == "mocap"
     sitl = Px4Sitl(params=load_params(MOCAP_RIG_PARAMS) if rig else None, keep=a.keep,
-                   ready_text=STARTED_TEXT if rig else READY_TEXT, lock_timeout_s=10.0)
+                   ready_text=STARTED_TEXT if rig else READY_TEXT, lock_timeout_s=a.wait)
     try:
         sitl.start()
     except Px4SitlError as exc:

@@ -109,7 +109,7 @@ def test_conventional_loses_feasibility_where_apc_does_not(art):
     ("paper_design", "edge-of-reach"), ("drone_design", "edge-of-reach")])
 def test_with_the_strict_target_a_moving_estimate_costs_feasibility(design, name, request):
     """The scenarios of an exact d̂(0) with the vehicle at rest on target: the classical
-    strict-target MPC becomes infeasible where APC never does (the README table has the
+    strict-target MPC becomes infeasible where APC never does (docs/controllers.md has the
     tracking peer's figures). Assumption 3 holds for the true d in every scenario. (On the
     drone, Y_s(d) is the whole position box for every d that U_s can hold, so only the edge
     of X_s makes the strict target fail; its ramps at the D_2 rate stay feasible.)"""
