@@ -20,7 +20,7 @@ import json
 import sys
 import time
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -153,8 +153,23 @@ def _say(show: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
+def _spec_key(kind: str, fields_of: dict) -> tuple:
+    cls = SimSpec if kind == "sims" else CampaignSpec
+    return kind, tuple(fields_of[f.name] for f in fields(cls))
+
+
+def _reusable(previous: dict | None, hashes: dict) -> dict:
+    """The entries of an earlier (partial) results dict measured on today's designs."""
+    if not previous:
+        return {}
+    same = {n for n, d in previous.get("designs", {}).items() if hashes.get(n) == d["hash"]}
+    return {_spec_key(kind, e): e for kind in ("sims", "campaigns")
+            for e in previous.get(kind, []) if e["design"] in same}
+
+
 def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
-            designs: dict[str, Artifact] | None = None, show_progress: bool = True) -> dict:
+            designs: dict[str, Artifact] | None = None, show_progress: bool = True,
+            previous: dict | None = None, save=None) -> dict:
     """Run ``plan``; the results as the dict of docs/controllers.json.
 
     Parameters
@@ -167,6 +182,11 @@ def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
         Artifacts by design name; the others are certified from :data:`DESIGN_FILES`.
     show_progress : bool
         One line per entry and the campaigns' progress bars, on stderr.
+    previous : dict, optional
+        Earlier results: their entries of the plan on designs of the same hash are kept, not
+        measured again (a measurement stopped half-way goes on where it stopped).
+    save : callable, optional
+        Called with the results so far after every entry.
     """
     started = time.perf_counter()
     arts = dict(designs or {})
@@ -174,20 +194,37 @@ def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
         if name not in arts:
             _say(show_progress, f"certifying {DESIGN_FILES[name]}")
             arts[name] = load_any_design(DESIGN_FILES[name])
-    sims = []
+    kept = _reusable(previous, {n: arts[n].hash for n in plan.designs()})
+    results = {"sims": [], "campaigns": []}
+
+    def record(kind: str, spec, run) -> None:
+        entry = kept.get(_spec_key(kind, asdict(spec)))
+        _say(show_progress, ("kept: " if entry else "") + spec.command())
+        results[kind].append(entry or run(spec))
+        results.update(_header(arts, plan, time.perf_counter() - started))
+        if save is not None:
+            save(results)
+
     for spec in plan.sims:
-        _say(show_progress, spec.command())
-        sims.append(_sim(spec, arts[spec.design]))
-    campaigns = []
+        record("sims", spec, lambda sp: _sim(sp, arts[sp.design]))
     with ExitStack() as clusters:
         scheduler = {}                          # one LocalCluster per worker count, reused
-        for spec in plan.campaigns:
+
+        def run(spec: CampaignSpec) -> dict:
             if spec.workers not in scheduler:
                 client = clusters.enter_context(dask_client(None, spec.workers))
                 scheduler[spec.workers] = client.scheduler.address
-            _say(show_progress, spec.command())
-            campaigns.append(_campaign(spec, arts[spec.design], Path(work),
-                                       scheduler[spec.workers], show_progress))
+            return _campaign(spec, arts[spec.design], Path(work), scheduler[spec.workers],
+                             show_progress)
+
+        for spec in plan.campaigns:
+            record("campaigns", spec, run)
+    results.update(_header(arts, plan, time.perf_counter() - started))
+    return {k: results[k] for k in (*_header(arts, plan, 0), "sims", "campaigns")}
+
+
+def _header(arts: dict, plan: Plan, seconds: float) -> dict:
+    """Date, machine, Python, the commands, the designs and the time taken."""
     m = machine()
     return {"date": m.pop("date"), "machine": m, "python": m["python"],
             "commands": ["python -m apc_codegen.scale.results measure --out "
@@ -196,8 +233,7 @@ def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
                          "> docs/controllers.md"],
             "designs": {n: {"file": DESIGN_FILES[n], "hash": arts[n].hash,
                             "certified": arts[n].verified} for n in plan.designs()},
-            "seconds": round(time.perf_counter() - started, 1),
-            "sims": sims, "campaigns": campaigns}
+            "seconds": round(seconds, 1)}
 
 
 # -- the page -----------------------------------------------------------------------------------
@@ -360,16 +396,25 @@ def main(argv=None) -> int:
     q.add_argument("--out", default="docs/controllers.json")
     q.add_argument("--work", default="build/controllers",
                    help="folder of the campaigns' own output (build/controllers)")
+    q.add_argument("--resume", action="store_true",
+                   help="keep the entries of WORK/results.partial.json (written after every "
+                        "entry), else of OUT, that were measured on designs of today's hash")
     q = sub.add_parser("page", help="print the page of a results JSON")
     q.add_argument("results")
     a = p.parse_args(argv)
     if a.cmd == "page":
         sys.stdout.write(render_page(json.loads(Path(a.results).read_text())))
         return 0
-    results = measure(work=a.work)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(results, indent=1) + "\n")
-    print(a.out)
+    out = Path(a.out)
+    partial = Path(a.work) / "results.partial.json"
+    earlier = next((f for f in (partial, out) if f.exists()), None) if a.resume else None
+    previous = json.loads(earlier.read_text()) if earlier else None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    save = lambda r: partial.write_text(json.dumps(r, indent=1) + "\n")  # noqa: E731
+    save(measure(work=a.work, previous=previous, save=save))
+    partial.replace(out)
+    print(out)
     return 0
 
 
