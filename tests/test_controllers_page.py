@@ -116,3 +116,14 @@ def test_measuring_a_short_plan_gives_a_consistent_json_and_its_page(paper_desig
         assert row.split(" | ")[1:5] == [R._count(c[k]) for k in (
             "infeasible_steps", "runs_with_infeasible", "violations", "runs_with_violation")]
     assert "`zero-estimate` |" not in page                     # no offsets measured, no rows
+    # Measured again on top of these results, every entry is kept (nothing runs again) ...
+    saved = []
+    again = R.measure(plan, tmp_path / "none", {"paper_example": paper_design.artifact()},
+                      show_progress=False, previous=results, save=saved.append)
+    assert (again["sims"], again["campaigns"]) == (results["sims"], results["campaigns"])
+    assert len(saved) == len(plan.sims) + len(plan.campaigns)
+    assert not (tmp_path / "none").exists()
+    # ... but none of a design whose hash has changed since.
+    stale = {**results, "designs": {"paper_example": {**results["designs"]["paper_example"],
+                                                      "hash": "0" * 64}}}
+    assert R._reusable(stale, {"paper_example": paper_design.artifact().hash}) == {}
