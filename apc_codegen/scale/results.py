@@ -240,7 +240,7 @@ def _header(arts: dict, plan: Plan, seconds: float) -> dict:
 
 def _fmt(v: float) -> str:
     """A distance: three significant digits from 1e-3 up, else in powers of ten."""
-    return f"{v:.3g}" if v >= 1e-3 or v == 0 else f"{v:.1e}"
+    return f"{v:#.3g}" if v >= 1e-3 else ("0" if v == 0 else f"{v:.1e}")
 
 
 def _count(v: int) -> str:
@@ -291,9 +291,10 @@ def _campaign_section(title: str, runs: list) -> list[str]:
     if not runs:
         return []
     first = runs[0]
+    python = ", APC by the Python reference (`--python`)" if first["python"] else ""
     return [f"### {title}", "",
-            f"{first['runs']} runs × {first['steps']} steps, seed {first['seed']}, "
-            f"APC by the Python reference (`--python`); the same draws for every controller:",
+            f"{first['runs']} runs × {first['steps']} steps, seed {first['seed']}{python}; "
+            "the same draws for every controller:",
             "", *(f"    {c['command']}" for c in runs), "", *_campaign_rows(runs), ""]
 
 
@@ -307,7 +308,14 @@ def _c_section(runs: list) -> list[str]:
                   f"| {_count(c['runs'])} × {c['steps']} | {_count(c['violations'])} | "
                   f"{_count(c['infeasible_steps'])} | {_count(c['fallback_steps'])} | "
                   f"{c['worst_margin']:.2g} | {c['workers']} | {c['seconds']:.1f} | "
-                  f"{c['runs_per_second']:.1f} | {c['runs_per_cpu_second']:.1f} |", ""]
+                  f"{c['runs_per_second']:.1f} | {c['runs_per_cpu_second']:.1f} |", "",
+                  "The generated C (DAQP) runs on a Dask LocalCluster of the workers shown; "
+                  "*fallback steps* are the steps that flew the shifted plan; the *worst "
+                  "constraint margin* is the smallest distance to the boundary of X or U over "
+                  "every step of every run (negative: outside). The wall time was measured at "
+                  "the lowest priority (`nice -n 19`) on a machine shared with other work; "
+                  "runs per CPU second count the workers' own time, which a busy machine does "
+                  "not inflate.", ""]
     return lines
 
 
@@ -328,7 +336,8 @@ def render_page(results: dict) -> str:
         f"Designs: {designs}. Every design is certified afresh from its file; every entry "
         "below names the `apc` command that gives the same figures.",
         "",
-        "Controllers (README, \"Closed loop on the linear model\"): `apc` is Algorithm 1; "
+        "Controllers ([design.md](design.md#closed-loop-on-the-linear-model-algorithm-1-in-"
+        "python)): `apc` is Algorithm 1; "
         "`conventional` is the paper's baseline (Fig. 2b), offset-free tube MPC whose steady "
         "target is computed from the estimate with y_s = r as an equality, with the same "
         "tube, sets and control law; `tracking-offset-free` is its stronger peer with y_s a "
@@ -361,7 +370,7 @@ def render_page(results: dict) -> str:
         "",
         "Each run draws a disturbance sequence inside Assumption 3, a reference inside and "
         "outside the DEOA set and an initial estimate off d(0) by up to the campaign's "
-        "error (README, \"Safety campaigns and design sweeps\"). Columns: *infeasible "
+        "error ([campaigns.md](campaigns.md)). Columns: *infeasible "
         "steps*, the steps whose QP had no solution, summed over the runs; *runs affected*, "
         "the runs with at least one; *steps outside X or U*, the steps at which the state "
         "left the original X or the input left U (by more than 1e-9); *runs with a "
@@ -375,13 +384,6 @@ def render_page(results: dict) -> str:
         *_campaign_section("The paper example", by_table("paper_example")),
         *_campaign_section("The drone", by_table("drone")),
         *_c_section(by_table("drone-c")),
-        "The generated C (DAQP) runs on a Dask LocalCluster of the workers shown; *fallback "
-        "steps* are the steps that flew the shifted plan; the *worst constraint margin* is "
-        "the smallest distance to the boundary of X or U over every step of every run "
-        "(negative: outside). The wall time was measured at the lowest priority (`nice -n "
-        "19`) on a machine shared with other work; runs per CPU second count the workers' "
-        "own time, which a busy machine does not inflate.",
-        "",
     ]
     return "\n".join(lines)
 
