@@ -47,7 +47,7 @@ LABELS = {"apc": "APC", "conventional": "conventional (strict target)",
 CAMPAIGN_FIGURES = ("runs", "steps", "seed", "backend", "violations", "runs_with_violation",
                     "infeasible_steps", "runs_with_infeasible", "fallback_steps",
                     "runs_with_fallback", "worst_margin", "runs_reachable", "median_error_r",
-                    "median_error_rf0", "seconds", "workers", "runs_per_second",
+                    "median_error_rf0", "seconds", "runs_per_second",
                     "cpu_seconds", "runs_per_cpu_second")
 
 
@@ -298,7 +298,8 @@ def _campaign_section(title: str, runs: list) -> list[str]:
             "", *(f"    {c['command']}" for c in runs), "", *_campaign_rows(runs), ""]
 
 
-def _c_section(runs: list) -> list[str]:
+def _c_section(runs: list, cores: int) -> list[str]:
+    """APC's campaigns with the generated C (``workers`` None: one per core, as the CLI)."""
     lines = []
     for c in runs:
         lines += ["### APC on the drone, the generated C", "", f"    {c['command']}", "",
@@ -307,7 +308,7 @@ def _c_section(runs: list) -> list[str]:
                   "runs per CPU second |", "|---|---|---|---|---|---|---|---|---|",
                   f"| {_count(c['runs'])} × {c['steps']} | {_count(c['violations'])} | "
                   f"{_count(c['infeasible_steps'])} | {_count(c['fallback_steps'])} | "
-                  f"{c['worst_margin']:.2g} | {c['workers']} | {c['seconds']:.1f} | "
+                  f"{c['worst_margin']:.2g} | {c['workers'] or cores} | {c['seconds']:.1f} | "
                   f"{c['runs_per_second']:.1f} | {c['runs_per_cpu_second']:.1f} |", "",
                   "The generated C (DAQP) runs on a Dask LocalCluster of the workers shown; "
                   "*fallback steps* are the steps that flew the shifted plan; the *worst "
@@ -383,7 +384,7 @@ def render_page(results: dict) -> str:
         "",
         *_campaign_section("The paper example", by_table("paper_example")),
         *_campaign_section("The drone", by_table("drone")),
-        *_c_section(by_table("drone-c")),
+        *_c_section(by_table("drone-c"), results["machine"]["cores"]),
     ]
     return "\n".join(lines)
 
