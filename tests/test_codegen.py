@@ -379,8 +379,7 @@ def test_codegen_without_daqp_sources_names_the_command_that_fetches_them(arts, 
 def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts, design):
     """DAQP's LDP of each QP block, its bounds composed as affine maps of θ at codegen (from
     what DAQP's own setup formed, daqp_render.c), solved as a least-distance problem and mapped
-    back, z = R⁻¹(w - v(θ)), is the QP's minimiser on that block, at parameters of every size;
-    its acceptance margins are the certified rows' back-off in the LDP's units."""
+    back, z = R⁻¹(w - v(θ)), is the QP's minimiser on that block, at parameters of every size."""
     from apc_codegen.emit.ldp import compose, daqp_setup, solve_composed
     from apc_codegen.emit.sources import daqp_sources
     from apc_codegen.qp.blocks import qp_blocks
@@ -391,13 +390,10 @@ def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts
            "pn": problems.backed_off(problems.p_n(art), opts.backoff)}
     rng = np.random.default_rng(3)
     for key, qp in qps.items():
-        delta = problems.backoff_vector(qp, opts.backoff if key == "pn" else 0.0)
         typical = problems.typical_theta(art, qp)
         for i, blk in enumerate(qp_blocks(qp)):
             setup = setups[f"{key}{i}"]
-            ldp = compose(qp, blk, setup, delta, opts.accept_tol)
-            np.testing.assert_allclose(ldp.margin, setup.scaling
-                                       * (delta[blk.rows] + opts.accept_tol), rtol=1e-15)
+            ldp = compose(qp, blk, setup)
             solved = 0
             for scale in (0.0, 0.5, 1.0, 2.0):
                 theta = scale * typical * rng.uniform(-1, 1, qp.n_theta)
@@ -408,3 +404,41 @@ def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts
                                            atol=1e-7, err_msg=f"{key}{i} at scale {scale}")
                 solved += 1
             assert solved >= 3, (key, i)
+
+
+@pytest.mark.parametrize("design", ["paper_example", "drone"])
+def test_certified_rows_by_groups_are_the_qps_rows(generated, arts, design):
+    """P_N's rows as the C checks them, group by group over the components of (z, θ) each
+    reads (a tube row's x - x̄(0) as one column pair), are u(θ) - A z and A z - l(θ), with the
+    back-off and the tolerance as the margin; the groups cover every row once."""
+    from apc_codegen.emit.ldp import certified_rows, compose, daqp_setup
+    from apc_codegen.emit.sources import daqp_sources
+    from apc_codegen.qp.blocks import qp_blocks
+    art = arts[design]
+    opts = CodegenOptions.from_artifact(art, backend="daqp")
+    setups = daqp_setup(generated(design, "daqp") / "daqp_render.c", daqp_sources())
+    qp = problems.backed_off(problems.p_n(art), opts.backoff)
+    delta = problems.backoff_vector(qp, opts.backoff)
+    A = qp.A.toarray()
+    rng = np.random.default_rng(5)
+    pairs = []
+    for i, blk in enumerate(qp_blocks(qp)):
+        setup = setups[f"pn{i}"]
+        ldp = compose(qp, blk, setup)
+        rows = certified_rows(qp, blk, setup, ldp, delta, opts.accept_tol)
+        pairs.append(int((rows.groups[0].minus >= 0).sum()))   # the tube's rows come first
+        covered = np.concatenate([np.arange(g.first, g.first + len(g.Q)) for g in rows.groups])
+        np.testing.assert_array_equal(covered, np.arange(len(blk.rows)))
+        np.testing.assert_allclose(rows.margin, delta[blk.rows] + opts.accept_tol, rtol=1e-15)
+        for _ in range(3):
+            z = rng.normal(size=len(blk.vars))
+            theta = problems.typical_theta(art, qp) * rng.uniform(-2, 2, qp.n_theta)
+            _, l, u = qp.vectors(theta)
+            Az = A[np.ix_(blk.rows, blk.vars)] @ z
+            r = rows.slack(z, theta[ldp.theta])
+            np.testing.assert_allclose(r, u[blk.rows] - Az, atol=1e-12)
+            two = l[blk.rows] > -problems.INF / 2
+            np.testing.assert_allclose((rows.width - r)[two], (Az - l[blk.rows])[two],
+                                       atol=1e-12)
+    if design == "drone":   # its tube's rows read x - x̄(0): a pair per state of the channel
+        assert sorted(pairs) == [2, 5]

@@ -32,7 +32,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.config import check_codegen_table, check_name
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.emit.binding import C_TYPES, INFO_FIELDS, INIT_CODES, QP_INFO_FIELDS
-from apc_codegen.emit.ldp import compose, daqp_setup
+from apc_codegen.emit.ldp import certified_rows, compose, daqp_setup
 from apc_codegen.emit.sources import DAQP_VERSION, daqp_sources
 from apc_codegen.errors import DesignFileError, UnsupportedDesignError
 from apc_codegen.qp import problems
@@ -232,19 +232,38 @@ def daqp_context(context: dict, qps: dict, opts: CodegenOptions, out: Path) -> d
     render_templates({**context, "blocks": blocks}, out,
                      (("daqp_render.c.j2", "daqp_render.c", BACKENDS),))
     setups = daqp_setup(out / "daqp_render.c", daqp_sources())
+    group_cols = [1]
     for entry, (qp, blk, name) in zip(blocks, parts):
         setup = setups[entry["key"]]
-        ldp = compose(qp, blk, setup, backoff[name], opts.accept_tol)
+        ldp = compose(qp, blk, setup)
+        rows = None
+        if name == "p_n":   # the QP whose rows are certified (and backed off)
+            rows = certified_rows(qp, blk, setup, ldp, backoff[name], opts.accept_tol)
+            group_cols += [len(g.plus) for g in rows.groups]
         entry.update(nt=len(ldp.theta), theta=_c_ints(ldp.theta), state=setup.state,
                      diagonal=int(setup.diagonal), sense=_c_ints(setup.sense),
                      **{k: _c_array(cast(getattr(source, k)))
                         for source, keys in ((setup, ("M", "scaling")),
-                                             (ldp, ("D", "d0", "width", "V", "v0", "margin")))
+                                             (ldp, ("D", "d0", "width", "V", "v0")))
                         for k in keys},
                      rinv=_c_array(cast(setup.rinv_packed)),
-                     W=None if ldp.W is None else _c_array(cast(ldp.W)))
+                     W=None if ldp.W is None else _c_array(cast(ldp.W)),
+                     certified=None if rows is None else _certified_context(rows, cast))
     return {"blocks": blocks, "block_first": first,
-            "max_nt": max(1, max(e["nt"] for e in blocks))}
+            "max_nt": max(1, max(e["nt"] for e in blocks)), "max_group_cols": max(group_cols)}
+
+
+#: A group column without a pair (apc_daqp_workspace.h).
+NO_PAIR = 255
+
+
+def _certified_context(rows, cast) -> dict:
+    """:class:`~apc_codegen.emit.ldp.CertifiedRows` as C initialisers."""
+    groups = [{"first": g.first, "rows": len(g.Q), "cols": len(g.plus), "plus": _c_ints(g.plus),
+               "minus": _c_ints(np.where(g.minus >= 0, g.minus, NO_PAIR)),
+               "Q": _c_array(cast(g.Q))} for g in rows.groups]
+    return {"groups": groups, **{k: _c_array(cast(getattr(rows, k)))
+                                 for k in ("u0", "width", "margin", "keep")}}
 
 
 def _c_ints(values) -> str:

@@ -15,11 +15,18 @@ so the LDP's bounds are affine maps of θ, composed here (:func:`compose`):
     v(θ)   = V θ + v0,     V = R⁻ᵀ Gq,                v0 = R⁻ᵀ q0.
 
 A step is then one evaluation of d(θ) (m·n_θ multiply-adds), DAQP's active-set iterations on
-the LDP, and ``z = R⁻¹(w - v(θ))``. The certified rows ``l - δ <= A z <= u + δ`` (the QP is
-solved with its rows backed off by δ) are ``d_l - s⊙δ <= M w <= d_u + s⊙δ`` in the same
-coordinates: the acceptance test compares DAQP's own ``M w`` (its last feasibility scan) with
-``d(θ)`` and a per-row margin ``s ⊙ (δ + tol)``. Nothing that depends on the design alone is
-computed online.
+the LDP, and ``z = R⁻¹(w - v(θ))``.
+
+The certified rows ``l - δ <= A z <= u + δ`` (the QP is solved with its rows backed off by δ)
+must hold for the solution the controller applies, z, which single precision maps back from w
+only up to the cancellation in ``w - v`` (|v| reaches 40 on the drone's P_N after a reference
+jump, and an active row of z can then miss its bound by 1e-3 while M w meets it). So the rows
+are checked where they are certified, in the QP's own coordinates (:func:`certified_rows`):
+the slack ``r = u0 + Gu θ - A z`` of every row, by groups of rows, each dense over the few
+components of ``y = (z, θ)`` it reads (a tube row reads ``x - x̄(0)``: a column pair). The same
+scan tells the controller which rows DAQP may leave out of its scans in the next solve (those
+far from their bounds, while the working set stays). Nothing that depends on the design alone
+is computed online.
 """
 
 from __future__ import annotations
@@ -36,7 +43,18 @@ from apc_codegen.errors import ToolchainError, UnsupportedDesignError
 from apc_codegen.qp.blocks import Block
 from apc_codegen.qp.problems import INF, ParametricQP
 
-__all__ = ["DaqpSetup", "ComposedLdp", "daqp_setup", "compose", "solve_composed"]
+__all__ = ["DaqpSetup", "ComposedLdp", "RowGroup", "CertifiedRows", "daqp_setup", "compose",
+           "certified_rows", "solve_composed", "GROUP_COST", "KEEP"]
+
+#: What a group of rows costs apart from its multiply-adds (the gather of its components of y,
+#: a loop set up), in multiply-adds: two adjacent groups are evaluated as one where the zeros
+#: that adds cost less.
+GROUP_COST = 24
+
+#: A row whose slack exceeds KEEP in the LDP's units (its rows have unit norm, so this is the
+#: distance of w from the row's bound) stays out of DAQP's scans in the next solve, while the
+#: working set stays; a solve whose working set changes scans every row (module docstring).
+KEEP = 1e-2
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,7 +93,6 @@ class ComposedLdp:
     W: np.ndarray | None   # m x len(theta): how the width moves with θ (None: it does not)
     V: np.ndarray          # n x len(theta)
     v0: np.ndarray
-    margin: np.ndarray     # s ⊙ (δ + tol): the acceptance test's slack per row
 
     def bounds(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(d_l(θ), d_u(θ))``."""
@@ -122,12 +139,8 @@ def daqp_setup(render_c: Path, daqp_csrc: Path) -> dict[str, DaqpSetup]:
     return {key: _parse_block(entry) for key, entry in json.loads(res.stdout).items()}
 
 
-def compose(qp: ParametricQP, block: Block, setup: DaqpSetup, backoff: np.ndarray,
-            accept_tol: float) -> ComposedLdp:
-    """The LDP of ``block`` of ``qp`` as affine maps of θ (the module's equations).
-
-    ``backoff`` is δ per row of ``qp`` (zero for a QP that is not backed off).
-    """
+def compose(qp: ParametricQP, block: Block, setup: DaqpSetup) -> ComposedLdp:
+    """The LDP of ``block`` of ``qp`` as affine maps of θ (the module's equations)."""
     v_idx, r_idx = block.vars, block.rows
     s, M, Rinv = setup.scaling, setup.M, setup.Rinv
     Gq, Gu, Gl = qp.Gq[v_idx], qp.Gu[r_idx], qp.Gl[r_idx]
@@ -143,10 +156,105 @@ def compose(qp: ParametricQP, block: Block, setup: DaqpSetup, backoff: np.ndarra
     apart[np.abs(apart) <= 1e-12 * np.abs(Gu).max(axis=1, keepdims=True, initial=1.0)] = 0.0
     W_full = np.where(two_sided, s[:, None] * apart, 0.0)
     used = np.flatnonzero(np.any(D_full != 0, axis=0) | np.any(V_full != 0, axis=0)
-                          | np.any(W_full != 0, axis=0))
+                          | np.any(W_full != 0, axis=0) | np.any(Gu != 0, axis=0)
+                          | np.any(Gl != 0, axis=0))
     W = W_full[:, used] if np.any(W_full != 0) else None
     return ComposedLdp(theta=used, D=D_full[:, used], d0=d0, width=width, W=W,
-                       V=V_full[:, used], v0=v0, margin=s * (backoff[r_idx] + accept_tol))
+                       V=V_full[:, used], v0=v0)
+
+
+@dataclass(frozen=True, eq=False)
+class RowGroup:
+    """Rows ``first ..`` of a block, dense over the few components of ``y = (z_b, θ_b)`` they
+    read: ``r = u0 + Q ŷ`` with ``ŷ_k = y[plus_k] - y[minus_k]`` (``minus_k = -1``: ``y[plus_k]``
+    alone; a pair is a component of z and one of θ whose columns are opposite, as a tube row's
+    x̄(0) and x)."""
+
+    first: int
+    plus: np.ndarray
+    minus: np.ndarray
+    Q: np.ndarray
+
+    @property
+    def cost(self) -> int:
+        return GROUP_COST + self.Q.size
+
+
+@dataclass(frozen=True, eq=False)
+class CertifiedRows:
+    """A block's rows in the QP's own coordinates (module docstring): the upper slack
+    ``r = u0 + Gu θ - A z`` by :class:`RowGroup`, the lower one ``width - r``; ``margin`` is
+    what the acceptance test allows, ``δ + tol``; ``keep`` is :data:`KEEP` in each row's
+    units."""
+
+    groups: tuple
+    u0: np.ndarray
+    width: np.ndarray
+    margin: np.ndarray
+    keep: np.ndarray
+
+    def slack(self, z: np.ndarray, theta_b: np.ndarray) -> np.ndarray:
+        """The upper slack ``r`` of every row at ``(z, θ_b)`` (θ_b: the block's components)."""
+        y = np.r_[z, theta_b]
+        r = np.array(self.u0, float)
+        for g in self.groups:
+            yg = y[g.plus] - np.where(g.minus >= 0, y[g.minus], 0.0)
+            r[g.first:g.first + len(g.Q)] += g.Q @ yg
+        return r
+
+
+def _group(first: int, Q: np.ndarray) -> RowGroup:
+    """Rows ``Q`` (over all of y) as a group over the columns they read, opposite columns paired."""
+    cols = list(np.flatnonzero(np.any(Q != 0, axis=0)))
+    tol = 1e-12 * max(1.0, float(np.abs(Q).max(initial=0.0)))
+    plus, minus = [], []
+    while cols:
+        a = cols.pop(0)
+        b = next((c for c in cols if np.allclose(Q[:, c], -Q[:, a], rtol=0, atol=tol)), None)
+        if b is not None:
+            cols.remove(b)
+        plus.append(a)
+        minus.append(-1 if b is None else b)
+    return RowGroup(first, np.array(plus, int), np.array(minus, int), Q[:, plus])
+
+
+def _row_labels(qp: ParametricQP) -> np.ndarray:
+    labels = np.zeros(qp.n_con, int)
+    for i, part in enumerate(qp.row_parts.values()):
+        labels[part] = i + 1
+    return labels
+
+
+def certified_rows(qp: ParametricQP, block: Block, setup: DaqpSetup, ldp: ComposedLdp,
+                   backoff: np.ndarray, accept_tol: float) -> CertifiedRows:
+    """The rows of ``block`` of ``qp`` as :class:`CertifiedRows`: grouped by the QP's row
+    blocks (``row_parts``: the tube, X̄(i), Ū(i), Θ, D_s), adjacent groups merged where that is
+    cheaper (:data:`GROUP_COST`). ``backoff`` is δ per row of ``qp``."""
+    r_idx, v_idx = block.rows, block.vars
+    A = qp.A.toarray()[np.ix_(r_idx, v_idx)]
+    Gu, Gl = qp.Gu[r_idx], qp.Gl[r_idx]
+    u0, l0 = qp.u0[r_idx], qp.l0[r_idx]
+    two_sided = l0 > -INF / 2
+    moves = np.where(two_sided[:, None], Gu - Gl, 0.0)
+    if np.any(np.abs(moves) > 1e-12 * np.abs(Gu).max(axis=1, keepdims=True, initial=1.0)):
+        raise UnsupportedDesignError(f"{qp.name}: a two-sided row whose bounds move apart "
+                                     "with θ cannot be checked as a certified row")
+    Q = np.hstack([-A, Gu[:, ldp.theta]])
+    labels = _row_labels(qp)[r_idx]
+    starts = [0] + [i for i in range(1, len(r_idx)) if labels[i] != labels[i - 1]]
+    groups = [_group(a, Q[a:b]) for a, b in zip(starts, starts[1:] + [len(r_idx)])]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(groups) - 1):
+            a, b = groups[i], groups[i + 1]
+            both = _group(a.first, Q[a.first:b.first + len(b.Q)])
+            if both.cost <= a.cost + b.cost:
+                groups[i:i + 2] = [both]
+                merged = True
+                break
+    return CertifiedRows(groups=tuple(groups), u0=u0, width=np.where(two_sided, u0 - l0, INF),
+                         margin=backoff[r_idx] + accept_tol, keep=KEEP / setup.scaling)
 
 
 def solve_composed(setup: DaqpSetup, ldp: ComposedLdp, theta: np.ndarray) -> np.ndarray:
