@@ -7,15 +7,19 @@ one SET_ATTITUDE_TARGET and record the step (:mod:`.records`).
 
 Where the flight goes next is decided in one place, the transition table of
 :mod:`.supervisor` ((phase, event) -> next phase, result, action; docs/supervisor.md). The
-events come from the operator (SIGINT/SIGTERM: the first lands, the second aborts), from
-:mod:`.watch` (HEARTBEAT loss, vehicle loss, mode and arming changes believed only when
-consistent), from each phase's time limit, and from the phase handlers below (a command
+events come from the operator (SIGINT/SIGTERM: the first lands, the second aborts; every
+wait of the loop lasts at most one period, or 0.3 s in lockstep, so a signal is acted on at
+the next step, within 0.5 s, in every phase, CONNECTING included), from :mod:`.watch`
+(HEARTBEAT loss, vehicle loss, mode and arming changes believed only when consistent), from
+each phase's time limit, and from the phase handlers below (a command
 confirmed or refused, APC engaged, the mission over, a state lost, a controller failsafe).
 The handlers compute setpoints; the entry actions (``_ON_ENTRY``) prepare a phase.
 
 Phases::
 
-    CONNECTING  wait for the autopilot's HEARTBEAT
+    CONNECTING  wait for the autopilot's HEARTBEAT from a pinned endpoint (:mod:`.link`: 1.5 s
+                of HEARTBEATs from one endpoint; a second endpoint claiming its ids before
+                arming ends the flight, nothing armed)
     STREAMING   idle setpoints (level, thrust 0); MAV_CMD_SET_MESSAGE_INTERVAL for
                 LOCAL_POSITION_NED and ATTITUDE, each ACK checked; wait for the pre-arm bit of
                 SYS_STATUS and >= stream_before_offboard_s of setpoints (PX4 needs > 2 Hz first)
@@ -32,7 +36,8 @@ Phases::
   failsafe phases:
     HOLD        no fresh state for > stale_periods periods, or a non-finite one: level hover
                 setpoint; resume when the state is back, AUTO.LAND if it persists
-                state_loss_land_s (0.5 s, shorter than PX4's COM_OF_LOSS_T = 1 s)
+                state_loss_land_s (0.5 s, shorter than PX4's COM_OF_LOSS_T = 1 s), or if it
+                is the fourth loss within 10 s (:data:`.supervisor.STATE_LOSS_LIMIT`)
     AUTOPILOT_LAND  the autopilot lands (AUTO.LAND via DO_SET_MODE); wait for its disarm
     REENGAGE    the HEARTBEAT came back after a loss and the vehicle is no longer in OFFBOARD:
                 request OFFBOARD again, then resume
@@ -71,14 +76,14 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.design.saturation import InputSaturation
-from apc_codegen.errors import ApcError
+from apc_codegen.errors import ApcError, result_exit_code
 from apc_codegen.sim.scenarios import acceleration_disturbance
 from firmware_bridge.clock import LockstepClock, RealTimeClock
 from firmware_bridge.commands import Commander, Status
 from firmware_bridge.controllers import CONTROLLER_KINDS, StepResult, make_controller
 from firmware_bridge.estimator import MOCAP_FILTER, FilterConfig
 from firmware_bridge.guidance import PositionHold, Setpoint, ThrustCurve, attitude_setpoint
-from firmware_bridge.link import Endpoint, UdpPort
+from firmware_bridge.link import PIN_S, Endpoint, UdpPort
 from firmware_bridge.missions import load_mission
 from firmware_bridge.mocap import (
     GroundTruth,
@@ -94,7 +99,7 @@ from firmware_bridge.supervisor import TERMINAL, Event, Phase, Supervisor, phase
 from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, Telemetry, VehicleReport
 from firmware_bridge.watch import LinkWatch
 
-__all__ = ["Phase", "BridgeConfig", "Bridge", "EXIT_CODES", "add_parsers", "cmd_bridge"]
+__all__ = ["Phase", "BridgeConfig", "Bridge", "add_parsers", "cmd_bridge"]
 
 log = logging.getLogger(__name__)
 
@@ -113,10 +118,6 @@ GROUND_THRUST_RATIO, GROUND_THRUST_S = 0.7, 2.0
 
 #: Where the state's position and velocity can come from (BridgeConfig.state_source).
 STATE_SOURCES = ("auto", "mocap", "autopilot")
-
-#: Process exit status per result (README: exit codes).
-EXIT_CODES = {"completed": 0, "stopped": 0, "landed-after-failsafe": 5, "autopilot-landed": 5,
-              "yielded": 5, "failed": 6, "aborted": 6, "vehicle-lost": 7, "gave-up": 7}
 
 
 
@@ -174,6 +175,9 @@ class BridgeConfig:
     mode_confirm_s : float
         A mode or arming change is believed when consecutive HEARTBEATs say it over at least
         this long (:mod:`.watch`).
+    pin_confirm_s : float
+        With ``udpin``, the autopilot's endpoint is pinned after its HEARTBEATs span this long
+        with no other endpoint claiming its ids (:class:`.link.EndpointPin`).
     connect_timeout_s, command_timeout_s, takeoff_timeout_s, landing_timeout_s, \
 disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         Phase time limits (:func:`.supervisor.phase_timeouts`): CONNECTING and STREAMING;
@@ -224,6 +228,7 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
     model_gap_steps: int = 15
     vehicle_lost_s: float = 5.0
     mode_confirm_s: float = 0.5
+    pin_confirm_s: float = PIN_S
     connect_timeout_s: float = 30.0
     command_timeout_s: float = 10.0
     takeoff_timeout_s: float = 30.0
@@ -315,6 +320,9 @@ class _Handover:
 _SAME = object()
 """What :meth:`Bridge._next` returns when the event left the phase unchanged."""
 
+_COMMAND_EVENTS = {Status.FAILED: Event.REFUSED, Status.UNANSWERED: Event.NO_ACK}
+"""The supervisor's event of a command that ended without being accepted."""
+
 
 class Bridge:
     """One flight: port, telemetry, clock, controller, supervisor and records.
@@ -342,7 +350,8 @@ class Bridge:
             log.warning("the link to %s is not signed: anyone on that network can send the "
                         "bridge telemetry (pass --signing-key)", endpoint)
         self.port = UdpPort(endpoint, config.system_id, config.component_id,
-                            config.autopilot, config.signing_key, tap=self.tlog)
+                            config.autopilot, config.signing_key, tap=self.tlog,
+                            pin_s=config.pin_confirm_s)
         self.telemetry = Telemetry(config.system_id)
         self.watch = LinkWatch(self.telemetry, config.heartbeat_timeout_s,
                                config.vehicle_lost_s, config.mode_confirm_s)
@@ -366,6 +375,7 @@ class Bridge:
         self._u_box = _box(self.art.U, self.art.m)
         self._u_saturation = InputSaturation(self.art.U)
         self._last_own_hb, self._wall0, self._clips = -math.inf, time.monotonic(), 0
+        self._contest_told = False
 
     # -- public -------------------------------------------------------------------------------
     @property
@@ -380,7 +390,8 @@ class Bridge:
 
     @property
     def result(self) -> str | None:
-        """The flight's result so far (a key of EXIT_CODES, possibly with ": why")."""
+        """The flight's result so far (a key of ``apc_codegen.errors.BRIDGE_RESULTS``, possibly
+        with ": why")."""
         return self.sup.result
 
     def request_stop(self) -> None:
@@ -391,6 +402,8 @@ class Bridge:
     def run(self) -> dict:
         """Fly until DONE or FAILED; returns the summary (records are written if ``log``)."""
         self.sup.timeouts = phase_timeouts(self.config, self.mission.duration)
+        log.info("waiting for the HEARTBEAT of system %d/%d on %s (bound to %s:%d)",
+                 *self.config.autopilot, self.config.connect, *self.address)
         try:
             while self.phase not in TERMINAL:
                 self.clock.wait(self._pump)
@@ -508,8 +521,24 @@ class Bridge:
             yield event, self._detail(event)
             if self.phase in TERMINAL:
                 return
+        yield from self._link_events()
+        if self.phase in TERMINAL:
+            return
         if self.sup.expired(now):
             yield Event.TIMEOUT, f"{self.sup.timeouts[self.phase]:g} s"
+
+    def _link_events(self):
+        """TWO_ENDPOINTS, once, when a second endpoint claimed the autopilot's ids (a port
+        without endpoints has no ``contender``)."""
+        pair = getattr(self.port, "contender", None)
+        if pair is None or self._contest_told:
+            return
+        self._contest_told = True
+        (h1, p1), (h2, p2) = pair
+        system, component = self.config.autopilot
+        yield Event.TWO_ENDPOINTS, (f"system {system}/{component} speaks from {h1}:{p1} and from "
+                                    f"{h2}:{p2} on {self.config.connect}: one is not the "
+                                    "vehicle (sign the link: --signing-key)")
 
     def _detail(self, event: Event) -> str:
         if event is Event.VEHICLE_LOST:
@@ -630,12 +659,12 @@ class Bridge:
 
     def _confirm(self, now: float, command: int, params: tuple, confirmed) -> Event | None:
         """Send ``command`` until accepted, then wait for a fresh HEARTBEAT where
-        ``confirmed()`` holds; CONFIRMED, REFUSED or None (pending)."""
+        ``confirmed()`` holds; CONFIRMED, REFUSED, NO_ACK or None (pending)."""
         s = self.scratch
         if s.await_hb is None:
             status = self.commander.run(command, params, now)
-            if status is Status.FAILED:
-                return Event.REFUSED
+            if status in _COMMAND_EVENTS:
+                return _COMMAND_EVENTS[status]
             if status is Status.ACCEPTED:
                 s.await_hb = self.commander.acked_at
             return None
@@ -699,8 +728,8 @@ class Bridge:
         if s.intervals_done < len(rates):
             msg_id, rate = rates[s.intervals_done]
             status = self.commander.run(_CMD_INTERVAL, (msg_id, 1e6 / rate), now)
-            if status is Status.FAILED:
-                self._dispatch(Event.REFUSED, now, self.commander.last_error)
+            if status in _COMMAND_EVENTS:
+                self._dispatch(_COMMAND_EVENTS[status], now, self.commander.last_error)
             s.intervals_done += status is Status.ACCEPTED
         elif self.mocap is not None and not self._mocap_ready(now):
             pass
@@ -778,7 +807,7 @@ class Bridge:
 
     # -- flight -------------------------------------------------------------------------------
     def _state_lost(self, now: float, st) -> Setpoint:
-        return self._next(Event.STATE_LOST, now, st, self.state_problem)
+        return self._next(self.sup.state_loss(now), now, st, self.state_problem)
 
     def _hold_setpoint(self, ref, st: VehicleState) -> Setpoint:
         """Position hold towards ``ref`` = (p_y, altitude), p_x held at 0."""
@@ -1126,7 +1155,8 @@ def _config(args) -> BridgeConfig:
                         state_source=args.state_source, truth=args.truth)
 
 
-def _print_summary(s: dict, out=sys.stdout) -> None:
+def _print_summary(s: dict, out=None) -> None:
+    out = out or sys.stdout            # (looked up now: a default would keep the import's)
     p = s["period_ms"]
     out.write(f"apc bridge {s['mission']}: {s['result']}, {s['steps']} steps "
               f"({s['controller_steps']} APC), period p50 {p['p50']:.2f} / p99 {p['p99']:.2f} / "
@@ -1174,7 +1204,7 @@ def cmd_bridge(args) -> int:
     print(json.dumps(summary, indent=1) if args.json else "", end="\n" if args.json else "")
     if not args.json:
         _print_summary(summary)
-    code = EXIT_CODES.get(summary["result"].split(":")[0], 6)
+    code = result_exit_code(summary["result"])
     if code:
         print(f"apc bridge: {_why(summary)} (exit {code})", file=sys.stderr)
     return code

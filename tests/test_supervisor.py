@@ -13,14 +13,18 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from firmware_bridge.bridge import EXIT_CODES, Bridge, BridgeConfig
+from apc_codegen.errors import BRIDGE_RESULTS, EXIT_CODES, result_exit_code
+from firmware_bridge.bridge import Bridge, BridgeConfig
 from firmware_bridge.supervisor import (
     ARMED_PHASES,
     RESUME,
+    STATE_LOSS_LIMIT,
+    STATE_LOSS_WINDOW_S,
     TABLE,
     TERMINAL,
     Event,
     Phase,
+    Supervisor,
     phase_timeouts,
     table_markdown,
 )
@@ -34,7 +38,7 @@ def test_the_table_covers_every_phase_and_event():
     assert set(TABLE) == set(itertools.product(Phase, Event))
     for (phase, event), row in TABLE.items():
         if row.result is not None:
-            assert row.result in EXIT_CODES, (phase, event, row)
+            assert row.result in BRIDGE_RESULTS, (phase, event, row)
         if phase in TERMINAL:
             assert row.next is None, (phase, event)
 
@@ -69,13 +73,15 @@ def test_signals_land_first_and_abort_second():
             assert stop.next is Phase.DONE and stop.result == "stopped", phase
 
 
-def test_a_lost_vehicle_ends_every_phase_with_a_documented_code():
+def test_a_lost_vehicle_ends_every_phase_with_exit_7():
+    """One cause, one code: nothing from the vehicle (VEHICLE_LOST, or CONNECTING's time limit
+    with no HEARTBEAT at all) ends every phase with exit 7, the code the table gives it."""
     for phase in ACTIVE:
-        row = TABLE[phase, Event.VEHICLE_LOST]
-        if phase is Phase.CONNECTING:
-            continue                                   # (its own TIMEOUT ends it)
+        event = Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST
+        row = TABLE[phase, event]
         assert row.next is Phase.FAILED, phase
-        assert EXIT_CODES[row.result] == (7 if phase in ARMED_PHASES | {Phase.ARMING} else 6)
+        assert result_exit_code(row.result) == 7, (phase, row.result)
+    assert "vehicle lost in any phase" in EXIT_CODES[7] and "no vehicle" in EXIT_CODES[7]
 
 
 def test_a_takeover_is_never_answered_by_open_loop_flight():
@@ -172,3 +178,48 @@ def test_every_event_in_every_phase_is_handled(bridge, phase):
             assert abs(sp.roll) <= limit + 1e-9, (phase, event, sp)
             assert 0.0 <= sp.throttle <= 1.0, (phase, event, sp)
             _start(b, expected, now)                       # again from the entered phase
+
+
+@pytest.mark.parametrize("phase", ACTIVE, ids=lambda p: p.name)
+def test_a_lost_vehicle_exits_7_from_every_phase_of_a_real_bridge(bridge, phase):
+    """The bridge itself, put in each phase and told the vehicle is lost (or, in CONNECTING,
+    that its time limit passed without a HEARTBEAT): FAILED, and the result's exit code is 7."""
+    b = bridge
+    _feed(b, 50.0, altitude=b.hover_altitude)
+    _start(b, phase, 50.0)
+    b._dispatch(Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST, 50.01)
+    assert b.phase is Phase.FAILED, phase
+    assert result_exit_code(b.result) == 7, (phase, b.result)
+
+
+def test_an_unanswered_command_is_never_a_refusal_and_two_endpoints_arm_nothing():
+    """NO_ACK before arming gives up with exit 7 (not the 6 of a refusal), and its action
+    never says "refused"; TWO_ENDPOINTS ends every phase before arming without arming, and is
+    only noted once armed."""
+    for phase in ACTIVE:
+        row = TABLE[phase, Event.NO_ACK]
+        assert "refused" not in row.note, phase
+        if phase in (Phase.STREAMING, Phase.OFFBOARD, Phase.ARMING):
+            assert result_exit_code(row.result) == 7, phase
+        two = TABLE[phase, Event.TWO_ENDPOINTS]
+        if phase in (Phase.CONNECTING, Phase.STREAMING, Phase.OFFBOARD):
+            assert two.next is Phase.FAILED and result_exit_code(two.result) == 6, phase
+        elif phase is Phase.ARMING:
+            assert two.next is Phase.DISARMING, phase
+        else:
+            assert two.next is None and two.failsafe, phase
+
+
+def test_repeated_state_losses_escalate_to_a_landing():
+    """Up to STATE_LOSS_LIMIT losses within the window are each a STATE_LOST (HOLD, then
+    resume); the next one is STATE_UNRELIABLE, which hands the landing to the autopilot from
+    every phase the bridge flies; losses spread wider than the window never escalate."""
+    sup = Supervisor({})
+    events = [sup.state_loss(1.0 + 2.0 * i) for i in range(STATE_LOSS_LIMIT + 1)]
+    assert events == [Event.STATE_LOST] * STATE_LOSS_LIMIT + [Event.STATE_UNRELIABLE]
+    sparse = Supervisor({})
+    step = STATE_LOSS_WINDOW_S / STATE_LOSS_LIMIT + 0.01
+    assert {sparse.state_loss(i * step) for i in range(20)} == {Event.STATE_LOST}
+    for phase in (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING):
+        row = TABLE[phase, Event.STATE_UNRELIABLE]
+        assert row.next is Phase.AUTOPILOT_LAND and result_exit_code(row.result) == 5
