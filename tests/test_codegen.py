@@ -202,18 +202,16 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
         x = art.A @ x + art.B @ u + art.Bd @ sc.d[k]
     c.close()
     errors, polished = np.array(errors), np.array(polished)
-    assert sc.steps >= 2000 and fallbacks == unsolved
-    # DAQP solves every step. OSQP stalls at its 10⁴-iteration cap on a handful of the
-    # lateral channel's hardest vertices (active rows of condition 4e4, multipliers from 10 to
-    # 2e5); each is an (A.1) fallback, within the certified rows.
-    assert unsolved == 0 if backend == "daqp" else unsolved <= 6, unsolved
+    assert sc.steps >= 2000 and fallbacks == unsolved == 0, (fallbacks, unsolved)
     if backend == "daqp":
         assert errors.max() <= 1e-6, errors.max()
     else:
-        # With the attitude loop in the lateral channel (22 variables, 152 rows) nearly every
-        # step ends exact: on the last step's active set (corrected), or polished after ADMM.
-        assert polished.mean() >= 0.95, polished.mean()
-        assert np.median(errors[polished]) <= 1e-6, np.median(errors[polished])
+        # OSQP's backend ends nearly every step exact, by the dual active-set method of its
+        # polish from the last step's active set (the lateral channel's hardest vertices, rows
+        # of condition 4e4 and multipliers from 10 to 2e5, are where ADMM alone stalled);
+        # an unpolished step is ADMM's eps of 1e-5, within the certified rows.
+        assert polished.mean() >= 0.99, polished.mean()
+        assert errors[polished].max() <= 1e-6, errors[polished].max()
         assert errors.max() <= 5e-2, errors.max()
 
 
