@@ -20,7 +20,7 @@ from pathlib import Path
 
 from apc_codegen.design.build import Design
 from apc_codegen.design.config import load_design_file
-from apc_codegen.errors import EXIT_CODES, ApcError, CertificationError, describe
+from apc_codegen.errors import EXIT_CODES, ApcError, CertificationError, UsageError, describe
 from apc_codegen.pipeline import certify, load_any_design
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
 
@@ -155,10 +155,13 @@ def cmd_bench(args) -> int:
         check_out_dir(args.out)
     from apc_codegen.emit.targets import is_target_folder
     if is_target_folder(args.generated):
+        if args.against:
+            raise UsageError(describe("--against", "times host folders only",
+                                      args.generated, "a folder of apc codegen --target host"))
         return _bench_target(args)
     steps = 10000 if args.steps is None else args.steps
     result = bench(args.generated, steps=steps, with_peers=args.peers, out_dir=args.out,
-                   repeats=args.repeats)
+                   repeats=args.repeats, against=args.against)
     if args.json:
         print(json.dumps(result, indent=1))
     else:
@@ -182,6 +185,11 @@ def cmd_bench(args) -> int:
             print(f"  step / a loop of its {ratio['multiply_adds']:,} multiply-adds: "
                   f"{ratio['median']:.2f}x (median of "
                   + ", ".join(f"{r:.2f}" for r in ratio["rounds"]) + ")")
+        if "against" in result:
+            other = result["against"]
+            print(f"  step beside {other['folder']} (alternating, same trajectory): p50 "
+                  f"{other['p50_ratio']:.2f}x, p99 {other['p99_ratio']:.2f}x of its "
+                  f"{other['p50_us']:.2f} / {other['p99_us']:.2f} µs")
         print(f"  figures: {', '.join(result['figures'])}")
     return 0
 
@@ -258,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=3, help="replays (the first one warms up)")
     b.add_argument("--peers", action="store_true", help="also solve the QPs with other solvers")
     b.add_argument("--out", help="folder for bench.json and histogram.png")
+    b.add_argument("--against", help="another generated folder of the same design, timed "
+                   "alternating with this one on the same trajectory")
     b.add_argument("--json", action="store_true", help="print the result as JSON")
     b.set_defaults(func=cmd_bench)
 

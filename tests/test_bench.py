@@ -1,5 +1,8 @@
 """The benchmark runs end to end; it asserts structure, never a time."""
 
+import json
+import shutil
+
 import numpy as np
 import pytest
 import qpsolvers
@@ -7,6 +10,7 @@ import qpsolvers
 from apc_codegen.bench.host import MODULES, bench
 from apc_codegen.emit import generate
 from apc_codegen.emit.binding import build
+from apc_codegen.errors import UsageError
 
 
 @pytest.fixture(scope="module")
@@ -47,3 +51,18 @@ def test_bench_reports_every_module_and_every_installed_peer(folder, tmp_path):
     assert len(result["step_rounds"]) == 3
     assert (tmp_path / "histogram.png").stat().st_size > 10000
     assert (tmp_path / "bench.json").exists()
+
+
+def test_bench_times_another_folder_of_the_design_alternating(folder, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(folder, other)
+    result = bench(folder, steps=40, out_dir=tmp_path / "out", repeats=2, against=other)
+    a = result["against"]
+    assert a["folder"] == str(other) and len(a["rounds"]) == len(result["step_rounds"]) == 3
+    assert 0 < a["p50_us"] <= a["p99_us"]
+    ours = [r["p50_us"] for r in result["step_rounds"]]
+    assert a["p50_ratio"] == np.median([o / t["p50_us"] for o, t in zip(ours, a["rounds"])])
+    design = json.loads((other / "design.json").read_text())
+    (other / "design.json").write_text(json.dumps({**design, "hash": "0" * 64}))
+    with pytest.raises(UsageError, match="another design"):
+        bench(folder, steps=40, out_dir=tmp_path / "out", repeats=2, against=other)

@@ -61,7 +61,10 @@ def test_formats_and_optional_sections(result_dir):
                            {"p50_us": 1.2, "p99_us": 3.1}]
     data["step_over_limit"] = {"multiply_adds": 6200, "limit_us": 0.5,
                                "rounds": [2.52, 2.74, 2.6], "median": 2.6}
+    data["against"] = {"folder": "build/old", "rounds": [{"p50_us": 4.0, "p99_us": 9.0}] * 3,
+                       "p50_us": 4.0, "p99_us": 9.0, "p50_ratio": 0.3, "p99_ratio": 0.344}
     md = render([{**res, "data": data}], date="today")
+    assert "| `build/old` | 4.0 | 9.0 |" in md and "| 0.30 | 0.34 |" in md
     row = next(line for line in md.splitlines() if line.startswith("| quadprog |"))
     assert row.split(" | ")[1:3] == ["94.0", "210.0"]
     row = next(line for line in md.splitlines() if line.startswith("| daqp |"))

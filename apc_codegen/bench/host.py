@@ -193,14 +193,19 @@ def run_limit(folder: Path, macs: int, repeats: int = 2) -> float:
     return float(np.median([float(v) for v in out[1:]]))
 
 
-def timed_rounds(folder: Path, traj_file: Path, programs: dict, data: Path, macs: int | None,
-                 rounds: int = 3) -> dict:
-    """The harness, the limit loop and every C peer in turn, ``rounds`` times: per round the
-    step's p50/p99, the limit's p50 and each peer's p50/p99/max, and its last run."""
-    out = {"step": [], "limit": [], "peers": {name: [] for name in programs}, "last": {}}
+def timed_rounds(folder: Path, traj_file: Path, programs: dict, data: Path | None,
+                 macs: int | None, rounds: int = 3, against: Path | None = None) -> dict:
+    """The harness, the harness of ``against`` (another generated folder of the same design),
+    the limit loop and every C peer in turn, ``rounds`` times: per round the step's p50/p99
+    (and the other folder's), the limit's p50 and each peer's p50/p99/max, and its last run."""
+    out = {"step": [], "against": [], "limit": [], "peers": {name: [] for name in programs},
+           "last": {}}
     for _ in range(rounds):
         step = module_stats(run_harness(folder, traj_file, repeats=2))["step"]
         out["step"].append((step["p50_us"], step["p99_us"]))
+        if against:
+            other = module_stats(run_harness(against, traj_file, repeats=2))["step"]
+            out["against"].append((other["p50_us"], other["p99_us"]))
         if macs:
             out["limit"].append(run_limit(folder, macs))
         for name, program in programs.items():
@@ -239,6 +244,31 @@ def limit_ratio(timed: dict, macs: int | None) -> dict | None:
             "rounds": ratios, "median": float(np.median(ratios))}
 
 
+def against_ratio(timed: dict, against: Path) -> dict:
+    """Our step beside the other folder's on the same trajectory, per round and the medians
+    (``p50_ratio``, ``p99_ratio``: ours over theirs, per round, then the median)."""
+    ours, theirs = timed["step"], timed["against"]
+    return {"folder": str(against),
+            "rounds": [{"p50_us": b[0], "p99_us": b[1]} for b in theirs],
+            "p50_us": float(np.median([b[0] for b in theirs])),
+            "p99_us": float(np.median([b[1] for b in theirs])),
+            "p50_ratio": float(np.median([a[0] / b[0] for a, b in zip(ours, theirs)])),
+            "p99_ratio": float(np.median([a[1] / b[1] for a, b in zip(ours, theirs)]))}
+
+
+def _check_against(folder: Path, against: Path) -> None:
+    """``against`` must be a built host folder of the same design."""
+    mine = json.loads((folder / "design.json").read_text())["hash"]
+    design = against / "design.json"
+    if not (against / "bench").is_file() or not design.is_file():
+        raise UsageError(describe(str(against), "not a built generated controller folder",
+                                  "no bench or design.json", "the --out folder of apc codegen"))
+    theirs = json.loads(design.read_text())["hash"]
+    if theirs != mine:
+        raise UsageError(describe(str(against), "another design than the benched folder",
+                                  theirs[:12], f"design {mine[:12]}"))
+
+
 def machine() -> dict:
     """Where the figures were measured."""
     model = ""
@@ -255,12 +285,18 @@ def machine() -> dict:
 
 
 def bench(folder: str | Path, steps: int = 10000, with_peers: bool = False,
-          out_dir: str | Path | None = None, repeats: int = 3, seed: int = 1) -> dict:
-    """Record, replay, time and (optionally) compare; writes JSON and PNGs to ``out_dir``."""
+          out_dir: str | Path | None = None, repeats: int = 3, seed: int = 1,
+          against: str | Path | None = None) -> dict:
+    """Record, replay, time and (optionally) compare, with the C peers and with the harness of
+    another generated folder of the same design (``against``) on the same trajectory; writes
+    JSON and PNGs to ``out_dir``."""
     folder = Path(folder)
     if not (folder / "Makefile").is_file() or not (folder / "apc_controller.h").is_file():
         raise UsageError(describe(str(folder), "not a generated controller folder",
                                   want="the --out folder of apc codegen, e.g. generated/drone"))
+    against = Path(against) if against else None
+    if against:
+        _check_against(folder, against)
     art = load_artifact(folder)
     if not (folder / "bench").exists():
         build(folder)
@@ -280,13 +316,18 @@ def bench(folder: str | Path, steps: int = 10000, with_peers: bool = False,
         data = peers.write_qp_data(out / "qp_data.txt", qps, thetas)
         programs, skipped = peers.build_peers(art, qps, out / "peers")
         macs = step_multiply_adds(folder, modules)
-        timed = timed_rounds(folder, traj_file, programs, data, macs)
+        timed = timed_rounds(folder, traj_file, programs, data, macs, against=against)
         result["c_peers"] = c_peer_rows(qps, thetas, ref, timed, skipped)
-        result["step_rounds"] = [{"p50_us": a, "p99_us": b} for a, b in timed["step"]]
         ratio = limit_ratio(timed, macs)
         if ratio:
             result["step_over_limit"] = ratio
         result["peers"] = python_peers(qps, thetas, ref)
+    elif against:
+        timed = timed_rounds(folder, traj_file, {}, None, None, against=against)
+    if with_peers or against:
+        result["step_rounds"] = [{"p50_us": a, "p99_us": b} for a, b in timed["step"]]
+    if against:
+        result["against"] = against_ratio(timed, against)
     result["figures"] = [str(p) for p in write_histograms(rows, result, out, COLUMNS, BUDGET_US)]
     (out / "bench.json").write_text(json.dumps(result, indent=1) + "\n")
     return result

@@ -154,6 +154,8 @@ def _host(result: dict, figure: str | None) -> list[str]:
                 f"(`step_over_limit`; the loop {fmt_us(r['limit_us'])} µs, timed in the same "
                 f"rounds): **{r['median']:.2f}×**, the median of "
                 + ", ".join(f"{x:.2f}" for x in r["rounds"]) + "."]
+    if "against" in d:
+        out += _against(d)
     if d.get("peers"):
         out += ["", "Peers called from Python on the same QPs (wall time of the calls for "
                 "P_d + P_r + P_N per step: OSQP warm at eps 1e-5, every other solver cold on "
@@ -190,6 +192,20 @@ def _c_peers(d: dict) -> list[str]:
             "not solved; accuracy of P_N against OSQP at 1e-10):", ""] + _table(
         ["solver", "QPs per step", "p50", "p99", "max", "failures", "max violation",
          "objective gap"], ours + rows)
+
+
+def _against(d: dict) -> list[str]:
+    """Our step beside another generated folder's, timed alternating on the same trajectory."""
+    a, rounds = d["against"], d.get("step_rounds") or []
+    ours = (_median([r["p50_us"] for r in rounds]), _median([r["p99_us"] for r in rounds]))
+    return ["", f"Our step beside the generated code of `{a['folder']}` (the same design, "
+            f"its harness on the same trajectory, timed in {len(a['rounds'])} rounds "
+            "alternating with ours; µs):", ""] + _table(
+        ["code", "step p50", "step p99"],
+        [["this folder", fmt_us(ours[0]), fmt_us(ours[1])],
+         [f"`{a['folder']}`", fmt_us(a["p50_us"]), fmt_us(a["p99_us"])],
+         ["ours / theirs (median over the rounds)", f"{a['p50_ratio']:.2f}",
+          f"{a['p99_ratio']:.2f}"]])
 
 
 def _median(values) -> float:
