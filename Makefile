@@ -63,10 +63,15 @@ codegen: setup
 # arm-none-eabi-gcc and qemu-system-arm are installed) and the bridge's loop under a datagram
 # flood. The other backend and the targets are generated from the design artifacts of
 # generated/ into build/bench/src/. About 10 minutes; run it on an idle machine.
+# AGAINST=FOLDER: another generated folder of the drone (e.g. an older apc's code of the same
+# design), timed in the peers' rounds alternating with generated/drone on the same trajectory.
+#   make bench AGAINST=build/bench/src/drone-daqp-update
 BENCH     := build/bench
+AGAINST   ?=
 HAVE_ARM  := $(and $(shell command -v arm-none-eabi-gcc),$(shell command -v qemu-system-arm))
 B_DAQP    = $(BIN)/apc bench generated/drone --steps 10000 --out $(BENCH)/drone-daqp
-B_PEERS   = $(BIN)/apc bench generated/drone --steps 2000 --peers --out $(BENCH)/drone-peers
+B_PEERS   = $(BIN)/apc bench generated/drone --steps 2000 --peers $(if $(AGAINST),--against \
+            $(AGAINST)) --out $(BENCH)/drone-peers
 B_OSQP_C  = $(BIN)/apc codegen generated/drone --backend osqp --out $(BENCH)/src/drone-osqp
 B_OSQP    = $(BIN)/apc bench $(BENCH)/src/drone-osqp --steps 10000 --out $(BENCH)/drone-osqp
 B_PAPER   = $(BIN)/apc bench generated/paper_example --steps 10000 --out $(BENCH)/paper_example-daqp
