@@ -49,7 +49,8 @@ INF = 1e30
 #: (x̄(0)_v and x_s_v together). The C backend therefore runs OSQP in chunks of the adaptive-
 #: rho interval and polishes after each one: the exact solution on the active set OSQP points
 #: to is kept as soon as it verifies (92-98 % of the drone's steps; p99 300 iterations, not
-#: 660).
+#: 660). Before any of that, the polish's dual active-set method from the last step's active
+#: set (apc_polish.h) ends all but one of the 7-state drone's 10⁴ bench steps.
 EMBEDDED_OSQP_SETTINGS = dict(
     rho=0.1, sigma=1e-6, alpha=1.6, adaptive_rho=1, adaptive_rho_interval=50,
     polishing=False, scaling=10, eps_abs=1e-5, eps_rel=1e-5, max_iter=10000,
