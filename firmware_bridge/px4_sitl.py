@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import atexit
 import fcntl
+import logging
 import os
 import re
 import shutil
@@ -44,6 +45,8 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Px4Sitl", "Px4SitlError", "available", "find_build", "load_params", "DEFAULT_LOCK",
            "ENV_VAR", "READY_TEXT", "STARTED_TEXT", "PX4_SOCKET", "MOCAP_RIG_PARAMS"]
@@ -372,13 +375,17 @@ class Px4Sitl:
         """Take the lock, then wait for a PX4 started without it; returns the deadline."""
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
         t0 = time.monotonic()
-        deadline = t0 + self.lock_timeout_s
+        deadline, waited = t0 + self.lock_timeout_s, False
         try:
             while True:
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
                 except BlockingIOError:
+                    if not waited:
+                        log.info("waiting up to %.0f s for another PX4 SITL to stop (%s)",
+                                 self.lock_timeout_s, self.lock_path)
+                        waited = True
                     if time.monotonic() > deadline:
                         holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
                         raise Px4SitlError(
@@ -476,6 +483,21 @@ def _stop_all() -> None:
 
 # -- make sitl -----------------------------------------------------------------------------------
 
+def _run_bridge(args: list[str]) -> int:
+    """``apc bridge ARGS`` as a child process, its exit code. A Ctrl-C reaches the bridge (the
+    terminal's whole process group) and is its to answer: it lands first, so PX4 is not
+    stopped under it; a SIGTERM to this process is passed on."""
+    import sys as _sys
+    run = "import sys; from apc_codegen.cli import main; sys.exit(main(['bridge', *sys.argv[1:]]))"
+    proc = subprocess.Popen([_sys.executable, "-c", run, *args])
+    previous = (signal.signal(signal.SIGINT, signal.SIG_IGN),
+                signal.signal(signal.SIGTERM, lambda *_: proc.send_signal(signal.SIGTERM)))
+    try:
+        return proc.wait()
+    finally:
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
+
 def fly_main(argv=None) -> int:
     """``python -m firmware_bridge.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS``: start PX4
     SITL (the shared build, ``$APC_PX4_SITL`` or ``$PX4_DIR``; the mocap rig's parameters with
@@ -485,21 +507,23 @@ def fly_main(argv=None) -> int:
     import argparse
     import sys as _sys
 
-    from apc_codegen.cli import main as apc_main
     p = argparse.ArgumentParser(prog="python -m firmware_bridge.px4_sitl fly")
     p.add_argument("--rig", choices=("mocap", "gps"), default="mocap")
     p.add_argument("--mocap", default="sih", help="the mocap source on the rig (default sih)")
     p.add_argument("--keep", action="store_true", help="keep PX4's work folder (its ULog)")
+    p.add_argument("--wait", type=float, default=120.0, metavar="S",
+                   help="wait this long for another PX4 SITL of this machine to stop (120 s)")
     p.add_argument("bridge", nargs=argparse.REMAINDER, help="-- then apc bridge's arguments")
     a = p.parse_args(argv)
     bridge = [x for x in a.bridge if x != "--"]
+    logging.basicConfig(level=logging.INFO, format="make sitl: %(message)s")
     ok, why = available()
     if not ok:
         print(f"make sitl: error: {why}", file=_sys.stderr)
         return 10
     rig = a.rig == "mocap"
     sitl = Px4Sitl(params=load_params(MOCAP_RIG_PARAMS) if rig else None, keep=a.keep,
-                   ready_text=STARTED_TEXT if rig else READY_TEXT, lock_timeout_s=10.0)
+                   ready_text=STARTED_TEXT if rig else READY_TEXT, lock_timeout_s=a.wait)
     try:
         sitl.start()
     except Px4SitlError as exc:
@@ -510,7 +534,7 @@ def fly_main(argv=None) -> int:
         print(f"make sitl: PX4 SITL (pid {sitl.pid}) from {sitl.build}, "
               f"{'the mocap rig' if rig else 'GPS'}; its log {sitl.log_path}", flush=True)
         extra = ["--mocap", a.mocap] if rig else ["--truth"]
-        return apc_main(["bridge", *bridge, *extra])
+        return _run_bridge([*bridge, *extra])
     finally:
         sitl.stop()
         print(f"make sitl: PX4 SITL (pid {sitl.last_pid}) stopped"

@@ -4,6 +4,7 @@ import copy
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import struct
@@ -112,7 +113,7 @@ def test_assumption17_failure_exits_3(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------
-# Issue 13: every defect found by probing the commands from outside, one test each.
+# Every defect found by probing the commands from outside, one test each.
 # The CLI runs in-process (``main(argv)``); each case asserts the exit code, one line on
 # stderr, no traceback and the words of the message.
 
@@ -829,6 +830,7 @@ def test_a_cross_reference_between_fields_exits_2_before_any_work(tmp_path, caps
     def no_work(spec):
         raise AssertionError("the design was worked on before its fields were checked")
     monkeypatch.setattr(cli_module, "certify", no_work)
+    shutil.copy(DESIGNS / "drone.sets.toml", tmp_path)       # the file it reads D_1 from
     code, err = design_case(tmp_path, capsys, text)
     assert code == 2, err
     assert words in err, err

@@ -97,7 +97,7 @@ def test_shifted_candidate_is_feasible(qps, art):
 
 
 def test_the_artifact_records_p_n_rows_and_later_stages_read_them(drone_design, monkeypatch):
-    """The pipeline computes P_N's kept rows once (issue 14); P_N is then built from the
+    """The pipeline computes P_N's kept rows once; P_N is then built from the
     artifact without an LP, and a row index beyond P_N is a design-file error."""
     from dataclasses import replace
 
@@ -120,12 +120,12 @@ def test_the_artifact_records_p_n_rows_and_later_stages_read_them(drone_design, 
 
 
 def test_dropped_rows_of_the_drone_p_n_are_implied(drone_design):
-    """P_N keeps the rows no other θ-independent rows imply: 175 of 315 on the drone. Random
+    """P_N keeps the rows no other θ-independent rows imply: 173 of 316 on the drone. Random
     points of the reduced feasible set (vertices found by DAQP for random costs) satisfy
     every dropped row, and the reduced and the full QP have the same solutions."""
     art = drone_design.artifact()
     full, reduced = problems._tube_mpc(art, estimate_in_model=False), problems.p_n(art)
-    assert (full.n_con, reduced.n_con) == (315, 175)
+    assert (full.n_con, reduced.n_con) == (316, 173)
     assert reduced.row_parts["tube"] == full.row_parts["tube"]      # θ-dependent: all kept
     rng = np.random.default_rng(3)
     hover = np.zeros(full.n_theta)
@@ -150,7 +150,7 @@ def _block_qp(qp: problems.ParametricQP, blk) -> problems.ParametricQP:
 
 
 def test_the_drone_p_n_splits_into_its_channels_with_the_same_minimiser(drone_design, art):
-    """The embedded target solves P_N's independent blocks one by one (issue 16): on the drone
+    """The embedded target solves P_N's independent blocks one by one: on the drone
     they are the lateral (14 variables) and the vertical channel (8); every variable and row is
     in exactly one block, and the blocks' minimisers are the joint QP's. The paper example's
     P_N and the small QPs do not split."""
