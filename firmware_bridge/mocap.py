@@ -242,6 +242,10 @@ class GroundTruth:
         return self.latest
 
 
+#: Frames a simulated lab system may catch up after samples arrived late (:class:`SimulatedMocap`).
+BURST_FRAMES = 5
+
+
 class SimulatedMocap:
     """What a lab's system would deliver, made from the ground truth: decimated to ``rate``,
     delayed by ``latency``, with white position noise and lost frames (:class:`MocapSpec`).
@@ -258,7 +262,7 @@ class SimulatedMocap:
         self.spec, self.truth = spec, truth
         self._rng = np.random.default_rng(spec.seed)
         self._queue: collections.deque = collections.deque()
-        self._last = -math.inf
+        self._due = -math.inf                            # when the next frame is due
         self.frames = self.dropped = 0
         self.error: str | None = None
 
@@ -270,9 +274,14 @@ class SimulatedMocap:
     def frame(self, sample: TruthSample, wall: float) -> None:
         """One truth sample received at monotonic time ``wall``: maybe a frame, released
         ``latency`` s later."""
-        if wall - self._last < 1.0 / self.spec.rate - 0.002:
+        period = 1.0 / self.spec.rate
+        self._due = wall if self._due == -math.inf else self._due
+        if wall < self._due - 0.002:
             return
-        self._last = wall
+        # The next frame is due one period after this one's slot, not after its receipt: a
+        # burst of samples delayed by the host's scheduling keeps the lab's rate (a catch-up
+        # of at most BURST_FRAMES frames).
+        self._due = max(self._due, wall - BURST_FRAMES * period) + period
         if self.spec.dropout and self._rng.random() < self.spec.dropout:
             self.dropped += 1
             return

@@ -56,11 +56,11 @@ def test_the_bridge_flies_on_mocap_poses_and_reports_on_the_truth(generated, tmp
     assert s["result"] == "completed", s["failsafes"]
     assert s["fallback_steps"] == 0 and s["max_constraint_violation"] == 0.0
     # Every pose went to the autopilot as ODOMETRY: a frame of each truth sample (the mock
-    # streams it at the mocap's 100 Hz), a few lost to the decimation's timing.
+    # streams it at the mocap's 100 Hz; the last few may still be in the latency's queue).
     odometry = _sent(log, "ODOMETRY")
     flight_s = s["steps"] / 30.0
     truths = s["received"]["HIL_STATE_QUATERNION"]
-    assert 0.8 * truths <= len(odometry) <= truths and truths > 50 * flight_s
+    assert 0.97 * truths <= len(odometry) <= truths and truths > 50 * flight_s
     assert {m.frame_id for m in odometry} == {1} and {m.estimator_type for m in odometry} == {2}
     stamps = np.array([m.time_usec for m in odometry], float)
     assert np.all(np.diff(stamps) > 0)                        # capture times, in order

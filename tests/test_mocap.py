@@ -108,6 +108,21 @@ def test_the_simulated_mocap_decimates_delays_and_adds_seeded_noise():
     np.testing.assert_allclose([f.p for f in again.poll(20.0)], [f.p for f in frames[:5]])
 
 
+def test_the_simulated_mocap_keeps_its_rate_when_samples_arrive_in_bursts():
+    """Truth samples at 100 Hz received four at a time every 40 ms (a loaded host) are all
+    frames of a 100 Hz system; samples at 250 Hz make 100 Hz frames."""
+    truth = GroundTruth((47.0, 8.0, 400.0))
+    spec = MocapSpec.parse("sih:latency=0")
+    bursts = SimulatedMocap(spec, truth)
+    for i in range(400):                                    # 4 s, received in bursts
+        bursts.frame(truth.feed(_hil(470000000, 80000000, 400000), 0.0), 0.04 * (i // 4))
+    assert len(bursts.poll(100.0)) >= 395
+    fast = SimulatedMocap(spec, truth)
+    for i in range(1000):                                   # 4 s at 250 Hz
+        fast.frame(truth.feed(_hil(470000000, 80000000, 400000), 0.0), 0.004 * i)
+    assert 395 <= len(fast.poll(100.0)) <= 405
+
+
 def test_the_simulated_mocap_loses_the_frames_it_is_told_to():
     truth = GroundTruth((47.0, 8.0, 400.0))
     mocap = SimulatedMocap(MocapSpec.parse("sih:dropout=0.3,seed=1,latency=0"), truth)
