@@ -27,7 +27,6 @@ import pytest
 from tests.conftest import DESIGNS, ROOT
 
 APC = str(Path(sys.executable).with_name("apc"))
-DRONE = (DESIGNS / "drone.toml").read_text()
 
 
 def _read(master: int, buf: bytearray, timeout: float) -> None:
@@ -67,18 +66,21 @@ def _interrupt_at(design: Path, stage: str, later: str) -> tuple[int, str]:
     return code, shown
 
 
-@pytest.mark.parametrize("old, new, stage, later", [
-    ("template_facets = 24", "template_facets = 256", "S_K channel 1/2",
+@pytest.mark.parametrize("name, old, new, stage, later", [
+    ("drone", "template_facets = 24", "template_facets = 256", "S_K channel 1/2",
      "S_K's excess channel 1/2"),
-    ("\nN = 3\n", "\nN = 200\n", "P_N's implied rows", "verified:"),
+    # (N's longest stage is P_N's rows, a minute on either design; the paper example's sets
+    # take a second where the drone's take most of a minute, so it gets there sooner.)
+    ("paper_example", "\nN = 3\n", "\nN = 200\n", "P_N's implied rows", "verified:"),
 ], ids=["template_facets-256", "N-200"])
-def test_the_largest_accepted_design_shows_progress_and_stops_on_ctrl_c(tmp_path, old, new,
-                                                                          stage, later):
-    assert old in DRONE
-    design = tmp_path / "drone.toml"
-    design.write_text(DRONE.replace(old, new))
-    shutil.copy(DESIGNS / "drone.sets.toml", tmp_path)          # the file it reads D_1 from
+def test_the_largest_accepted_design_shows_progress_and_stops_on_ctrl_c(tmp_path, name, old,
+                                                                          new, stage, later):
+    text = (DESIGNS / f"{name}.toml").read_text()
+    assert old in text
+    design = tmp_path / f"{name}.toml"
+    design.write_text(text.replace(old, new))
+    shutil.copy(DESIGNS / "drone.sets.toml", tmp_path)          # the file the drone reads D_1 from
     code, shown = _interrupt_at(design, stage, later)
     assert code == 130, shown[-400:]
     assert "apc design: interrupted" in shown
-    assert "apc design drone:" in shown and "stage" in shown          # the progress bar
+    assert f"apc design {name}:" in shown and "stage" in shown      # the progress bar
