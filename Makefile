@@ -39,7 +39,7 @@ SITL_ARGS ?=
 DRONE_LIB := generated/drone/libapc.so
 
 sitl: $(DRONE_LIB)
-	$(BIN)/python -m firmware_bridge.px4_sitl fly --rig $(RIG) -- \
+	$(BIN)/python -m firmware_bridge.tools.px4_sitl fly --rig $(RIG) -- \
 	    --connect udpin:127.0.0.1:14540 --design generated/drone --mission $(MISSION) \
 	    --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
 

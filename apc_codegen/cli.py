@@ -264,9 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     from apc_codegen.scale import campaign, sweep
     campaign.add_parsers(sub)
     sweep.add_parsers(sub)
-    from firmware_bridge import bridge, identify, replay
+    from firmware_bridge import bridge_cli, identify, replay
     from firmware_bridge.mock import vehicle as mock_vehicle
-    bridge.add_parsers(sub)
+    bridge_cli.add_parsers(sub)
     replay.add_parsers(sub)
     identify.add_parsers(sub)
     mock_vehicle.add_parsers(sub)

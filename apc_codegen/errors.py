@@ -5,8 +5,11 @@ Every message is one line, ``where: what (got X, want Y)``: :func:`describe` bui
 
 from __future__ import annotations
 
+import enum
+
 __all__ = ["ApcError", "DesignFileError", "UsageError", "CertificationError", "NumericalError",
-           "UnsupportedDesignError", "ToolchainError", "EXIT_CODES", "BRIDGE_RESULTS",
+           "UnsupportedDesignError", "ToolchainError", "EXIT_CODES", "BridgeResult",
+           "BRIDGE_RESULTS",
            "result_exit_code", "describe", "short_repr"]
 
 
@@ -83,23 +86,46 @@ EXIT_CODES = {
     130: "interrupted (Ctrl-C)",
 }
 
-#: The bridge's results (``Supervisor.result`` before any ``": why"``) and their exit codes;
-#: each result is named in its code's row of :data:`EXIT_CODES` (one cause, one code, in every
-#: phase of a flight).
-BRIDGE_RESULTS = {"completed": 0, "stopped": 0, "landed-after-failsafe": 5,
-                  "autopilot-landed": 5, "yielded": 5, "failed": 6, "aborted": 6,
-                  "vehicle-lost": 7, "no-vehicle": 7, "gave-up": 7}
+class BridgeResult(enum.StrEnum):
+    """How a flight of the bridge ended (``Supervisor.result``; the summary's ``result`` is its
+    value). Its exit code is its row of :data:`BRIDGE_RESULTS`."""
+
+    COMPLETED = "completed"
+    STOPPED = "stopped"
+    LANDED_AFTER_FAILSAFE = "landed-after-failsafe"
+    AUTOPILOT_LANDED = "autopilot-landed"
+    YIELDED = "yielded"
+    FAILED = "failed"
+    ABORTED = "aborted"
+    VEHICLE_LOST = "vehicle-lost"
+    NO_VEHICLE = "no-vehicle"
+    GAVE_UP = "gave-up"
+
+    @property
+    def exit_code(self) -> int:
+        """The result's code of :data:`EXIT_CODES`."""
+        return BRIDGE_RESULTS[self]
 
 
-def result_exit_code(result: str) -> int:
-    """The exit code of a bridge result, ``"name"`` or ``"name: why"`` (:data:`BRIDGE_RESULTS`).
+_R = BridgeResult
+#: The bridge's results and their exit codes; each result is named in its code's row of
+#: :data:`EXIT_CODES` (one cause, one code, in every phase of a flight).
+BRIDGE_RESULTS = {_R.COMPLETED: 0, _R.STOPPED: 0, _R.LANDED_AFTER_FAILSAFE: 5,
+                  _R.AUTOPILOT_LANDED: 5, _R.YIELDED: 5, _R.FAILED: 6, _R.ABORTED: 6,
+                  _R.VEHICLE_LOST: 7, _R.NO_VEHICLE: 7, _R.GAVE_UP: 7}
+
+
+def result_exit_code(result: BridgeResult | str) -> int:
+    """The exit code of a bridge result (:data:`BRIDGE_RESULTS`), given as the enum or as its
+    value (a summary's ``result``).
 
     Raises
     ------
-    KeyError
-        For a result the table does not have (a bug of the bridge, not of its input).
+    ValueError
+        For a result that is none of :class:`BridgeResult` (a bug of the bridge, not of its
+        input).
     """
-    return BRIDGE_RESULTS[str(result).split(":")[0]]
+    return BridgeResult(result).exit_code
 
 
 def short_repr(value, limit: int = 60) -> str:

@@ -15,6 +15,7 @@ origin does not start with a spurious estimate of ``L x``.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -22,14 +23,52 @@ from apc_codegen.design.artifact import Artifact, load_artifact
 from apc_codegen.emit.binding import GeneratedController
 from apc_codegen.qp.controller import MODULES, ApcController, StepResult
 
-__all__ = ["FlownController", "CONTROLLER_KINDS", "make_controller", "MODULES", "StepResult"]
+__all__ = ["Controller", "Algorithm1", "FlownController", "CONTROLLER_KINDS", "make_controller",
+           "MODULES", "StepResult"]
 
 CONTROLLER_KINDS = ("c", "python", "zero-estimate")
 
 
+@runtime_checkable
+class Algorithm1(Protocol):
+    """An implementation of Algorithm 1 (the generated C controller, the Python reference):
+    restarted with the observer state ``z0``, stepped at a state towards a reference."""
+
+    def reset(self, z0=None) -> None:
+        """Restart with observer state ``z0`` (zero by default)."""
+
+    def set_max_iter(self, qp: str, max_iter: int) -> None:
+        """Cap the iterations of one QP."""
+
+    def step(self, x, r) -> StepResult:
+        """One step: u in U, and what the step found."""
+
+    def close(self) -> None:
+        """Release what the controller holds."""
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What the bridge flies (:class:`FlownController`, or a test flight's controller such as
+    :class:`firmware_bridge.identify.ExcitationController`): reset at a state with a given
+    estimate d̂(0), stepped once per period."""
+
+    kind: str
+    art: Artifact
+
+    def reset(self, x, d_hat0=None) -> None:
+        """Restart at state ``x`` with d̂(0) = ``d_hat0`` (zero by default)."""
+
+    def step(self, x, r) -> StepResult:
+        """One step at ``x`` towards ``r`` (u in U; a failure is reported, never raised)."""
+
+    def close(self) -> None:
+        """Release what the controller holds."""
+
+
 class FlownController:
-    """A controller of the contract (``reset(z0)``, ``step(x, r) -> StepResult``) as the
-    bridge flies it: reset at a state with a given estimate, its iterations capped on demand.
+    """An :class:`Algorithm1` as the bridge flies it (a :class:`Controller`): reset at a state
+    with a given estimate, its iterations capped on demand.
 
     Parameters
     ----------
@@ -44,8 +83,9 @@ class FlownController:
             raise ValueError(f"controller {kind!r}: expected one of {CONTROLLER_KINDS}")
         self.kind = kind
         self.art: Artifact = load_artifact(folder)
-        self._inner = (GeneratedController(folder) if kind == "c" else
-                       ApcController(self.art, zero_estimate=kind == "zero-estimate"))
+        self._inner: Algorithm1 = (
+            GeneratedController(folder) if kind == "c" else
+            ApcController(self.art, zero_estimate=kind == "zero-estimate"))
 
     def reset(self, x, d_hat0=None) -> None:
         """Restart Algorithm 1 with d̂(0) = ``d_hat0`` (zero by default) at state ``x``."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from firmware_bridge.shared import quaternion_from_euler
+from firmware_bridge.conventions import quaternion_from_euler
 
 __all__ = ["ThrustCurve", "Pid", "PositionHold", "Setpoint", "attitude_setpoint",
            "RATES_IGNORED"]

@@ -37,14 +37,11 @@ from typing import Callable, Protocol
 
 from pymavlink.dialects.v20 import development as mavlink  # common + CURRENT_MODE
 
+from firmware_bridge.conventions import bind_udp, enable_signing, parse_host_port
 from firmware_bridge.mavlink_io import parse_datagram
-from firmware_bridge.shared import bind_udp
 
-__all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "SIGNING_EPOCH", "frame_problem",
+__all__ = ["Endpoint", "MavlinkPort", "UdpPort", "LinkStats", "frame_problem",
            "EndpointPin", "PIN_S"]
-
-SIGNING_EPOCH = 1420070400
-"""MAVLink 2 signing timestamps count 10 µs from 2015-01-01 00:00 UTC."""
 
 PIN_S = 1.5
 """Seconds of HEARTBEATs (at most :data:`PIN_GAP_S` apart) from one endpoint before a ``udpin``
@@ -95,19 +92,10 @@ class Endpoint:
         host, sep, port = rest.rpartition(":")
         if mode not in ("udpin", "udpout") or not sep or not host:
             raise ValueError(f"--connect {text!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
-        host = "127.0.0.1" if host == "localhost" else host
-        try:
-            loopback = ipaddress.ip_address(host).is_loopback
-        except ValueError:
-            raise ValueError(f"--connect {text!r}: {host!r} is not an IP address") from None
-        if not loopback and not allow_remote:
-            raise ValueError(f"--connect {text!r}: {host} is not a loopback address; pass "
-                             "--allow-remote to fly a vehicle on another host")
-        if not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise ValueError(f"--connect {text!r}: port {port!r} is not in 0..65535")
-        if mode == "udpout" and int(port) == 0:
+        host, port_n = parse_host_port(host, port, f"--connect {text!r}", allow_remote)
+        if mode == "udpout" and port_n == 0:
             raise ValueError(f"--connect {text!r}: udpout needs a port")
-        return cls(mode, host, int(port))
+        return cls(mode, host, port_n)
 
     @property
     def loopback(self) -> bool:
@@ -313,11 +301,7 @@ class UdpPort:
         self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = link_id
-            self.mav.signing.allow_unsigned_callback = None
-            self.mav.signing.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
+            enable_signing(self.mav, signing_key, link_id)
 
     @property
     def address(self) -> tuple[str, int]:

@@ -31,6 +31,7 @@ import numpy as np
 
 from apc_codegen.design.config import read_text_file
 from apc_codegen.errors import UsageError, describe, short_repr
+from firmware_bridge.conventions import MISSION_HOLDS
 
 __all__ = ["Hold", "Mission", "MissionError", "BUILTIN_MISSIONS", "load_mission"]
 
@@ -87,13 +88,9 @@ class Mission:
         return list(np.cumsum([h.duration for h in self.holds]))
 
 
-BUILTIN_MISSIONS = {
-    "hover": Mission("hover", (Hold(0.0, 1.6, 60.0),)),
-    "wind-test": Mission("wind-test", (Hold(-1.0, 2.0, 30.0), Hold(-1.0, 1.0, 50.0),
-                                       Hold(1.0, 1.0, 40.0))),
-    "bungee-test": Mission("bungee-test", (Hold(0.0, 2.0, 50.0), Hold(-0.5, 2.0, 70.0),
-                                           Hold(-0.5, 1.5, 50.0))),
-}
+BUILTIN_MISSIONS = {name: Mission(name, tuple(Hold(*h) for h in holds))
+                    for name, holds in MISSION_HOLDS.items()}
+"""The built-in missions (:data:`.conventions.MISSION_HOLDS`)."""
 
 
 #: Ranges of a hold's numbers: (low, high, low open) in m, m and s. A mission is flown

@@ -45,7 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
-from firmware_bridge.shared import EARTH_RADIUS
+from firmware_bridge.conventions import EARTH_RADIUS, local_from_geodetic
 
 __all__ = ["MocapSpec", "Pose", "TruthSample", "GroundTruth", "SimulatedMocap", "LabMocap",
            "TiltCorrection", "make_mocap", "odometry_message", "lab_pose_to_ned", "LAB_KINDS",
@@ -232,10 +232,7 @@ class GroundTruth:
             return None
         if self.reference is None:
             self.reference = (lat, lon, alt)
-        lat0, lon0, alt0 = self.reference
-        p = np.array([math.radians(lat - lat0) * EARTH_RADIUS,
-                      math.radians(lon - lon0) * EARTH_RADIUS * math.cos(math.radians(lat0)),
-                      -(alt - alt0)])
+        p = np.array(local_from_geodetic(lat, lon, alt, self.reference))
         v = np.array([msg.vx, msg.vy, msg.vz], float) * 0.01
         self.latest = TruthSample(t, p, v, q / np.linalg.norm(q))
         self.count += 1

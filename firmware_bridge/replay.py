@@ -35,9 +35,9 @@ from pyulog.exceptions import ULogException
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.errors import ApcError, UsageError, describe, short_repr
 from firmware_bridge.controllers import CONTROLLER_KINDS, MODULES, make_controller
+from firmware_bridge.conventions import euler_from_quaternion
 from firmware_bridge.guidance import ThrustCurve
 from firmware_bridge.records import companion_paths, load_steps
-from firmware_bridge.shared import euler_from_quaternion
 from firmware_bridge.state import StateConfig, StateMap
 
 __all__ = ["Flight", "read_tlog", "read_ulog", "read_log", "open_loop", "regression", "replay",

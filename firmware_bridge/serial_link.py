@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import development as mavlink  # common + CURRENT_MODE
 
 from apc_codegen.errors import UsageError
+from firmware_bridge.conventions import enable_signing
 from firmware_bridge.link import LinkStats
 
 __all__ = ["SerialEndpoint", "SerialPort", "is_serial"]
@@ -122,12 +123,7 @@ class SerialPort:
         self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         if signing_key is not None:
-            from firmware_bridge.link import SIGNING_EPOCH
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = link_id
-            self.mav.signing.allow_unsigned_callback = None
-            self.mav.signing.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
+            enable_signing(self.mav, signing_key, link_id)
 
     def _raw(self, baud: int) -> None:
         """8N1 raw at ``baud`` (what a pseudo-terminal ignores it keeps)."""

@@ -27,6 +27,8 @@ import enum
 import math
 from dataclasses import dataclass
 
+from apc_codegen.errors import BridgeResult
+
 __all__ = ["Phase", "Event", "Transition", "TABLE", "RESUME", "phase_timeouts", "Supervisor",
            "table_markdown", "TERMINAL", "ARMED_PHASES", "STATE_LOSS_LIMIT", "STATE_LOSS_WINDOW_S"]
 
@@ -103,10 +105,9 @@ class Transition:
     ----------
     next : Phase, "resume" or None
         The next phase (None: stay; :data:`RESUME`: the interrupted phase).
-    result : str, optional
-        The flight's result this transition decides (a key of
-        ``apc_codegen.errors.BRIDGE_RESULTS``, possibly followed by ``": why"``); a later
-        transition may still override it until DONE.
+    result : BridgeResult, optional
+        The flight's result this transition decides; a later transition may still override
+        it until DONE (not an ABORTED one).
     note : str
         What the bridge does, for the failsafe log and the documentation.
     failsafe : bool
@@ -114,7 +115,7 @@ class Transition:
     """
 
     next: Phase | str | None
-    result: str | None = None
+    result: BridgeResult | None = None
     note: str = "stay"
     failsafe: bool = True
 
@@ -125,7 +126,8 @@ ARMED_PHASES = frozenset({Phase.TAKEOFF, Phase.MISSION, Phase.LANDING, Phase.DIS
 _GROUND = (Phase.CONNECTING, Phase.STREAMING, Phase.OFFBOARD)
 _FLOWN = (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING)      # the bridge flies it with a state
 _OURS = _FLOWN + (Phase.HOLD,)                               # ... or holds it level
-_FAILSAFE = "landed-after-failsafe"
+_FAILSAFE = BridgeResult.LANDED_AFTER_FAILSAFE
+_R = BridgeResult
 _STAY = Transition(None, note="stay (not possible or nothing to do here)", failsafe=False)
 
 
@@ -140,20 +142,20 @@ def _rows() -> dict:
     rows = {
         (P.CONNECTING, E.CONNECTED): _t(P.STREAMING, failsafe=False),
         (P.STREAMING, E.READY): _t(P.OFFBOARD, failsafe=False),
-        (P.STREAMING, E.REFUSED): _t(P.FAILED, "failed", "exit (a stream rate was refused)"),
+        (P.STREAMING, E.REFUSED): _t(P.FAILED, _R.FAILED, "exit (a stream rate was refused)"),
         (P.OFFBOARD, E.CONFIRMED): _t(P.ARMING, failsafe=False),
-        (P.OFFBOARD, E.REFUSED): _t(P.FAILED, "failed", "exit (OFFBOARD refused)"),
+        (P.OFFBOARD, E.REFUSED): _t(P.FAILED, _R.FAILED, "exit (OFFBOARD refused)"),
         (P.ARMING, E.CONFIRMED): _t(P.TAKEOFF, failsafe=False),
-        (P.ARMING, E.REFUSED): _t(P.DISARMING, "failed", "disarm and exit (arming refused)"),
+        (P.ARMING, E.REFUSED): _t(P.DISARMING, _R.FAILED, "disarm and exit (arming refused)"),
         (P.TAKEOFF, E.ENGAGED): _t(P.MISSION, failsafe=False),
-        (P.MISSION, E.MISSION_END): _t(P.LANDING, "completed", "land", failsafe=False),
+        (P.MISSION, E.MISSION_END): _t(P.LANDING, _R.COMPLETED, "land", failsafe=False),
         (P.LANDING, E.TOUCHED_DOWN): _t(P.DISARMING, failsafe=False),
         (P.DISARMING, E.CONFIRMED): _t(P.DONE, note="exit", failsafe=False),
         (P.DISARMING, E.REFUSED): _t(None, note="ask again (not landed yet)", failsafe=False),
         (P.AUTOPILOT_LAND, E.CONFIRMED): _t(None, note="wait for the disarm", failsafe=False),
         (P.AUTOPILOT_LAND, E.REFUSED): _t(None, note="ask again", failsafe=False),
         (P.REENGAGE, E.CONFIRMED): _t(RESUME, note="resume"),
-        (P.REENGAGE, E.REFUSED): _t(P.YIELDED, "yielded", "yield to the autopilot"),
+        (P.REENGAGE, E.REFUSED): _t(P.YIELDED, _R.YIELDED, "yield to the autopilot"),
         **_unanswered_rows(),
         **_two_endpoint_rows(),
         (P.HOLD, E.STATE_BACK): _t(RESUME, note="resume"),
@@ -169,17 +171,17 @@ def _rows() -> dict:
         rows[p, E.HEARTBEAT_BACK] = _t(None, note="continue")
     for p in _OURS:
         rows[p, E.HEARTBEAT_BACK_ELSEWHERE] = _t(P.REENGAGE, note="re-engage OFFBOARD")
-        rows[p, E.TAKEOVER] = _t(P.YIELDED, "yielded",
+        rows[p, E.TAKEOVER] = _t(P.YIELDED, _R.YIELDED,
                                  "yield to the pilot: never resume; wait for the disarm")
         rows[p, E.CONTRADICTION] = _t(P.LANDING, _FAILSAFE, "land (link integrity)")
     rows[P.LANDING, E.CONTRADICTION] = _t(None, note="go on landing")
     for p in (P.TAKEOFF, P.MISSION, P.HOLD, P.REENGAGE):
-        rows[p, E.DISARMED] = _t(P.DONE, "autopilot-landed", "exit (disarmed on the ground)")
+        rows[p, E.DISARMED] = _t(P.DONE, _R.AUTOPILOT_LANDED, "exit (disarmed on the ground)")
     rows[P.LANDING, E.DISARMED] = _t(P.DONE, note="exit (PX4 disarmed after touchdown)",
                                      failsafe=False)
     rows[P.DISARMING, E.DISARMED] = _t(P.DONE, note="exit", failsafe=False)
-    rows[P.AUTOPILOT_LAND, E.DISARMED] = _t(P.DONE, "autopilot-landed", "exit")
-    rows[P.YIELDED, E.DISARMED] = _t(P.DONE, "yielded", "exit")
+    rows[P.AUTOPILOT_LAND, E.DISARMED] = _t(P.DONE, _R.AUTOPILOT_LANDED, "exit")
+    rows[P.YIELDED, E.DISARMED] = _t(P.DONE, _R.YIELDED, "exit")
     rows[P.YIELDED, E.OFFBOARD_AGAIN] = _t(P.LANDING, _FAILSAFE,
                                            "land under closed-loop control")
     rows[P.REENGAGE, E.OFFBOARD_AGAIN] = _t(RESUME, note="resume")
@@ -187,35 +189,35 @@ def _rows() -> dict:
         rows[p, E.CONTRADICTION] = _t(P.AUTOPILOT_LAND, _FAILSAFE, "the autopilot lands")
     # time limits
     rows.update({
-        (P.CONNECTING, E.TIMEOUT): _t(P.FAILED, "no-vehicle", "exit (no HEARTBEAT)"),
-        (P.STREAMING, E.TIMEOUT): _t(P.FAILED, "failed", "exit (pre-arm checks not passed)"),
-        (P.OFFBOARD, E.TIMEOUT): _t(P.FAILED, "failed", "exit (OFFBOARD not confirmed)"),
-        (P.ARMING, E.TIMEOUT): _t(P.DISARMING, "failed", "disarm and exit (not armed)"),
+        (P.CONNECTING, E.TIMEOUT): _t(P.FAILED, _R.NO_VEHICLE, "exit (no HEARTBEAT)"),
+        (P.STREAMING, E.TIMEOUT): _t(P.FAILED, _R.FAILED, "exit (pre-arm checks not passed)"),
+        (P.OFFBOARD, E.TIMEOUT): _t(P.FAILED, _R.FAILED, "exit (OFFBOARD not confirmed)"),
+        (P.ARMING, E.TIMEOUT): _t(P.DISARMING, _R.FAILED, "disarm and exit (not armed)"),
         (P.TAKEOFF, E.TIMEOUT): _t(P.LANDING, _FAILSAFE, "land (APC did not take over)"),
         (P.MISSION, E.TIMEOUT): _t(P.LANDING, _FAILSAFE, "land"),
         (P.LANDING, E.TIMEOUT): _t(P.AUTOPILOT_LAND, _FAILSAFE, "the autopilot lands"),
-        (P.DISARMING, E.TIMEOUT): _t(P.FAILED, "failed", "exit (not disarmed)"),
+        (P.DISARMING, E.TIMEOUT): _t(P.FAILED, _R.FAILED, "exit (not disarmed)"),
         (P.HOLD, E.TIMEOUT): _t(P.AUTOPILOT_LAND, _FAILSAFE, "the autopilot lands (AUTO.LAND)"),
-        (P.AUTOPILOT_LAND, E.TIMEOUT): _t(P.FAILED, "gave-up",
+        (P.AUTOPILOT_LAND, E.TIMEOUT): _t(P.FAILED, _R.GAVE_UP,
                                           "exit (no disarm after AUTO.LAND)"),
-        (P.REENGAGE, E.TIMEOUT): _t(P.YIELDED, "yielded", "yield to the autopilot"),
-        (P.YIELDED, E.TIMEOUT): _t(P.FAILED, "yielded", "exit (still not disarmed)"),
+        (P.REENGAGE, E.TIMEOUT): _t(P.YIELDED, _R.YIELDED, "yield to the autopilot"),
+        (P.YIELDED, E.TIMEOUT): _t(P.FAILED, _R.YIELDED, "exit (still not disarmed)"),
     })
     # operator signals
     for p in _GROUND:
-        rows[p, E.STOP] = _t(P.DONE, "stopped", "exit (not armed)")
-    rows[P.ARMING, E.STOP] = _t(P.DISARMING, "stopped", "disarm")
+        rows[p, E.STOP] = _t(P.DONE, _R.STOPPED, "exit (not armed)")
+    rows[P.ARMING, E.STOP] = _t(P.DISARMING, _R.STOPPED, "disarm")
     for p in (P.TAKEOFF, P.MISSION, P.REENGAGE):
-        rows[p, E.STOP] = _t(P.LANDING, "stopped", "land")
+        rows[p, E.STOP] = _t(P.LANDING, _R.STOPPED, "land")
     for p in (P.HOLD, P.YIELDED):
-        rows[p, E.STOP] = _t(P.AUTOPILOT_LAND, "stopped", "the autopilot lands (AUTO.LAND)")
+        rows[p, E.STOP] = _t(P.AUTOPILOT_LAND, _R.STOPPED, "the autopilot lands (AUTO.LAND)")
     for p in (P.LANDING, P.DISARMING, P.AUTOPILOT_LAND):
         rows[p, E.STOP] = _t(None, note="already landing: go on (a second signal aborts)")
     for p in Phase:
         if p not in TERMINAL:
-            rows[p, E.ABORT] = _t(P.FAILED, "aborted", "exit at once")
+            rows[p, E.ABORT] = _t(P.FAILED, _R.ABORTED, "exit at once")
             if p is not P.CONNECTING:
-                rows[p, E.VEHICLE_LOST] = _t(P.FAILED, "vehicle-lost",
+                rows[p, E.VEHICLE_LOST] = _t(P.FAILED, _R.VEHICLE_LOST,
                                              "exit (its own failsafe acts)")
     return rows
 
@@ -226,12 +228,12 @@ def _unanswered_rows() -> dict:
     P, E = Phase, Event
     gave_up = "exit (the autopilot does not answer)"
     return {
-        (P.STREAMING, E.NO_ACK): _t(P.FAILED, "gave-up", gave_up),
-        (P.OFFBOARD, E.NO_ACK): _t(P.FAILED, "gave-up", gave_up),
-        (P.ARMING, E.NO_ACK): _t(P.DISARMING, "gave-up", "disarm and exit (no answer to arming)"),
+        (P.STREAMING, E.NO_ACK): _t(P.FAILED, _R.GAVE_UP, gave_up),
+        (P.OFFBOARD, E.NO_ACK): _t(P.FAILED, _R.GAVE_UP, gave_up),
+        (P.ARMING, E.NO_ACK): _t(P.DISARMING, _R.GAVE_UP, "disarm and exit (no answer to arming)"),
         (P.DISARMING, E.NO_ACK): _t(None, note="ask again"),
         (P.AUTOPILOT_LAND, E.NO_ACK): _t(None, note="ask again"),
-        (P.REENGAGE, E.NO_ACK): _t(P.YIELDED, "yielded", "yield to the autopilot"),
+        (P.REENGAGE, E.NO_ACK): _t(P.YIELDED, _R.YIELDED, "yield to the autopilot"),
     }
 
 
@@ -239,9 +241,9 @@ def _two_endpoint_rows() -> dict:
     """TWO_ENDPOINTS: nothing is armed while two endpoints claim the vehicle; once armed, the
     pinned endpoint (which answered the whole pre-arm sequence) keeps flying it."""
     P, E = Phase, Event
-    rows = {(p, E.TWO_ENDPOINTS): _t(P.FAILED, "failed", "exit (nothing armed)")
+    rows = {(p, E.TWO_ENDPOINTS): _t(P.FAILED, _R.FAILED, "exit (nothing armed)")
             for p in _GROUND}
-    rows[P.ARMING, E.TWO_ENDPOINTS] = _t(P.DISARMING, "failed", "disarm and exit")
+    rows[P.ARMING, E.TWO_ENDPOINTS] = _t(P.DISARMING, _R.FAILED, "disarm and exit")
     for p in ARMED_PHASES:
         rows[p, E.TWO_ENDPOINTS] = _t(None, note="go on with the pinned endpoint (the other "
                                       "is dropped: unpinned)")
@@ -278,20 +280,43 @@ def phase_timeouts(cfg, mission_s: float) -> dict[Phase, float]:
 class Supervisor:
     """The current phase, when it was entered, the phase to resume, the result and signals.
 
+    Only its own methods change its state: :meth:`apply` (the table), :meth:`request_stop` and
+    :meth:`request_abort` (the operator, the wall-clock guard), :meth:`finish`.
+
     Parameters
     ----------
     timeouts : dict
-        :func:`phase_timeouts`.
+        Every phase's time limit [s] (:func:`phase_timeouts`).
     """
 
     def __init__(self, timeouts: dict[Phase, float]):
-        self.timeouts = timeouts
+        self.timeouts = dict(timeouts)
         self.phase, self.t0 = Phase.CONNECTING, 0.0
         self.resume: Phase = Phase.MISSION
-        self.result: str | None = None
-        self.signals = 0                 # requests counted (from a signal handler's thread)
+        self.result: BridgeResult | None = None
+        self._signals = 0                # requests counted (from a signal handler's thread)
         self._signals_taken = 0
         self._losses: list[float] = []   # times of the state losses within the window
+
+    def request_stop(self) -> None:
+        """One operator request: the first lands, the second aborts (:meth:`take_signal`).
+        Thread-safe: it only counts."""
+        self._signals += 1
+
+    def request_abort(self) -> None:
+        """Abort at the next step, whatever was requested before."""
+        self._signals = max(self._signals, 2)
+
+    @property
+    def stop_requested(self) -> bool:
+        """Any request was made."""
+        return self._signals > 0
+
+    def finish(self) -> BridgeResult:
+        """The flight's result; FAILED when no transition decided one."""
+        if self.result is None:
+            self.result = BridgeResult.FAILED
+        return self.result
 
     def state_loss(self, now: float) -> Event:
         """The event of a state loss at ``now``: STATE_LOST, or STATE_UNRELIABLE once more
@@ -301,7 +326,7 @@ class Supervisor:
 
     def take_signal(self) -> Event | None:
         """STOP for the first request, ABORT once there were two; each delivered once."""
-        pending = min(self.signals, 2)
+        pending = min(self._signals, 2)
         if pending <= self._signals_taken:
             return None
         self._signals_taken = pending
@@ -315,7 +340,7 @@ class Supervisor:
         """Look ``event`` up in the current phase; returns the row and the phase entered (None
         when the phase stays). HOLD and REENGAGE remember the phase to resume."""
         row = TABLE[self.phase, event]
-        if row.result is not None and self.result != "aborted":
+        if row.result is not None and self.result is not BridgeResult.ABORTED:
             self.result = row.result
         if row.next is None:
             return row, None

@@ -16,19 +16,13 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-__all__ = ["Stamped", "Telemetry", "VehicleReport", "OFFBOARD_MAIN_MODE", "px4_main_mode"]
+from firmware_bridge.conventions import OFFBOARD_MAIN_MODE, px4_main_mode
 
-OFFBOARD_MAIN_MODE = 6
-"""PX4's custom main mode of OFFBOARD (``custom_mode = 6 << 16``)."""
+__all__ = ["Stamped", "Telemetry", "VehicleReport"]
 
 _KEPT = {"HEARTBEAT": "heartbeat", "SYS_STATUS": "sys_status",
          "EXTENDED_SYS_STATE": "ext_state", "LOCAL_POSITION_NED": "position",
          "ATTITUDE": "attitude", "CURRENT_MODE": "current_mode"}
-
-
-def px4_main_mode(custom_mode: int) -> int:
-    """PX4's main mode from HEARTBEAT.custom_mode (bits 16..23)."""
-    return (int(custom_mode) >> 16) & 0xFF
 
 
 @dataclass(frozen=True)

@@ -30,13 +30,9 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from firmware_bridge.conventions import OFFBOARD_MAIN_MODE, px4_main_mode
 from firmware_bridge.supervisor import Event
-from firmware_bridge.telemetry import (
-    OFFBOARD_MAIN_MODE,
-    Telemetry,
-    VehicleReport,
-    px4_main_mode,
-)
+from firmware_bridge.telemetry import Telemetry, VehicleReport
 
 __all__ = ["LinkWatch"]
 

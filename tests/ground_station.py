@@ -9,7 +9,7 @@ import time
 
 from pymavlink import mavutil
 
-from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, px4_main_mode
+from firmware_bridge.conventions import OFFBOARD_MAIN_MODE, px4_main_mode
 
 
 class Station:

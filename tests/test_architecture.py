@@ -1,4 +1,5 @@
-"""The package structure: stages import one way, the bridge never imports the mock.
+"""The package structure: stages import one way, the bridge never imports the mock or the
+tooling, and the bridge and the mock share the vehicle's conventions from one module.
 
 The import graph is read from the sources (every ``import``, module level or inside a
 function), so a lazy import cannot hide a cycle.
@@ -14,10 +15,13 @@ from tests.conftest import ROOT
 PACKAGES = ("apc_codegen", "firmware_bridge")
 
 #: Stages in pipeline order: a module may import its own stage or an earlier one, never a later.
-STAGES = ("apc_codegen.errors", "apc_codegen.validate", "apc_codegen.design", "apc_codegen.qp",
-          "apc_codegen.pipeline",
+#: The vehicle's conventions (PX4's modes, the missions' holds, endpoints, signing, frames) lie
+#: below every stage that speaks of the vehicle: the scenarios, the bridge and the mock.
+STAGES = ("apc_codegen.errors", "firmware_bridge.conventions", "apc_codegen.validate",
+          "apc_codegen.design", "apc_codegen.qp", "apc_codegen.pipeline",
           "apc_codegen.emit", "apc_codegen.sim", "apc_codegen.plots", "apc_codegen.bench",
-          "apc_codegen.scale", "firmware_bridge", "firmware_bridge.mock", "apc_codegen.cli")
+          "apc_codegen.scale", "firmware_bridge", "firmware_bridge.mock", "firmware_bridge.tools",
+          "apc_codegen.cli")
 
 
 def _modules() -> dict[str, Path]:
@@ -99,6 +103,54 @@ def test_no_bridge_module_imports_the_mock():
            for t in targets
            if t.startswith("firmware_bridge.mock")]
     assert not bad, "\n".join(bad)
+
+
+def test_no_runtime_module_imports_the_tooling():
+    """PX4 SITL's launcher, the rig and the PX4 baseline (firmware_bridge.tools) import the
+    bridge; nothing of the bridge or the mock imports them."""
+    bad = [f"{m} imports {t}" for m, targets in _graph().items()
+           if m.startswith("firmware_bridge") and not m.startswith("firmware_bridge.tools")
+           for t in targets if t.startswith("firmware_bridge.tools")]
+    assert not bad, "\n".join(bad)
+
+
+#: What the vehicle's conventions define; no other module may define them again.
+CONVENTIONS = {"Mode", "OFFBOARD_MAIN_MODE", "AUTO_MAIN_MODE", "FORCE_DISARM_MAGIC",
+               "SIGNING_EPOCH", "MISSION_HOLDS", "WIND_TEST_HOLDS", "EARTH_RADIUS", "SIH_HOME",
+               "px4_main_mode", "px4_sub_mode", "parse_host_port", "enable_signing",
+               "euler_from_quaternion", "quaternion_from_euler", "local_from_geodetic",
+               "geodetic_from_local", "parse_signing_key"}
+
+
+def _defined(path: Path) -> set[str]:
+    """Names a module defines at its top level (classes, functions, assignments)."""
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.ClassDef, ast.FunctionDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Assign):
+            names |= {t.id for t in node.targets if isinstance(t, ast.Name)}
+    return names
+
+
+def test_the_mock_and_the_bridge_share_the_conventions_module():
+    """mock -> conventions <- bridge: firmware_bridge.conventions imports no project module,
+    the bridge and the mock both import it, and no other module defines its names again."""
+    graph, mods = _graph(), _modules()
+    assert graph["firmware_bridge.conventions"] == set()
+
+    def closure(start: str) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            for t in graph[todo.pop()] - seen:
+                seen.add(t)
+                todo.append(t)
+        return seen
+    assert "firmware_bridge.conventions" in closure("firmware_bridge.bridge")
+    assert "firmware_bridge.conventions" in closure("firmware_bridge.mock.vehicle")
+    again = {name: sorted(CONVENTIONS & _defined(path)) for name, path in mods.items()
+             if name != "firmware_bridge.conventions" and CONVENTIONS & _defined(path)}
+    assert not again, again
 
 
 def test_matplotlib_is_configured_in_one_place():

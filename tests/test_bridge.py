@@ -29,10 +29,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.errors import result_exit_code
-from firmware_bridge import bridge as bridge_cli
+from firmware_bridge import bridge_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
 from firmware_bridge.controllers import make_controller
+from firmware_bridge.conventions import parse_signing_key, quaternion_from_euler
 from firmware_bridge.gcs import ARRAY_FIELDS, VALUE_NAMES
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
@@ -42,7 +43,6 @@ from firmware_bridge.mock import vehicle as mock_cli
 from firmware_bridge.mock.demo import run_demo
 from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
 from firmware_bridge.replay import open_loop, read_tlog, read_ulog, replay
-from firmware_bridge.shared import parse_signing_key, quaternion_from_euler
 from firmware_bridge.state import StateConfig, StateMap
 from tests.ground_station import Station
 from tests.ulog_writer import write_ulog

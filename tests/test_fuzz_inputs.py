@@ -392,7 +392,7 @@ def stub_commands(monkeypatch, stub_builds):
     import apc_codegen.scale.campaign
     import apc_codegen.scale.sweep
     import apc_codegen.sim.closed_loop
-    import firmware_bridge.bridge
+    import firmware_bridge.bridge_cli
     import firmware_bridge.identify
     import firmware_bridge.mock.vehicle
     import firmware_bridge.replay
@@ -408,7 +408,7 @@ def stub_commands(monkeypatch, stub_builds):
                          (apc_codegen.sim.closed_loop, "simulate"),
                          (apc_codegen.scale.sweep, "sweep"), (firmware_bridge.replay, "replay")):
         monkeypatch.setattr(module, name, stop)
-    monkeypatch.setattr(firmware_bridge.bridge, "cmd_bridge", stop_cmd)
+    monkeypatch.setattr(firmware_bridge.bridge_cli, "cmd_bridge", stop_cmd)
     monkeypatch.setattr(firmware_bridge.identify, "cmd_identify", stop_cmd)
     monkeypatch.setattr(firmware_bridge.mock.vehicle.MockVehicle, "serve_forever",
                         lambda self, *a, **k: None)

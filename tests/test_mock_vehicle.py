@@ -14,6 +14,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from firmware_bridge.conventions import (
+    FORCE_DISARM_MAGIC,
+    Mode,
+    euler_from_quaternion,
+    parse_signing_key,
+    quaternion_from_euler,
+)
 from firmware_bridge.mock.physics import (
     ATTITUDE_DELAY,
     BUNGEE_TEST_REFERENCES,
@@ -26,13 +33,10 @@ from firmware_bridge.mock.physics import (
     Wind,
 )
 from firmware_bridge.mock.vehicle import (
-    FORCE_DISARM_MAGIC,
     MockConfig,
     MockVehicle,
-    Mode,
     parse_address,
 )
-from firmware_bridge.shared import euler_from_quaternion, parse_signing_key, quaternion_from_euler
 
 LOOPBACK = "127.0.0.1"
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED

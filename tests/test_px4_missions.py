@@ -1,7 +1,7 @@
 """The drone design flown against real PX4 (SITL, SIH quadrotor): the mocap rig as the paper
 flew it, the links a real vehicle is flown over, the pilot's takeover and a lost companion.
 
-Every test starts its own PX4 (:class:`firmware_bridge.px4_sitl.Px4Sitl`: a fresh work folder,
+Every test starts its own PX4 (:class:`firmware_bridge.tools.px4_sitl.Px4Sitl`: a fresh work folder,
 so a fresh estimator, and the machine-wide lock) and stops it by PID at the end. Skipped with
 one line where the shared build is absent.
 
@@ -34,6 +34,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
+from firmware_bridge.conventions import OFFBOARD_MAIN_MODE, px4_main_mode
 from firmware_bridge.identify import (
     Excitation,
     fit_attitude,
@@ -41,14 +42,13 @@ from firmware_bridge.identify import (
     load_identified,
     read_flight,
 )
-from firmware_bridge.px4_sitl import (
+from firmware_bridge.tools.px4_sitl import (
     MOCAP_RIG_PARAMS,
     STARTED_TEXT,
     Px4Sitl,
     available,
     load_params,
 )
-from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, px4_main_mode
 from tests.ground_station import Station
 from tests.serial_relay import PtyRelay
 
@@ -219,9 +219,8 @@ def test_the_pilots_takeover_is_recognised_yielded_to_and_the_bridge_exits_after
         events = {}
 
         def switch(bridge):
-            a = bridge.row
             if bridge.phase is Phase.MISSION and "switch" not in events and \
-                    a.get("t", 0) - bridge.handover.mission_t0 > 8.0:
+                    bridge.facts.t - bridge.engagement.handover.mission_t0 > 8.0:
                 pilot.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
                                                  mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                                  4, 3, 0, 0, 0, 0)

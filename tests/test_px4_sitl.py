@@ -1,7 +1,7 @@
 """The bridge against real PX4 (SITL, SIH quadrotor) and the launcher that starts it.
 
 PX4 is the shared prebuilt build (``../shared/px4-sitl`` or ``$APC_PX4_SITL``; docs/sitl.md),
-started once for this module by :class:`firmware_bridge.px4_sitl.Px4Sitl` (which takes the
+started once for this module by :class:`firmware_bridge.tools.px4_sitl.Px4Sitl` (which takes the
 machine-wide lock, so only one PX4 runs at a time) and stopped at the end of the module,
 whatever the tests did. The flight tests are skipped when the build is absent; the launcher's
 own tests run everywhere (they use a fake build and their own lock file).
@@ -29,8 +29,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
-from firmware_bridge.px4_sitl import ENV_VAR, Px4Sitl, Px4SitlError, available
-from firmware_bridge.telemetry import OFFBOARD_MAIN_MODE, px4_main_mode
+from firmware_bridge.conventions import OFFBOARD_MAIN_MODE, px4_main_mode
+from firmware_bridge.tools.px4_sitl import ENV_VAR, Px4Sitl, Px4SitlError, available
 
 OFFBOARD_PORT = "udpin:127.0.0.1:14540"
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -202,8 +202,9 @@ def test_the_bridge_does_not_depend_on_the_launcher():
                          timeout=60, cwd=Path(__file__).resolve().parents[1], check=True)
     loaded = json.loads(out.stdout)
     assert "firmware_bridge.link" in loaded                   # the closure was really walked
-    tooling = {"firmware_bridge.px4_sitl", "firmware_bridge.rig", "firmware_bridge.px4_baseline"}
-    assert tooling.isdisjoint(loaded), sorted(tooling & set(loaded))
+    tooling = [m for m in loaded if m == "firmware_bridge.tools" or
+               m.startswith("firmware_bridge.tools.")]
+    assert not tooling, tooling
 
 
 def fake_build(root: Path, script: str) -> Path:

@@ -7,7 +7,7 @@ import json
 import tomllib
 from pathlib import Path
 
-from firmware_bridge.rig import README_BEGIN, README_END, readme_block, render_page
+from firmware_bridge.tools.rig import README_BEGIN, README_END, readme_block, render_page
 
 ROOT = Path(__file__).resolve().parents[1]
 

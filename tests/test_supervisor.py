@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.errors import BRIDGE_RESULTS, EXIT_CODES, result_exit_code
 from firmware_bridge.bridge import Bridge, BridgeConfig
+from firmware_bridge.step_record import StepFacts
 from firmware_bridge.supervisor import (
     ARMED_PHASES,
     RESUME,
@@ -112,7 +113,6 @@ def bridge(drone_design, tmp_path_factory):
     drone_design.save(folder)
     b = Bridge(BridgeConfig(connect="udpin:127.0.0.1:0", design=str(folder),
                             controller="python", mission="hover"))
-    b.sup.timeouts = phase_timeouts(b.config, b.mission.duration)
     yield b
     b.port.close()
 
@@ -137,7 +137,7 @@ def _feed(b: Bridge, now: float, altitude: float, armed: bool = True) -> None:
 def _start(b: Bridge, phase: Phase, now: float) -> None:
     b.sup.phase, b.sup.t0, b.sup.resume, b.sup.result = phase, now, Phase.MISSION, None
     b.scratch = type(b.scratch)(entered_n=b.telemetry.received)
-    b.handover = type(b.handover)(engaged=False, mission_t0=now)
+    b.engagement.handover = type(b.engagement.handover)(engaged=False, mission_t0=now)
     b.watch.believe(VehicleReport(armed=True, offboard=True))
     b.commander.cancel()
 
@@ -154,7 +154,7 @@ def test_every_event_in_every_phase_is_handled(bridge, phase):
         _feed(b, now, altitude=b.hover_altitude)
         _start(b, phase, now)
         row = TABLE[phase, event]
-        b._dispatch(event, now + 0.01, "test")
+        b.dispatch(event, now + 0.01, "test")
         expected = phase if row.next is None else Phase.MISSION if row.next == RESUME \
             else row.next
         assert b.phase is expected, (phase, event)
@@ -163,18 +163,18 @@ def test_every_event_in_every_phase_is_handled(bridge, phase):
         if b.phase in TERMINAL:
             continue
         for with_state in (True, False):
-            b.row = {}
-            st = b._state(now + 0.02) if with_state else None
+            b.facts = StepFacts(0, now + 0.02, 0.0, 0.0)
+            st = b.io.state(now + 0.02, b.facts) if with_state else None
             assert (st is not None) == with_state
             before = b.phase
-            sp = b._handle(now + 0.02, st)
+            sp = b.handle(now + 0.02, st)
             if before is Phase.YIELDED and not with_state:
                 assert sp is None, (phase, event)
             if sp is None:
                 continue
             values = np.array([sp.roll, sp.pitch, sp.yaw, sp.throttle])
             assert np.all(np.isfinite(values)), (phase, event, sp)
-            limit = roll_max if b.row.get("apc") else b.guide.max_tilt    # APC's U, or the hold's
+            limit = roll_max if b.facts.apc else b.guide.max_tilt    # APC's U, or the hold's
             assert abs(sp.roll) <= limit + 1e-9, (phase, event, sp)
             assert 0.0 <= sp.throttle <= 1.0, (phase, event, sp)
             _start(b, expected, now)                       # again from the entered phase
@@ -187,7 +187,7 @@ def test_a_lost_vehicle_exits_7_from_every_phase_of_a_real_bridge(bridge, phase)
     b = bridge
     _feed(b, 50.0, altitude=b.hover_altitude)
     _start(b, phase, 50.0)
-    b._dispatch(Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST, 50.01)
+    b.dispatch(Event.TIMEOUT if phase is Phase.CONNECTING else Event.VEHICLE_LOST, 50.01)
     assert b.phase is Phase.FAILED, phase
     assert result_exit_code(b.result) == 7, (phase, b.result)
 

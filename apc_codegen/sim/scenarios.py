@@ -14,6 +14,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.errors import UsageError, describe
 from apc_codegen.qp import problems
 from apc_codegen.qp.controller import OsqpSolver
+from firmware_bridge.conventions import WIND_TEST_HOLDS
 
 __all__ = ["Scenario", "SCENARIOS", "GENERIC_SCENARIOS", "scenario", "check_scenario",
            "random_scenario", "reachable_reference", "acceleration_disturbance"]
@@ -77,8 +78,8 @@ def _drone_ref(p_y: float, altitude: float, art: Artifact) -> list:
     return [p_y, -(altitude - hover)]
 
 
-#: The wind-test mission's hold times (s): A 30, B 50, C 40 (firmware_bridge.missions).
-WIND_TEST_HOLDS_S = (30.0, 50.0, 40.0)
+#: The wind-test mission's hold times (s): A 30, B 50, C 40.
+WIND_TEST_HOLDS_S = tuple(duration for _, _, duration in WIND_TEST_HOLDS)
 
 
 def _drone_steps(art: Artifact, holds_s=WIND_TEST_HOLDS_S, name: str = "drone-steps") -> Scenario:
@@ -88,7 +89,7 @@ def _drone_steps(art: Artifact, holds_s=WIND_TEST_HOLDS_S, name: str = "drone-st
     ref = lambda y, h: _drone_ref(y, h, art)  # noqa: E731
     pull = lambda a_y, a_z: acceleration_disturbance(art, a_y, a_z)  # noqa: E731
     n = [int(round(t / art.ts)) for t in holds_s]
-    r = _piecewise([(n[0], ref(-1, 2)), (n[1], ref(-1, 1)), (n[2], ref(1, 1))])
+    r = _piecewise([(k, ref(y, h)) for k, (y, h, _) in zip(n, WIND_TEST_HOLDS)])
     d = _piecewise([(n[0], pull(0.2, 0.5)), (n[1], pull(0.35, 1.0)), (n[2], pull(0.45, 1.2))])
     return Scenario(name, "drone", f"wind-test references on the linear model, holds "
                     f"{'/'.join(f'{t:g}' for t in holds_s)} s",

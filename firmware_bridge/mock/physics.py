@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_bridge.conventions import MISSION_HOLDS
+
 __all__ = [
     "G",
     "MASS",
@@ -87,9 +89,9 @@ DRAG = 1.0
 WIND_LEVELS = {"none": 0.0, "small": 1.0 / 3.0, "middle": 2.0 / 3.0, "large": 1.0}
 """Fan settings as a fraction of the large wind."""
 
-WIND_TEST_REFERENCES = ((-1.0, 2.0), (-1.0, 1.0), (1.0, 1.0))
+WIND_TEST_REFERENCES = tuple((y, alt) for y, alt, _ in MISSION_HOLDS["wind-test"])
 """The paper's wind-test references A, B, C as (p_y, altitude) [m]."""
-BUNGEE_TEST_REFERENCES = ((0.0, 2.0), (-0.5, 2.0), (-0.5, 1.5))
+BUNGEE_TEST_REFERENCES = tuple((y, alt) for y, alt, _ in MISSION_HOLDS["bungee-test"])
 """The paper's bungee-test references D, E, F as (p_y, altitude) [m]."""
 
 _E3 = np.array([0.0, 0.0, 1.0])

@@ -499,7 +499,7 @@ def _run_bridge(args: list[str]) -> int:
         signal.signal(signal.SIGTERM, previous[1])
 
 def fly_main(argv=None) -> int:
-    """``python -m firmware_bridge.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS``: start PX4
+    """``python -m firmware_bridge.tools.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS``: start PX4
     SITL (the shared build, ``$APC_PX4_SITL`` or ``$PX4_DIR``; the mocap rig's parameters with
     ``--rig mocap``, PX4 SIH's defaults with ``gps``), fly ``apc bridge`` against it (with
     ``--mocap sih`` on the rig, ``--truth`` on GPS), stop PX4 by its PID; exits with the
@@ -507,7 +507,7 @@ def fly_main(argv=None) -> int:
     import argparse
     import sys as _sys
 
-    p = argparse.ArgumentParser(prog="python -m firmware_bridge.px4_sitl fly")
+    p = argparse.ArgumentParser(prog="python -m firmware_bridge.tools.px4_sitl fly")
     p.add_argument("--rig", choices=("mocap", "gps"), default="mocap")
     p.add_argument("--mocap", default="sih", help="the mocap source on the rig (default sih)")
     p.add_argument("--keep", action="store_true", help="keep PX4's work folder (its ULog)")
@@ -544,7 +544,7 @@ def fly_main(argv=None) -> int:
 if __name__ == "__main__":
     import sys as _sys
     if _sys.argv[1:2] != ["fly"]:
-        print("usage: python -m firmware_bridge.px4_sitl fly [--rig mocap|gps] -- BRIDGE ARGS",
-              file=_sys.stderr)
+        print("usage: python -m firmware_bridge.tools.px4_sitl fly [--rig mocap|gps] -- "
+              "BRIDGE ARGS", file=_sys.stderr)
         _sys.exit(2)
     _sys.exit(fly_main(_sys.argv[2:]))

@@ -14,7 +14,7 @@ PX4 controls the position itself, in one of two ways:
 
 Mission time starts when the vehicle is first within 0.15 m of the first reference (or 20 s
 after take-off), as the bridge's starts at APC's hand-over near it. Tooling, not part of the
-bridge (which never imports it): ``python -m firmware_bridge.rig`` flies it against PX4 SITL.
+bridge (which never imports it): ``python -m firmware_bridge.tools.rig`` flies it against PX4 SITL.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge.commands import Commander, Status
+from firmware_bridge.conventions import geodetic_from_local
 from firmware_bridge.link import UdpPort
 from firmware_bridge.missions import load_mission
 from firmware_bridge.mocap import GroundTruth, MocapSpec, make_mocap, odometry_message
 from firmware_bridge.records import hold_window_figures
-from firmware_bridge.shared import EARTH_RADIUS
 from firmware_bridge.telemetry import Telemetry
 
 __all__ = ["BaselineConfig", "fly_px4_controller", "MODES"]
@@ -171,11 +171,9 @@ def _offboard_setpoint(link: _Link, run: _Run, y: float, altitude: float) -> Non
 
 def _global(link: _Link, run: _Run, y: float, altitude: float) -> tuple[int, int, float]:
     """Latitude and longitude [1e-7 deg] and AMSL altitude [m] of a local reference."""
-    lat0, lon0, alt0 = link.origin
-    pos = link.tel.position.msg
-    north = float(pos.x)                                # hold the current north position
-    lat = lat0 + math.degrees(north / EARTH_RADIUS)
-    lon = lon0 + math.degrees(y / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+    north = float(link.tel.position.msg.x)              # hold the current north position
+    lat, lon = geodetic_from_local(north, y, link.origin)
+    alt0 = link.origin[2]
     return int(round(lat * 1e7)), int(round(lon * 1e7)), alt0 - (run.ground - altitude)
 
 
