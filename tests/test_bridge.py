@@ -501,6 +501,26 @@ def test_a_state_that_keeps_turning_non_finite_lands(generated, tmp_path):
     assert "AUTO_LAND" in set(f.traj["mode"]) and landed_and_disarmed(f)
 
 
+def test_every_controller_the_bridge_flies_speaks_the_controller_protocol(generated):
+    """Each --controller kind is a Controller around an Algorithm1 that steps into U, and the
+    identification flight's excitation is a Controller too; an object without the methods is
+    not one."""
+    from firmware_bridge.controllers import CONTROLLER_KINDS, Algorithm1, Controller
+    from firmware_bridge.identify import Excitation, ExcitationController
+    for kind in CONTROLLER_KINDS:
+        c = make_controller(kind, generated)
+        try:
+            assert isinstance(c, Controller) and isinstance(c._inner, Algorithm1), kind
+            x = np.zeros(c.art.n)
+            c.reset(x)
+            step = c.step(x, np.zeros(2))
+            assert c.art.U.contains(step.u), (kind, step.u)
+        finally:
+            c.close()
+    assert isinstance(ExcitationController(c.art, Excitation()), Controller)
+    assert not isinstance(object(), Controller) and not isinstance(c.art, Algorithm1)
+
+
 def test_controller_fallback_is_flown_then_lands(generated, tmp_path):
     f = fly(generated, tmp_path, actions={30: lambda c: c.bridge.controller.set_max_iter("p_n", 1)})
     assert f.summary["result"] == "landed-after-failsafe"

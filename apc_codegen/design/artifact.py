@@ -17,12 +17,12 @@ import numpy as np
 from apc_codegen.design.config import (
     Dimensions,
     Signals,
-    _Reader,
     check_name,
     parse_design,
     read_text_file,
 )
 from apc_codegen.design.polytope import Polytope
+from apc_codegen.design.reader import TableReader
 from apc_codegen.errors import DesignFileError, describe, short_repr
 
 __all__ = ["FORMAT", "Artifact", "DesignSets", "content_hash", "load_design", "load_artifact",
@@ -120,7 +120,7 @@ _RESERVED = ("name", "description", "model", "constraints", "weights", "gains", 
 
 def validate_artifact(body: dict, source: str) -> None:
     """Check an artifact's JSON body field by field (the spec part as a design file is)."""
-    r = _Reader(source, body)
+    r = TableReader(source, body)
     for key in ("name", "dims", "model", "constraints", "weights", "gains", "lambda",
                 "template_facets", "sets", "verified", "signals"):
         r.get(key)
@@ -164,14 +164,14 @@ def validate_artifact(body: dict, source: str) -> None:
         val = r.get(f"sets.{name}")
         if not isinstance(val, dict) or set(val) != {"A", "b"}:
             r.fail(f"sets.{name}", f"expected an object {{A, b}} (got {short_repr(val)})")
-        A = r._numbers(f"sets.{name}.A", val["A"], 2)
-        b = r._numbers(f"sets.{name}.b", val["b"], 1)
+        A = r.numbers(f"sets.{name}.A", val["A"], 2)
+        b = r.numbers(f"sets.{name}.b", val["b"], 1)
         if A.shape[1] != dim or b.size != A.shape[0]:
             r.fail(f"sets.{name}", f"wrong shape (got A {A.shape[0]}x{A.shape[1]} and "
                    f"{b.size} offsets, want {dim} columns and one offset per row)")
 
 
-def _check_p_n_rows(r: _Reader, qp) -> None:
+def _check_p_n_rows(r: TableReader, qp) -> None:
     """``qp.p_n_rows``, when present: increasing row indices (their range is P_N's, checked
     when P_N is built)."""
     if qp is None:
