@@ -616,7 +616,7 @@ def test_nan_in_unused_command_parameters_is_accepted_as_by_px4(fly):
 def test_home_position_once_ready(fly):
     """HOME_POSITION at 1 Hz once the pre-arm checks pass (MAVSDK's is_home_position_ok),
     at PX4 SIH's default location."""
-    from firmware_bridge.mock.vehicle import HOME_LAT_LON_ALT
+    from firmware_bridge.mock.sending import HOME_LAT_LON_ALT
     vehicle, client = fly()
     home = client.wait("HOME_POSITION", timeout=4.0)
     assert home is not None and vehicle.ready
