@@ -5,8 +5,8 @@ is handed over to at the first step inside X (by a margin of 0.05) where P_N is 
 d̂(0) from the hold's integrators (or the estimate APC had before a gap). The steady roll and
 thrust the last certified step used are remembered in U_s, for a level hover and for the hold's
 integrators when it takes over again. Every input APC returns is checked against U once more
-before it is flown (:meth:`Engagement.step`). The ground the vehicle was armed on is also set
-here (altitude 0).
+before it is flown (:meth:`Engagement.step`). Where the hold flies to (the ground at arming,
+the hover point of a failsafe phase) is the phase's (:mod:`.phases`).
 """
 
 from __future__ import annotations
