@@ -29,10 +29,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from apc_codegen.errors import result_exit_code
-from firmware_bridge import bridge as bridge_cli
+from firmware_bridge import bridge_cli
 from firmware_bridge import replay as replay_cli
 from firmware_bridge.bridge import Bridge, BridgeConfig, Phase
 from firmware_bridge.controllers import make_controller
+from firmware_bridge.conventions import parse_signing_key, quaternion_from_euler
 from firmware_bridge.gcs import ARRAY_FIELDS, VALUE_NAMES
 from firmware_bridge.guidance import RATES_IGNORED
 from firmware_bridge.link import Endpoint
@@ -42,7 +43,6 @@ from firmware_bridge.mock import vehicle as mock_cli
 from firmware_bridge.mock.demo import run_demo
 from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
 from firmware_bridge.replay import open_loop, read_tlog, read_ulog, replay
-from firmware_bridge.shared import parse_signing_key, quaternion_from_euler
 from firmware_bridge.state import StateConfig, StateMap
 from tests.ground_station import Station
 from tests.ulog_writer import write_ulog
@@ -499,6 +499,26 @@ def test_a_state_that_keeps_turning_non_finite_lands(generated, tmp_path):
     assert f.summary["result"] in ("landed-after-failsafe", "autopilot-landed")
     assert result_exit_code(f.summary["result"]) == 5
     assert "AUTO_LAND" in set(f.traj["mode"]) and landed_and_disarmed(f)
+
+
+def test_every_controller_the_bridge_flies_speaks_the_controller_protocol(generated):
+    """Each --controller kind is a Controller around an Algorithm1 that steps into U, and the
+    identification flight's excitation is a Controller too; an object without the methods is
+    not one."""
+    from firmware_bridge.controllers import CONTROLLER_KINDS, Algorithm1, Controller
+    from firmware_bridge.identify import Excitation, ExcitationController
+    for kind in CONTROLLER_KINDS:
+        c = make_controller(kind, generated)
+        try:
+            assert isinstance(c, Controller) and isinstance(c._inner, Algorithm1), kind
+            x = np.zeros(c.art.n)
+            c.reset(x)
+            step = c.step(x, np.zeros(2))
+            assert c.art.U.contains(step.u), (kind, step.u)
+        finally:
+            c.close()
+    assert isinstance(ExcitationController(c.art, Excitation()), Controller)
+    assert not isinstance(object(), Controller) and not isinstance(c.art, Algorithm1)
 
 
 def test_controller_fallback_is_flown_then_lands(generated, tmp_path):

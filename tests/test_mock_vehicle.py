@@ -14,6 +14,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from firmware_bridge.conventions import (
+    FORCE_DISARM_MAGIC,
+    Mode,
+    euler_from_quaternion,
+    parse_signing_key,
+    quaternion_from_euler,
+)
 from firmware_bridge.mock.physics import (
     ATTITUDE_DELAY,
     BUNGEE_TEST_REFERENCES,
@@ -26,13 +33,10 @@ from firmware_bridge.mock.physics import (
     Wind,
 )
 from firmware_bridge.mock.vehicle import (
-    FORCE_DISARM_MAGIC,
     MockConfig,
     MockVehicle,
-    Mode,
     parse_address,
 )
-from firmware_bridge.shared import euler_from_quaternion, parse_signing_key, quaternion_from_euler
 
 LOOPBACK = "127.0.0.1"
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -612,7 +616,7 @@ def test_nan_in_unused_command_parameters_is_accepted_as_by_px4(fly):
 def test_home_position_once_ready(fly):
     """HOME_POSITION at 1 Hz once the pre-arm checks pass (MAVSDK's is_home_position_ok),
     at PX4 SIH's default location."""
-    from firmware_bridge.mock.vehicle import HOME_LAT_LON_ALT
+    from firmware_bridge.mock.sending import HOME_LAT_LON_ALT
     vehicle, client = fly()
     home = client.wait("HOME_POSITION", timeout=4.0)
     assert home is not None and vehicle.ready
