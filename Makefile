@@ -39,7 +39,7 @@ SITL_ARGS ?=
 DRONE_LIB := generated/drone/libapc.so
 
 sitl: $(DRONE_LIB)
-	$(BIN)/python -m firmware_bridge.px4_sitl fly --rig $(RIG) -- \
+	$(BIN)/python -m firmware_bridge.tools.px4_sitl fly --rig $(RIG) -- \
 	    --connect udpin:127.0.0.1:14540 --design generated/drone --mission $(MISSION) \
 	    --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
 
@@ -63,10 +63,15 @@ codegen: setup
 # arm-none-eabi-gcc and qemu-system-arm are installed) and the bridge's loop under a datagram
 # flood. The other backend and the targets are generated from the design artifacts of
 # generated/ into build/bench/src/. About 10 minutes; run it on an idle machine.
+# AGAINST=FOLDER: another generated folder of the drone (e.g. an older apc's code of the same
+# design), timed in the peers' rounds alternating with generated/drone on the same trajectory.
+#   make bench AGAINST=build/bench/src/drone-daqp-update
 BENCH     := build/bench
+AGAINST   ?=
 HAVE_ARM  := $(and $(shell command -v arm-none-eabi-gcc),$(shell command -v qemu-system-arm))
 B_DAQP    = $(BIN)/apc bench generated/drone --steps 10000 --out $(BENCH)/drone-daqp
-B_PEERS   = $(BIN)/apc bench generated/drone --steps 2000 --peers --out $(BENCH)/drone-peers
+B_PEERS   = $(BIN)/apc bench generated/drone --steps 2000 --peers $(if $(AGAINST),--against \
+            $(AGAINST)) --out $(BENCH)/drone-peers
 B_OSQP_C  = $(BIN)/apc codegen generated/drone --backend osqp --out $(BENCH)/src/drone-osqp
 B_OSQP    = $(BIN)/apc bench $(BENCH)/src/drone-osqp --steps 10000 --out $(BENCH)/drone-osqp
 B_PAPER   = $(BIN)/apc bench generated/paper_example --steps 10000 --out $(BENCH)/paper_example-daqp

@@ -45,7 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
-from firmware_bridge.shared import EARTH_RADIUS
+from firmware_bridge.conventions import EARTH_RADIUS, local_from_geodetic
 
 __all__ = ["MocapSpec", "Pose", "TruthSample", "GroundTruth", "SimulatedMocap", "LabMocap",
            "TiltCorrection", "make_mocap", "odometry_message", "lab_pose_to_ned", "LAB_KINDS",
@@ -232,14 +232,15 @@ class GroundTruth:
             return None
         if self.reference is None:
             self.reference = (lat, lon, alt)
-        lat0, lon0, alt0 = self.reference
-        p = np.array([math.radians(lat - lat0) * EARTH_RADIUS,
-                      math.radians(lon - lon0) * EARTH_RADIUS * math.cos(math.radians(lat0)),
-                      -(alt - alt0)])
+        p = np.array(local_from_geodetic(lat, lon, alt, self.reference))
         v = np.array([msg.vx, msg.vy, msg.vz], float) * 0.01
         self.latest = TruthSample(t, p, v, q / np.linalg.norm(q))
         self.count += 1
         return self.latest
+
+
+#: Frames a simulated lab system may catch up after samples arrived late (:class:`SimulatedMocap`).
+BURST_FRAMES = 5
 
 
 class SimulatedMocap:
@@ -258,7 +259,7 @@ class SimulatedMocap:
         self.spec, self.truth = spec, truth
         self._rng = np.random.default_rng(spec.seed)
         self._queue: collections.deque = collections.deque()
-        self._last = -math.inf
+        self._due = -math.inf                            # when the next frame is due
         self.frames = self.dropped = 0
         self.error: str | None = None
 
@@ -270,9 +271,14 @@ class SimulatedMocap:
     def frame(self, sample: TruthSample, wall: float) -> None:
         """One truth sample received at monotonic time ``wall``: maybe a frame, released
         ``latency`` s later."""
-        if wall - self._last < 1.0 / self.spec.rate - 0.002:
+        period = 1.0 / self.spec.rate
+        self._due = wall if self._due == -math.inf else self._due
+        if wall < self._due - 0.002:
             return
-        self._last = wall
+        # The next frame is due one period after this one's slot, not after its receipt: a
+        # burst of samples delayed by the host's scheduling keeps the lab's rate (a catch-up
+        # of at most BURST_FRAMES frames).
+        self._due = max(self._due, wall - BURST_FRAMES * period) + period
         if self.spec.dropout and self._rng.random() < self.spec.dropout:
             self.dropped += 1
             return

@@ -202,18 +202,16 @@ def test_drone_closed_loop_in_c_is_exact_at_every_step(generated, arts, backend)
         x = art.A @ x + art.B @ u + art.Bd @ sc.d[k]
     c.close()
     errors, polished = np.array(errors), np.array(polished)
-    assert sc.steps >= 2000 and fallbacks == unsolved
-    # DAQP solves every step. OSQP stalls at its 10⁴-iteration cap on a handful of the
-    # lateral channel's hardest vertices (active rows of condition 4e4, multipliers from 10 to
-    # 2e5); each is an (A.1) fallback, within the certified rows.
-    assert unsolved == 0 if backend == "daqp" else unsolved <= 10, unsolved
+    assert sc.steps >= 2000 and fallbacks == unsolved == 0, (fallbacks, unsolved)
     if backend == "daqp":
         assert errors.max() <= 1e-6, errors.max()
     else:
-        # With the attitude loop in the lateral channel (22 variables, 152 rows) nearly every
-        # step ends exact: on the last step's active set (corrected), or polished after ADMM.
-        assert polished.mean() >= 0.95, polished.mean()
-        assert np.median(errors[polished]) <= 1e-6, np.median(errors[polished])
+        # OSQP's backend ends nearly every step exact, by the dual active-set method of its
+        # polish from the last step's active set (the lateral channel's hardest vertices, rows
+        # of condition 4e4 and multipliers from 10 to 2e5, are where ADMM alone stalled);
+        # an unpolished step is ADMM's eps of 1e-5, within the certified rows.
+        assert polished.mean() >= 0.99, polished.mean()
+        assert errors[polished].max() <= 1e-6, errors[polished].max()
         assert errors.max() <= 5e-2, errors.max()
 
 
@@ -379,8 +377,7 @@ def test_codegen_without_daqp_sources_names_the_command_that_fetches_them(arts, 
 def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts, design):
     """DAQP's LDP of each QP block, its bounds composed as affine maps of θ at codegen (from
     what DAQP's own setup formed, daqp_render.c), solved as a least-distance problem and mapped
-    back, z = R⁻¹(w - v(θ)), is the QP's minimiser on that block, at parameters of every size;
-    its acceptance margins are the certified rows' back-off in the LDP's units."""
+    back, z = R⁻¹(w - v(θ)), is the QP's minimiser on that block, at parameters of every size."""
     from apc_codegen.emit.ldp import compose, daqp_setup, solve_composed
     from apc_codegen.emit.sources import daqp_sources
     from apc_codegen.qp.blocks import qp_blocks
@@ -391,13 +388,10 @@ def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts
            "pn": problems.backed_off(problems.p_n(art), opts.backoff)}
     rng = np.random.default_rng(3)
     for key, qp in qps.items():
-        delta = problems.backoff_vector(qp, opts.backoff if key == "pn" else 0.0)
         typical = problems.typical_theta(art, qp)
         for i, blk in enumerate(qp_blocks(qp)):
             setup = setups[f"{key}{i}"]
-            ldp = compose(qp, blk, setup, delta, opts.accept_tol)
-            np.testing.assert_allclose(ldp.margin, setup.scaling
-                                       * (delta[blk.rows] + opts.accept_tol), rtol=1e-15)
+            ldp = compose(qp, blk, setup)
             solved = 0
             for scale in (0.0, 0.5, 1.0, 2.0):
                 theta = scale * typical * rng.uniform(-1, 1, qp.n_theta)
@@ -408,3 +402,41 @@ def test_the_composed_ldp_of_every_block_gives_the_qps_minimiser(generated, arts
                                            atol=1e-7, err_msg=f"{key}{i} at scale {scale}")
                 solved += 1
             assert solved >= 3, (key, i)
+
+
+@pytest.mark.parametrize("design", ["paper_example", "drone"])
+def test_certified_rows_by_groups_are_the_qps_rows(generated, arts, design):
+    """P_N's rows as the C checks them, group by group over the components of (z, θ) each
+    reads (a tube row's x - x̄(0) as one column pair), are u(θ) - A z and A z - l(θ), with the
+    back-off and the tolerance as the margin; the groups cover every row once."""
+    from apc_codegen.emit.ldp import certified_rows, compose, daqp_setup
+    from apc_codegen.emit.sources import daqp_sources
+    from apc_codegen.qp.blocks import qp_blocks
+    art = arts[design]
+    opts = CodegenOptions.from_artifact(art, backend="daqp")
+    setups = daqp_setup(generated(design, "daqp") / "daqp_render.c", daqp_sources())
+    qp = problems.backed_off(problems.p_n(art), opts.backoff)
+    delta = problems.backoff_vector(qp, opts.backoff)
+    A = qp.A.toarray()
+    rng = np.random.default_rng(5)
+    pairs = []
+    for i, blk in enumerate(qp_blocks(qp)):
+        setup = setups[f"pn{i}"]
+        ldp = compose(qp, blk, setup)
+        rows = certified_rows(qp, blk, setup, ldp, delta, opts.accept_tol)
+        pairs.append(int((rows.groups[0].minus >= 0).sum()))   # the tube's rows come first
+        covered = np.concatenate([np.arange(g.first, g.first + len(g.Q)) for g in rows.groups])
+        np.testing.assert_array_equal(covered, np.arange(len(blk.rows)))
+        np.testing.assert_allclose(rows.margin, delta[blk.rows] + opts.accept_tol, rtol=1e-15)
+        for _ in range(3):
+            z = rng.normal(size=len(blk.vars))
+            theta = problems.typical_theta(art, qp) * rng.uniform(-2, 2, qp.n_theta)
+            _, l, u = qp.vectors(theta)
+            Az = A[np.ix_(blk.rows, blk.vars)] @ z
+            r = rows.slack(z, theta[ldp.theta])
+            np.testing.assert_allclose(r, u[blk.rows] - Az, atol=1e-12)
+            two = l[blk.rows] > -problems.INF / 2
+            np.testing.assert_allclose((rows.width - r)[two], (Az - l[blk.rows])[two],
+                                       atol=1e-12)
+    if design == "drone":   # its tube's rows read x - x̄(0): a pair per state of the channel
+        assert sorted(pairs) == [2, 5]
