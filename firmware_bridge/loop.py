@@ -34,7 +34,7 @@ from firmware_bridge.records import TlogWriter
 from firmware_bridge.serial_link import SerialEndpoint, SerialPort, is_serial
 from firmware_bridge.state import StateConfig, StateMap, VehicleState
 from firmware_bridge.step_record import SentSetpoint, StepFacts
-from firmware_bridge.streams import CURRENT_MODE_ID, plan_streams
+from firmware_bridge.streams import plan_streams
 from firmware_bridge.telemetry import Telemetry
 
 __all__ = ["VehicleIO"]
@@ -245,9 +245,11 @@ class VehicleIO:
             0, 0))
 
     def ask_current_mode(self) -> None:
-        """One CURRENT_MODE now: the fresh report that confirms or outvotes the first report
-        of a mode change (:class:`.watch.LinkWatch`)."""
-        self.request_message(CURRENT_MODE_ID)
+        """One HEARTBEAT now: the fresh report that confirms or outvotes the first report of a
+        mode change (:class:`.watch.LinkWatch`). PX4 sends a requested HEARTBEAT at once; a
+        requested CURRENT_MODE only when its vehicle status changed since that stream's last
+        message (it answers DENIED otherwise)."""
+        self.request_message(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
 
     def send_origin(self, origin) -> None:
         """SET_GPS_GLOBAL_ORIGIN of the mocap frame's (lat, lon, alt)."""

@@ -82,7 +82,7 @@ class Event(enum.Enum):
     HEARTBEAT_BACK = "the HEARTBEAT returned, the vehicle still in OFFBOARD"
     HEARTBEAT_BACK_ELSEWHERE = "the HEARTBEAT returned, armed but no longer in OFFBOARD"
     TAKEOVER = ("someone else switched the armed vehicle out of OFFBOARD: the pilot's "
-                "takeover (consecutive reports say it, or one and the fresh CURRENT_MODE "
+                "takeover (consecutive reports say it, or one and the fresh HEARTBEAT "
                 "the bridge asked for)")
     OFFBOARD_AGAIN = "consistent reports: armed and in OFFBOARD again"
     DISARMED = "two consecutive HEARTBEATs disarmed, consistent with being on the ground"

@@ -13,8 +13,8 @@
   and otherwise as often as its state is published, about 2 Hz on PX4 SIH, whatever rate is
   asked; the armed flag is the newest HEARTBEAT's); a change is believed when at least two
   consecutive reports say it and the second one answered the bridge's request for a fresh
-  report (MAV_CMD_REQUEST_MESSAGE, sent by ``ask`` when the first report of a change arrives:
-  PX4 answers in about 6 ms) or the two span ``confirm_s``, or three in a row, so one forged
+  report (a HEARTBEAT asked for with MAV_CMD_REQUEST_MESSAGE, sent by ``ask`` when the first
+  report of a change arrives) or the two span ``confirm_s``, or three in a row, so one forged
   or corrupted report is outvoted by the next real one. Arming and mode are voted on
   separately, since only HEARTBEAT carries the arming flag. A switch out of
   OFFBOARD by someone else while the link is fine is the pilot's TAKEOVER. A disarm is
@@ -115,7 +115,7 @@ class LinkWatch:
 
     def _mode_events(self, altitude: float | None) -> list[Event]:
         """Arming and mode are voted on separately: only HEARTBEATs say whether the vehicle is
-        armed, and a fresh CURRENT_MODE that answered the bridge's request confirms a mode."""
+        armed, and a fresh report that answered the bridge's request confirms a mode."""
         if self.believed is None:
             return []
         for fields, t, n in self._reports():

@@ -67,7 +67,7 @@ READY_TEXT = "Ready for takeoff"
 #: the mocap rig waits for this instead.
 STARTED_TEXT = "Startup script returned successfully"
 #: The parameters of the motion-capture rig (EKF2 on external vision).
-MOCAP_RIG_PARAMS = Path(__file__).resolve().parents[1] / "designs" / "px4-mocap-rig.params"
+MOCAP_RIG_PARAMS = Path(__file__).resolve().parents[2] / "designs" / "px4-mocap-rig.params"
 #: PX4's client/server socket of instance 0 (one instance per machine).
 PX4_SOCKET = "/tmp/px4-sock-0"
 _FOREIGN_TEXT = b"PX4 server already running"
@@ -86,7 +86,7 @@ class _ForeignServer(Exception):
 
 
 def _default_build() -> Path:
-    return Path(__file__).resolve().parents[1].parent / "shared" / "px4-sitl"
+    return Path(__file__).resolve().parents[2].parent / "shared" / "px4-sitl"
 
 
 def find_build(root: str | os.PathLike | None = None) -> Path:

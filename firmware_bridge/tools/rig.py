@@ -35,7 +35,7 @@ from firmware_bridge.tools.px4_sitl import MOCAP_RIG_PARAMS, STARTED_TEXT, Px4Si
 
 __all__ = ["Flight", "IDENTIFY", "VALIDATE", "fly", "identify", "validate", "write_page"]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MISSIONS = ROOT / "designs" / "missions"
 OFFBOARD_PORT = "udpin:127.0.0.1:14540"
 
