@@ -18,10 +18,11 @@ class Station:
 
     def __init__(self, port: int = 0, limit_s: float = 400.0):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250,
-                                               source_component=190)
+                                               source_component=190, dialect="development")
         self.port = self.conn.port.getsockname()[1]
         self.times = collections.defaultdict(list)
         self.heartbeats: list[tuple[float, object]] = []
+        self.modes: list[tuple[float, object]] = []       # HEARTBEAT and CURRENT_MODE of PX4
         self.sources = collections.defaultdict(set)       # type -> {(system, component)}
         self.received: list = []                          # COMMAND_ACK and NAMED_VALUE_FLOAT
         self._stop, self._end = threading.Event(), time.monotonic() + limit_s
@@ -41,14 +42,17 @@ class Station:
                 self.received.append(msg)
             if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 self.heartbeats.append((now, msg))
+            if kind in ("HEARTBEAT", "CURRENT_MODE") and msg.get_srcComponent() == 1:
+                self.modes.append((now, msg))
 
     def rate(self, key: str, t0: float, t1: float) -> float:
         n = sum(t0 <= t <= t1 for t in self.times.get(key, []))
         return n / max(t1 - t0, 1e-9)
 
     def mode_change(self, after: float, offboard: bool) -> float | None:
-        """The first HEARTBEAT after ``after`` whose OFFBOARD flag is ``offboard``: its time."""
-        for t, hb in self.heartbeats:
+        """The first mode report (HEARTBEAT, or CURRENT_MODE, which PX4 sends at once on a
+        change) after ``after`` whose OFFBOARD flag is ``offboard``: its time."""
+        for t, hb in list(self.modes):
             if t > after and (px4_main_mode(hb.custom_mode) == OFFBOARD_MAIN_MODE) == offboard:
                 return t
         return None
