@@ -210,8 +210,9 @@ class Bridge:
         self.io.own_heartbeat(now)
         facts.phase = int(phase)
         row = facts.row()
-        if self.io.gcs is not None:
-            self.io.gcs.send_values(apc_values(row, self.period, self.hover_altitude), now)
+        gcs = self.io.gcs
+        if gcs is not None and gcs.values_due(now):
+            gcs.send_values(apc_values(row, self.period, self.hover_altitude), now)
         self.steps.append(**row)
         self.k += 1
 

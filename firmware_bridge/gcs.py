@@ -22,7 +22,6 @@ costs nothing: its datagrams stop, the bridge flies on.
 from __future__ import annotations
 
 import math
-import select
 import socket
 
 import numpy as np
@@ -117,10 +116,7 @@ class GcsLink:
         out: list[bytes] = []
         while True:
             try:
-                readable, _, _ = select.select([self.sock], [], [], 0.0)
-                if not readable:
-                    return out
-                data, addr = self.sock.recvfrom(65535)
+                data, addr = self.sock.recvfrom(65535)      # non-blocking: empty raises
             except OSError:
                 return out
             if self.endpoint.mode == "udpin":
@@ -139,19 +135,19 @@ class GcsLink:
                 out.append(bytes(m.get_msgbuf()))
                 self.counts["from_gcs"] += 1
 
+    def values_due(self, now: float) -> bool:
+        """Whether APC's values are due at the bridge's clock ``now`` [s] (the vehicle's in
+        lockstep): at most :data:`TELEMETRY_HZ`."""
+        return now - self._last_values >= 1.0 / TELEMETRY_HZ - 1e-3
+
     def send_values(self, values: dict, now: float) -> None:
-        """APC's values to the station, at most :data:`TELEMETRY_HZ` of the bridge's clock
-        ``now`` [s] (which is the vehicle's in lockstep); their time stamps count from the
-        first."""
-        if now - self._last_values < 1.0 / TELEMETRY_HZ - 1e-3:
-            return
+        """APC's values to the station (when :meth:`values_due`); their time stamps count
+        from the first."""
         self._last_values = now
         if self._t0 is None:
             self._t0 = now
         boot_ms = int((now - self._t0) * 1000) & 0xFFFFFFFF
-        keys = dict(zip(VALUE_NAMES, ("d_hat_y", "d_hat_z", "r_f_y", "r_f_alt", "fallback",
-                                      "saturated", "step_us", "phase")))
-        for name, key in keys.items():
+        for name, key in zip(VALUE_NAMES, ARRAY_FIELDS):      # the array's first entries
             self.mav.named_value_float_send(boot_ms, name.encode(), float(values[key]))
         array = [float(values[k]) for k in ARRAY_FIELDS] + [math.nan] * (58 - len(ARRAY_FIELDS))
         self.mav.debug_float_array_send(int((now - self._t0) * 1e6), b"apc", 1, array)

@@ -169,10 +169,6 @@ class SerialPort:
         """Pack ``msg`` (signed if signing is on) and send it."""
         self.mav.send(msg)
 
-    def write_raw(self, packet: bytes) -> None:
-        """Send an already packed packet (one forwarded from a ground station)."""
-        self.write(packet)
-
     def _flush(self) -> None:
         while self._queue and self.error is None:
             head = self._queue[0]

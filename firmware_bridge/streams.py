@@ -34,7 +34,6 @@ __all__ = ["StreamPlan", "plan_streams", "KEPT", "NARROW_BYTES_S", "message_id"]
 #: Below this capacity [B/s] a line is narrow (see the module doc).
 NARROW_BYTES_S = 20000.0
 _M = mavlink
-CURRENT_MODE_ID = _M.MAVLINK_MSG_ID_CURRENT_MODE       # not in pymavlink's common dialect
 #: Messages the bridge never turns off.
 KEPT = frozenset({_M.MAVLINK_MSG_ID_HEARTBEAT, _M.MAVLINK_MSG_ID_SYS_STATUS,
                   _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, _M.MAVLINK_MSG_ID_COMMAND_ACK,

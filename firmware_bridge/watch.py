@@ -62,7 +62,7 @@ class LinkWatch:
         self.heartbeat_lost = False
         self._lost_at_n = 0
         self.believed: VehicleReport | None = None      # None until the vehicle is armed
-        self._seen_n = 0                                  # newest HEARTBEAT looked at
+        self._seen_n = 0                                  # newest mode report looked at
         self._runs: dict[str, tuple[float, int]] = {}  # field -> (since, count) of a change
         self._contradiction = False
 
@@ -107,9 +107,8 @@ class LinkWatch:
         for st in (self.tel.heartbeat, self.tel.current_mode):
             if st is None or st.n <= self._seen_n:
                 continue
-            offboard = px4_main_mode(st.msg.custom_mode) == OFFBOARD_MAIN_MODE
             fields = (dataclasses.asdict(VehicleReport.of(st.msg)) if st is self.tel.heartbeat
-                      else {"offboard": offboard})
+                      else {"offboard": px4_main_mode(st.msg.custom_mode) == OFFBOARD_MAIN_MODE})
             out.append((fields, st.t, st.n))
         return sorted(out, key=lambda r: r[2])
 
