@@ -66,6 +66,7 @@ bridge re-check the mode when the HEARTBEAT returns. Nothing at all for ``vehicl
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 import time
@@ -166,6 +167,11 @@ class Bridge:
         """Fly until DONE or FAILED; returns the summary (records are written if ``log``)."""
         log.info("waiting for the HEARTBEAT of system %d/%d on %s (bound to %s:%d)",
                  *self.config.autopilot, self.config.connect, *self.address)
+        # What exists before the flight (modules, the design, the controller) is moved out of
+        # the collector's reach: a full collection over it took 80-100 ms, three periods, in
+        # the middle of a flight. What the flight allocates is young and quick to collect.
+        gc.collect()
+        gc.freeze()
         try:
             while self.phase not in TERMINAL:
                 self.clock.wait(self.io.pump)
@@ -173,6 +179,7 @@ class Bridge:
                 if self.on_step is not None:
                     self.on_step(self)
         finally:
+            gc.unfreeze()
             self.io.close()
         return self.finish()
 

@@ -191,8 +191,11 @@ class VehicleIO:
             st = self.state_map.build(tel.position.msg, tel.attitude.msg, age)
         facts.state = st
         limit = self.config.stale_periods * self.period + 1e-6
-        if age > limit or now - tel.attitude.t > limit:
-            self.state_problem = "stale-state"
+        attitude_age = now - tel.attitude.t
+        if age > limit or attitude_age > limit:
+            # Which source went stale, and by how much (the failsafe's detail).
+            self.state_problem = (f"stale-state: {'pose' if self.use_mocap else 'position'} "
+                                  f"{age * 1e3:.0f} ms, attitude {attitude_age * 1e3:.0f} ms")
             return None
         if not (st.finite and np.all(np.isfinite(st.x))):
             self.state_problem = "non-finite-state"

@@ -1,7 +1,7 @@
 """A serial line between two programs for the tests: two pseudo-terminal pairs and a relay.
 
-PX4 opens one end (``px4_device``), the bridge the other (``bridge_device``); a thread copies
-the bytes between the two masters, each way at most the line's capacity (baud / 10 bytes per
+PX4 opens one end (``px4_device``), the bridge the other (``bridge_device``); a process of its
+own (as a UART is hardware: it never waits for the test's interpreter) copies the bytes between the two masters, each way at most the line's capacity (baud / 10 bytes per
 second, a UART's 8N1) with a bounded buffer, as a UART and its driver would: what does not fit
 waits, and beyond ``buffer_s`` of the line's capacity it is dropped and counted. A
 pseudo-terminal alone carries any rate, so without the pacing a 57600-baud test would prove
@@ -11,11 +11,11 @@ nothing. ``cut()`` pulls the cable (nothing passes any more); the relay stops by
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import pty
 import select
 import termios
-import threading
 import time
 import tty
 
@@ -37,13 +37,22 @@ class PtyRelay:
         self.px4_device = os.ttyname(self._pairs[0][1])
         self.bridge_device = os.ttyname(self._pairs[1][1])
         self.limit = int(self.capacity * buffer_s)
-        self.moved = [0, 0]                  # bytes PX4 -> bridge, bridge -> PX4
-        self.dropped = [0, 0]
-        self._cut = threading.Event()
-        self._stop = threading.Event()
+        ctx = multiprocessing.get_context("fork")          # the masters are inherited
+        self._counts = ctx.Array("q", 4)     # moved PX4 -> bridge, bridge -> PX4; dropped
+        self._cut, self._stop = ctx.Event(), ctx.Event()
         self._end = time.monotonic() + limit_s
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._process = ctx.Process(target=self._run, daemon=True)
+        self._process.start()
+
+    @property
+    def moved(self) -> list[int]:
+        """Bytes carried PX4 -> bridge, bridge -> PX4."""
+        return list(self._counts[:2])
+
+    @property
+    def dropped(self) -> list[int]:
+        """Bytes dropped (the buffer full) PX4 -> bridge, bridge -> PX4."""
+        return list(self._counts[2:])
 
     def cut(self) -> None:
         """Pull the cable: from now on nothing passes either way."""
@@ -69,7 +78,7 @@ class PtyRelay:
                         continue
                     room = self.limit - len(queues[i])
                     queues[i] += data[:max(room, 0)]
-                    self.dropped[i] += max(0, len(data) - max(room, 0))
+                    self._counts[2 + i] += max(0, len(data) - max(room, 0))
             for i, dst in ((0, b), (1, a)):
                 n = int(budget[i])
                 if n <= 0 or not queues[i] or self._cut.is_set():
@@ -80,12 +89,15 @@ class PtyRelay:
                     continue
                 del queues[i][:sent]
                 budget[i] -= sent
-                self.moved[i] += sent
+                self._counts[i] += sent
 
     def close(self) -> None:
         """Stop the relay and close every end (bounded)."""
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        self._process.join(timeout=2.0)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(timeout=2.0)
         for master, slave in self._pairs:
             for fd in (master, slave):
                 try:

@@ -424,7 +424,7 @@ def test_stale_state_levels_then_resumes(generated, tmp_path):
     f = fly(generated, tmp_path, actions={60: _position_stream(0), 70: _position_stream(30)})
     assert f.summary["result"] == "completed"
     assert f.events() == ["state-lost", "state-back"]
-    assert f.summary["failsafes"][0]["detail"] == "stale-state"
+    assert f.summary["failsafes"][0]["detail"].startswith("stale-state: position ")
     hold = f.rows(Phase.HOLD)
     assert 1 <= hold.size <= 8
     level = hold[:-1]                # the last HOLD step saw the state return and resumed

@@ -15,8 +15,8 @@ one line where the shared build is absent.
   bridge killed with SIGKILL), both on PX4 SIH's GPS setup.
 - The excitation flight of ``apc identify``: the roll loop PX4 flies is the identified one.
 
-Nothing here asserts a wall-clock time of the bridge's loop; the takeover's and the lost
-companion's bounds are on PX4's and the bridge's own reported events.
+Nothing here asserts a wall-clock time of the bridge's loop; the takeover's bound is on PX4's
+and the bridge's own reported events, the lost companion's on PX4's clock.
 """
 
 from __future__ import annotations
@@ -301,9 +301,16 @@ def test_a_companion_killed_mid_flight_leaves_px4_to_its_offboard_loss_failsafe(
                 proc.kill()
                 proc.wait(timeout=10)
             station.close()
-    print(f"\nlost companion: PX4 left OFFBOARD {left - killed:.2f} s after the kill, for main "
-          f"mode {px4_main_mode(after.custom_mode)}")
-    assert left is not None and left - killed <= COM_OF_LOSS_T + 0.5
+    assert left is not None, "PX4 never left OFFBOARD"
+    # On PX4's clock (its COM_OF_LOSS_T counts there): from the last stamp before the kill to
+    # the first after the report of the change, an upper bound; the arrival times beside it.
+    on_px4 = station.px4_time(left, after=True) - station.px4_time(killed, after=False)
+    reports = [(round(t - killed, 3), m.get_type(), px4_main_mode(m.custom_mode))
+               for t, m in station.modes if killed - 0.5 < t < killed + 3.0]
+    print(f"\nlost companion: PX4 left OFFBOARD {on_px4:.2f} s after the kill on its clock "
+          f"({left - killed:.2f} s of arrivals), for main mode {px4_main_mode(after.custom_mode)};"
+          f" mode reports around it {reports}")
+    assert on_px4 <= COM_OF_LOSS_T + 0.5
     assert disarmed
 
 
