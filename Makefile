@@ -40,7 +40,7 @@ DRONE_LIB := generated/drone/libapc.so
 
 sitl: $(DRONE_LIB)
 	$(BIN)/python -m firmware_bridge.tools.px4_sitl fly --rig $(RIG) -- \
-	    --connect udpin:127.0.0.1:14540 --design generated/drone --mission $(MISSION) \
+	    --connect udpin:127.0.0.1:14540 --controller-folder generated/drone --mission $(MISSION) \
 	    --duration-scale $(SCALE) --log build/sitl/flight.tlog $(SITL_ARGS)
 
 $(DRONE_LIB): designs/drone.toml designs/drone.sets.toml $(wildcard apc_codegen/*.py apc_codegen/*/*.py templates/*.j2 templates/*/*.j2) $(STAMP)
@@ -81,7 +81,7 @@ B_PM4F_C  = $(BIN)/apc codegen generated/paper_example --target cortex-m4f \
             --out $(BENCH)/src/paper_example-m4f
 B_PM4F    = $(BIN)/apc bench $(BENCH)/src/paper_example-m4f --steps 2000 \
             --out $(BENCH)/paper_example-m4f
-B_LINK    = $(BIN)/python -m firmware_bridge.link_bench --design generated/drone --out $(BENCH)/link
+B_LINK    = $(BIN)/python -m firmware_bridge.link_bench --controller-folder generated/drone --out $(BENCH)/link
 B_RUNS    = B_DAQP B_PEERS B_OSQP_C B_OSQP B_PAPER \
             $(if $(HAVE_ARM),B_M4F_C B_M4F B_PM4F_C B_PM4F) B_LINK
 B_DIRS    = drone-daqp drone-peers drone-osqp paper_example-daqp \

@@ -12,7 +12,7 @@ import sys
 from apc_codegen.errors import ApcError, result_exit_code
 from firmware_bridge import bridge as flight
 from firmware_bridge.bridge import Bridge
-from firmware_bridge.bridge_config import STATE_SOURCES, BridgeConfig
+from firmware_bridge.bridge_config import STATE_SOURCES, BridgeConfig, add_controller_folder
 from firmware_bridge.controllers import CONTROLLER_KINDS
 
 __all__ = ["add_parsers", "cmd_bridge"]
@@ -32,7 +32,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "values (NAMED_VALUE_FLOAT, DEBUG_FLOAT_ARRAY) to it")
     p.add_argument("--allow-remote", action="store_true",
                    help="accept a --connect host that is not loopback (a real vehicle)")
-    p.add_argument("--design", default=d.design, help="generated controller folder")
+    add_controller_folder(p, d.design)
     p.add_argument("--mission", default=d.mission,
                    help="hover, wind-test, bungee-test or a mission file (TOML/JSON)")
     p.add_argument("--duration-scale", type=float, default=d.duration_scale,

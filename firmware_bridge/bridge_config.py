@@ -6,8 +6,10 @@ arguments, tests and tools build it directly.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
+import sys
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -18,7 +20,7 @@ from firmware_bridge.link import PIN_S, Endpoint
 from firmware_bridge.mocap import MocapSpec
 from firmware_bridge.serial_link import SerialEndpoint, is_serial
 
-__all__ = ["BridgeConfig", "STATE_SOURCES"]
+__all__ = ["BridgeConfig", "STATE_SOURCES", "add_controller_folder"]
 
 #: Where the state's position and velocity can come from (BridgeConfig.state_source).
 STATE_SOURCES = ("auto", "mocap", "autopilot")
@@ -211,3 +213,21 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
         d = dataclasses.asdict(self)
         d["signing_key"] = self.signing_key is not None
         return d
+
+
+class _OldFolderFlag(argparse.Action):
+    """``--design FOLDER``, the flag's old name: still taken, with a warning on stderr."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog}: {option_string} is now --controller-folder (the generated "
+              f"controller folder); {option_string} goes in the next release", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def add_controller_folder(p: argparse.ArgumentParser, default: str = "generated/drone") -> None:
+    """``--controller-folder FOLDER``: the generated C controller (``apc codegen``'s output)
+    a command flies or replays; ``--design`` still means it, with a warning."""
+    p.add_argument("--controller-folder", dest="design", metavar="FOLDER", default=default,
+                   help="the generated controller folder (apc codegen --out; default "
+                        "%(default)s)")
+    p.add_argument("--design", dest="design", action=_OldFolderFlag, help=argparse.SUPPRESS)

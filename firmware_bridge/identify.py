@@ -42,6 +42,7 @@ from firmware_bridge.attitude_model import (
     response,
     vertical_model,
 )
+from firmware_bridge.bridge_config import add_controller_folder
 from firmware_bridge.state import StateConfig
 
 __all__ = ["AttitudeLoop", "Excitation", "ExcitationController", "read_flight", "fit_attitude",
@@ -395,9 +396,11 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
     src.add_argument("--connect", help="fly the excitation first (udpin:127.0.0.1:14540)")
     src.add_argument("--sets", nargs="+", metavar="STEPS",
                      help="identify D_1, D_2 and E from flights' step logs (*.steps.npz) for "
-                          "the design file --design; writes the sets file --out")
-    p.add_argument("--design", default="generated/drone",
-                   help="generated controller folder (with --sets: the design file)")
+                          "the design file --design-file; writes the sets file --out")
+    add_controller_folder(p)
+    p.add_argument("--design-file", default=None, metavar="TOML",
+                   help="--sets: the design file whose model and D_1 rows the sets are "
+                        "identified for")
     p.add_argument("--coverage", type=float, default=0.999,
                    help="--sets: quantile of each row's offset (default %(default)s)")
     p.add_argument("--beta", type=float, default=1e-6,
@@ -463,9 +466,10 @@ def _cmd_sets(args) -> int:
     """``apc identify --sets``: the sets file of :mod:`firmware_bridge.disturbance_sets`."""
     from apc_codegen.design.config import parse_design, read_text_file
     from firmware_bridge import disturbance_sets as ds
-    design = Path(args.design)
+    # The old spelling (--design with the TOML) still names it, with the flag's warning.
+    design = Path(args.design_file or args.design)
     if design.suffix != ".toml":
-        raise UsageError(f"--design {design}: --sets needs the design file (TOML) whose "
+        raise UsageError(f"--design-file {design}: --sets needs the design file (TOML) whose "
                          "model and D_1 rows the sets are identified for")
     try:
         data = tomllib.loads(read_text_file(design, "design file"))
@@ -480,7 +484,7 @@ def _cmd_sets(args) -> int:
         raise IdentifyError(str(exc)) from None
     out = Path(args.out) / f"{spec.name}.sets.toml"
     command = "apc identify --sets " + " ".join(Path(f).name for f in args.sets) + \
-        f" --design {design} --coverage {args.coverage:g} --beta {args.beta:g}"
+        f" --design-file {design} --coverage {args.coverage:g} --beta {args.beta:g}"
     path = ds.write_sets_file(out, ident, spec.name, command)
     print(f"apc identify --sets: {ident.samples} steps of {len(res.flights)} flights; joint "
           f"coverage {100 * ident.stats['joint_coverage']:.2f} % ({ident.discarded} outside); "

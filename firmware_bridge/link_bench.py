@@ -1,7 +1,7 @@
 """How the bridge's 30 Hz loop holds up under a datagram flood, as JSON.
 
-``python -m firmware_bridge.link_bench --design generated/drone`` flies the hover mission in
-real time against ``apc mock-vehicle`` (its own process) and, in mid-mission, floods the
+``python -m firmware_bridge.link_bench --controller-folder generated/drone`` flies the hover
+mission in real time against ``apc mock-vehicle`` (its own process) and, in mid-mission, floods the
 bridge's port from a third process over loopback: 10⁴ random 1400-byte datagrams at 20 k/s
 or more, and a mixed flood (random lengths, half of them starting like a MAVLink frame) at
 the highest rate the flooder reaches. Per flood it prints the loop period (p50/p99/max over the
@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from firmware_bridge.bridge_config import add_controller_folder
 
 __all__ = ["FLOODS", "fly_flooded", "tlog_bad_records", "main"]
 
@@ -135,7 +137,7 @@ def main(argv=None) -> int:
     """Run every flood; print (and with ``--out`` write) the JSON."""
     p = argparse.ArgumentParser(prog="python -m firmware_bridge.link_bench",
                                 description=__doc__.splitlines()[0])
-    p.add_argument("--design", default="generated/drone", help="generated controller folder")
+    add_controller_folder(p)
     p.add_argument("--out", default=None, help="folder for the tlogs and link-bench.json")
     p.add_argument("--flood", choices=sorted(FLOODS), action="append",
                    help="only this flood (repeatable)")

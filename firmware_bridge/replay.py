@@ -1,7 +1,7 @@
 """Replay a flight log: the controller open loop over the recorded vehicle state.
 
-``apc replay build/flight.tlog --design generated/drone --json``
-``apc replay log_12_2026-12-14.ulg --design generated/drone --reference 0 1.6``
+``apc replay build/flight.tlog --controller-folder generated/drone --json``
+``apc replay log_12_2026-12-14.ulg --controller-folder generated/drone --reference 0 1.6``
 
 1. A tlog is read with pymavlink (``mavutil.mavlogfile``), keeping the autopilot's
    LOCAL_POSITION_NED and ATTITUDE and the bridge's SET_ATTITUDE_TARGET in file order. A PX4
@@ -34,6 +34,7 @@ from pyulog.exceptions import ULogException
 
 from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.errors import ApcError, UsageError, describe, short_repr
+from firmware_bridge.bridge_config import add_controller_folder
 from firmware_bridge.controllers import CONTROLLER_KINDS, MODULES, make_controller
 from firmware_bridge.conventions import euler_from_quaternion
 from firmware_bridge.guidance import ThrustCurve
@@ -373,9 +374,10 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
                              "are (p_y, altitude)")
     except ValueError as exc:
         ctrl.close()
-        raise UsageError(describe(f"--design {design}", "not a vehicle design the log can be "
-                                  f"replayed on ({exc})", want="the generated folder of the "
-                                  "design the vehicle flew, e.g. generated/drone")) from None
+        raise UsageError(describe(f"--controller-folder {design}", "not a vehicle design the "
+                                  f"log can be replayed on ({exc})",
+                                  want="the generated folder of the design the vehicle flew, "
+                                  "e.g. generated/drone")) from None
     vehicle = ctrl.art.extra.get("vehicle", {})
     hover = float(vehicle.get("hover_altitude", 0.0))
     ground = float(steps[2].get("ground_z", 0.0)) if steps else 0.0
@@ -405,7 +407,8 @@ def replay(log: str | Path, design: str | Path, controller: str | None = None,
     if report["open_loop"]["steps"] == 0:
         raise UsageError(describe(str(log), "nothing replayed: no sample of the log lies inside "
                                   "the design's X", f"{report['open_loop']['samples']} samples",
-                                  "a flight of this design's vehicle (or the right --design)"))
+                                  "a flight of this design's vehicle (or the right "
+                                  "--controller-folder)"))
     return report
 
 
@@ -463,7 +466,7 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="a tlog (the bridge's --log, or any MAVLink telemetry log) or a "
                                "PX4 ULog (.ulg)")
-    p.add_argument("--design", default="generated/drone", help="generated controller folder")
+    add_controller_folder(p)
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
                    help="default: the one the log was flown with (else c)")
     p.add_argument("--reference", type=float, nargs=2, metavar=("P_Y", "ALTITUDE"),

@@ -1,11 +1,12 @@
 """A serial line between two programs for the tests: two pseudo-terminal pairs and a relay.
 
 PX4 opens one end (``px4_device``), the bridge the other (``bridge_device``); a process of its
-own (as a UART is hardware: it never waits for the test's interpreter) copies the bytes between the two masters, each way at most the line's capacity (baud / 10 bytes per
-second, a UART's 8N1) with a bounded buffer, as a UART and its driver would: what does not fit
-waits, and beyond ``buffer_s`` of the line's capacity it is dropped and counted. A
-pseudo-terminal alone carries any rate, so without the pacing a 57600-baud test would prove
-nothing. ``cut()`` pulls the cable (nothing passes any more); the relay stops by itself after
+own (as a UART is hardware: it never waits for the test's interpreter) copies the bytes
+between the two masters, each way at most the line's capacity (baud / 10 bytes per second, a
+UART's 8N1) with a bounded buffer, as a UART and its driver would: what does not fit waits,
+and beyond ``buffer_s`` of the line's capacity it is dropped and counted. A pseudo-terminal
+alone carries any rate, so without the pacing a 57600-baud test would prove nothing.
+``cut()`` pulls the cable (nothing passes any more); the relay stops by itself after
 ``limit_s``.
 """
 

@@ -153,6 +153,36 @@ def test_the_mock_and_the_bridge_share_the_conventions_module():
     assert not again, again
 
 
+def test_generated_files_have_one_writer():
+    """One jinja Environment (apc_codegen.emit.writer) renders every template, for the host
+    and every target: no other module makes an Environment or a Template, or imports jinja2."""
+    where = set()
+    for path in _modules().values():
+        for node in ast.walk(ast.parse(path.read_text())):
+            imports = (isinstance(node, ast.Import) and any(a.name.split(".")[0] == "jinja2"
+                                                            for a in node.names)) or \
+                      (isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0]
+                       == "jinja2")
+            makes = isinstance(node, ast.Attribute) and node.attr in ("Environment", "Template")
+            if imports or makes:
+                where.add(path.relative_to(ROOT).as_posix())
+    assert where == {"apc_codegen/emit/writer.py"}, sorted(where)
+
+
+def test_codegen_settings_have_one_home():
+    """accept_tol and the back-off get their defaults in CodegenOptions alone: no other module
+    of apc_codegen.emit names them as a literal default."""
+    from apc_codegen.emit import options
+    for name, path in _modules().items():
+        if not name.startswith("apc_codegen.emit") or name == options.__name__:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Subscript) and isinstance(node.slice, ast.Constant) and \
+                    node.slice.value in ("accept_tol", "backoff") and \
+                    isinstance(getattr(node, "ctx", None), ast.Store):
+                raise AssertionError(f"{name} sets {node.slice.value}")
+
+
 def test_matplotlib_is_configured_in_one_place():
     """``matplotlib.use`` and the pyplot import live in apc_codegen.plots, nowhere else."""
     where = set()

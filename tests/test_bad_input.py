@@ -239,7 +239,7 @@ def test_model_ts_is_finite_and_positive(tmp_path, capsys, ts, words):
 
 
 def test_bridge_on_a_design_without_ts(capsys, paper_art):
-    code, err = cli(["bridge", "--design", paper_art], capsys)
+    code, err = cli(["bridge", "--controller-folder", paper_art], capsys)
     assert code == 2 and "model.ts: missing: apc bridge needs the sample time" in err
 
 
@@ -255,7 +255,7 @@ def test_artifact_ts_is_checked(tmp_path, capsys, paper_body, ts, words):
             b["model"]["ts"] = ts
     art = write_artifact(tmp_path / "a", modified(paper_body, set_ts))
     for argv in (["codegen", art, "--no-build", "--out", tmp_path / "o"],
-                 ["bridge", "--design", art]):
+                 ["bridge", "--controller-folder", art]):
         code, err = cli(argv, capsys)
         assert code == 2 and words in err, err
 
@@ -439,7 +439,7 @@ def test_mock_record_to_a_read_only_path(capsys):
 def test_mission_file_exits_2(tmp_path, capsys, paper_ts_art, body, words):
     path = tmp_path / "mission.json"
     path.write_text(body)
-    code, err = cli(["bridge", "--design", paper_ts_art, "--mission", path], capsys)
+    code, err = cli(["bridge", "--controller-folder", paper_ts_art, "--mission", path], capsys)
     assert code == 2 and words in err, err
 
 
@@ -511,7 +511,7 @@ def test_replay_of_a_log_without_a_flight_exits_2(tmp_path, capsys, paper_ts_art
         full = write_tlog(tmp_path / "full.tlog").read_bytes()
         content = full[:40]                 # less than two samples, cut mid-packet
     log.write_bytes(content)
-    code, err = cli(["replay", log, "--design", paper_ts_art, "--controller", "python"],
+    code, err = cli(["replay", log, "--controller-folder", paper_ts_art, "--controller", "python"],
                     capsys)
     assert code == 2
     assert "no flight to replay: the log holds no LOCAL_POSITION_NED and ATTITUDE" in err
@@ -519,11 +519,13 @@ def test_replay_of_a_log_without_a_flight_exits_2(tmp_path, capsys, paper_ts_art
 
 def test_replay_with_the_wrong_design(tmp_path, capsys, paper_ts_art, paper_art):
     log = write_tlog(tmp_path / "flight.tlog")
-    code, err = cli(["replay", log, "--design", paper_ts_art, "--controller", "python"], capsys)
+    code, err = cli(["replay", log, "--controller-folder", paper_ts_art, "--controller",
+                     "python"], capsys)
     assert code == 2 and "not a vehicle design the log can be replayed on" in err
-    code, err = cli(["replay", log, "--design", paper_art, "--controller", "python"], capsys)
+    code, err = cli(["replay", log, "--controller-folder", paper_art, "--controller", "python"],
+                    capsys)
     assert code == 2 and "model.ts: missing: apc replay needs the sample time" in err
-    code, err = cli(["replay", log, "--design", tmp_path / "nothing"], capsys)
+    code, err = cli(["replay", log, "--controller-folder", tmp_path / "nothing"], capsys)
     assert code == 2 and "cannot read the design artifact" in err
 
 
@@ -544,14 +546,14 @@ def test_replay_with_a_damaged_steps_npz(tmp_path, capsys, paper_ts_art, steps, 
             npz.write_bytes(npz.read_bytes()[:300])
     else:
         npz.write_bytes(steps)
-    code, err = cli(["replay", log, "--design", paper_ts_art], capsys)
+    code, err = cli(["replay", log, "--controller-folder", paper_ts_art], capsys)
     assert code == 2 and words in err, err
 
 
 def test_replay_module_reports_design_errors(tmp_path, capsys):
     from firmware_bridge.replay import main as replay_main
     log = write_tlog(tmp_path / "flight.tlog")
-    assert replay_main([str(log), "--design", str(tmp_path / "none"), "--controller",
+    assert replay_main([str(log), "--controller-folder", str(tmp_path / "none"), "--controller",
                         "python"]) == 2
     assert "cannot read the design artifact" in capsys.readouterr().err
 
@@ -680,8 +682,9 @@ def test_sigint_stops_a_bridge_waiting_for_its_first_heartbeat(tmp_path, drone_d
     is ``stopped`` (exit 0), not the connect time-out 30 s later."""
     folder = tmp_path / "drone"
     drone_design.save(folder)
-    shell, pid = _background([APC, "bridge", "--connect", "udpin:127.0.0.1:0", "--design",
-                              folder, "--controller", "python", "--no-plots", "-v"],
+    shell, pid = _background([APC, "bridge", "--connect", "udpin:127.0.0.1:0",
+                              "--controller-folder", folder, "--controller", "python",
+                              "--no-plots", "-v"],
                              "waiting for the HEARTBEAT")
     code, out, err = _interrupt(shell, pid)
     assert code == 0, err
@@ -746,8 +749,9 @@ def _race_flight(folder, capsys, *argv, key=None) -> tuple[int, str, dict]:
     thread = threading.Thread(target=_race, args=(port, key, seen, stop), daemon=True)
     thread.start()
     try:
-        code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{port}", "--design", folder,
-                         "--controller", "python", "--no-plots", *argv], capsys)
+        code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{port}",
+                         "--controller-folder", folder, "--controller", "python", "--no-plots",
+                         *argv], capsys)
     finally:
         stop.set()
         thread.join(timeout=30)
@@ -841,7 +845,7 @@ def test_an_artifact_whose_predicted_state_names_nothing_exits_2_for_the_bridge(
     body = modified(drone_design.to_dict(),      # (a copy: the design is the session's)
                     lambda b: b["extra"]["vehicle"].__setitem__("predicted", ["nosuchstate"]))
     art = write_artifact(tmp_path / "a", body)
-    code, err = cli(["bridge", "--design", art], capsys)
+    code, err = cli(["bridge", "--controller-folder", art], capsys)
     assert code == 2 and "vehicle.predicted: names no state of the design" in err, err
 
 
@@ -856,7 +860,7 @@ def held_port():
 
 
 def test_a_bridge_port_in_use_is_named(capsys, drone_folder, held_port):
-    code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{held_port}", "--design",
+    code, err = cli(["bridge", "--connect", f"udpin:{LOOPBACK}:{held_port}", "--controller-folder",
                      drone_folder, "--controller", "python"], capsys)
     assert code == 2 and "[Errno" not in err, err
     assert (f"--connect udpin:{LOOPBACK}:{held_port}: cannot bind UDP {LOOPBACK}:{held_port} "
@@ -923,11 +927,11 @@ def test_a_replay_of_a_tlog_with_garbage_inside_names_the_damage(tmp_path, capsy
     """20 KB of garbage inside a bridge's tlog (in a setpoint's packet): the replay does not
     reproduce the flight (exit 1) and says why on one line: the log is damaged, by how much."""
     log = _copy_flight(hover_log, tmp_path / "bad", np.random.default_rng(1).bytes(20000))
-    code, err = cli(["replay", log, "--design", drone_folder], capsys)
+    code, err = cli(["replay", log, "--controller-folder", drone_folder], capsys)
     assert code == 1
     assert len(err.splitlines()) == 1 and "not reproduced: the tlog is damaged: 20" in err, err
     assert "are in no MAVLink record" in err and "(BAD_DATA)" in err, err
-    assert main(["replay", str(log), "--design", str(drone_folder), "--json"]) == 1
+    assert main(["replay", str(log), "--controller-folder", str(drone_folder), "--json"]) == 1
     damage = json.loads(capsys.readouterr().out)["damage"]
     assert damage["bytes"] >= 19000 and damage["bad_records"] >= 1
 
@@ -935,7 +939,7 @@ def test_a_replay_of_a_tlog_with_garbage_inside_names_the_damage(tmp_path, capsy
 def test_the_human_replay_summary_prints_no_raw_dict_or_unrounded_number(tmp_path, capsys,
                                                                           hover_log, drone_folder):
     log = _copy_flight(hover_log, tmp_path / "good")
-    assert main(["replay", str(log), "--design", str(drone_folder)]) == 0
+    assert main(["replay", str(log), "--controller-folder", str(drone_folder)]) == 0
     out = capsys.readouterr().out
     assert "{" not in out and "'" not in out, out
     assert re.search(r"step p50 \d+\.\d µs", out), out

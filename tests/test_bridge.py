@@ -309,18 +309,25 @@ def test_a_ulog_of_the_flight_replays_like_its_tlog(middle, generated, tmp_path)
         read_ulog(tmp_path / "bad.ulg")
 
 
-def test_cli_glue_parses_the_issue_commands(middle, generated, capsys):
+def test_cli_glue_parses_the_manual_commands(middle, generated, capsys):
     parser = argparse.ArgumentParser(prog="apc")
     sub = parser.add_subparsers(dest="command", required=True)
     for module in (bridge_cli, replay_cli, mock_cli):
         module.add_parsers(sub)
-    args = parser.parse_args(["bridge", "--connect", "udpin:127.0.0.1:14540", "--design",
-                              "generated/drone", "--mission", "wind-test", "--log",
-                              "build/flight.tlog"])
+    args = parser.parse_args(["bridge", "--connect", "udpin:127.0.0.1:14540",
+                              "--controller-folder", "generated/drone", "--mission", "wind-test",
+                              "--log", "build/flight.tlog"])
     assert args.func is bridge_cli.cmd_bridge and args.mission == "wind-test"
+    assert args.design == "generated/drone" and capsys.readouterr().err == ""
+    # The flag's old name still works for a release, with one line on stderr that says so.
+    old = parser.parse_args(["replay", "f.tlog", "--design", "generated/paper"])
+    assert old.design == "generated/paper"
+    warned = capsys.readouterr().err
+    assert warned.count("\n") == 1 and "--design is now --controller-folder" in warned
     args = parser.parse_args(["mock-vehicle", "--wind", "middle"])
     assert args.func is mock_cli.cmd_mock_vehicle and args.wind == "middle"
-    args = parser.parse_args(["replay", str(middle.log), "--design", str(generated), "--json"])
+    args = parser.parse_args(["replay", str(middle.log), "--controller-folder", str(generated),
+                              "--json"])
     assert args.func(args) == 0
     assert json.loads(capsys.readouterr().out)["regression"]["reproduced"]
 
@@ -765,7 +772,7 @@ def _bridge_process(generated, tmp_path, name: str, wait_airborne: bool = True):
     threading.Thread(target=vehicle.serve_forever, args=(stop,), daemon=True).start()
     cmd = [sys.executable, "-m", "apc_codegen.cli", "bridge",
            "--connect", f"udpin:{LOOPBACK}:{port}",
-           "--design", str(generated), "--mission", "hover", "--lockstep", "--no-plots",
+           "--controller-folder", str(generated), "--mission", "hover", "--lockstep", "--no-plots",
            "--log", str(tmp_path / f"{name}.tlog")]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})

@@ -15,7 +15,7 @@ import pytest
 
 from apc_codegen.emit import generate
 from apc_codegen.emit.binding import GeneratedController, build, write_trajectory
-from apc_codegen.emit.codegen import CodegenOptions
+from apc_codegen.emit.options import CodegenOptions
 from apc_codegen.errors import UsageError
 from apc_codegen.qp.controller import ApcController
 from apc_codegen.sim.scenarios import scenario

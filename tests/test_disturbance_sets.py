@@ -143,7 +143,7 @@ def test_identified_sets_for_another_template_are_refused(tmp_path, drone_declar
 def test_apc_identify_sets_writes_the_sets_file(tmp_path, drone_declared):
     _made_up_flight(tmp_path / "f.steps.npz", drone_declared, 2000, seed=5)
     out = subprocess.run([sys.executable, "-m", "apc_codegen.cli", "identify", "--sets",
-                          str(tmp_path / "f.steps.npz"), "--design", str(DRONE),
+                          str(tmp_path / "f.steps.npz"), "--design-file", str(DRONE),
                           "--coverage", "0.99", "--out", str(tmp_path / "id")],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
@@ -151,7 +151,7 @@ def test_apc_identify_sets_writes_the_sets_file(tmp_path, drone_declared):
     body = tomllib.loads((tmp_path / "id" / "drone.sets.toml").read_text())
     assert body["identification"]["coverage"] == 0.99 and body["identification"]["steps"] == 1999
     bad = subprocess.run([sys.executable, "-m", "apc_codegen.cli", "identify", "--sets",
-                          str(tmp_path / "nothing.steps.npz"), "--design", str(DRONE),
+                          str(tmp_path / "nothing.steps.npz"), "--design-file", str(DRONE),
                           "--out", str(tmp_path / "id2")], capture_output=True, text=True,
                          cwd=ROOT)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1

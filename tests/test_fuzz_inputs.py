@@ -322,7 +322,7 @@ def paper_ts_artifact(paper_design, tmp_path_factory):
 def test_random_bytes_through_replay(raw, capsys, paper_ts_artifact, one_parser):
     with workdir() as root:
         (root / "f.tlog").write_bytes(raw)
-        code, err = run_cli(["replay", "f.tlog", "--design", paper_ts_artifact], capsys)
+        code, err = run_cli(["replay", "f.tlog", "--controller-folder", paper_ts_artifact], capsys)
         assert code == 2 and NO_FLIGHT(err), err
 
 
@@ -342,7 +342,7 @@ def test_truncated_logs_through_replay(cut, noise, steps, capsys, paper_ts_artif
         (root / "f.tlog").write_bytes(TLOG[:cut] + noise)
         if steps is not None:
             (root / "f.steps.npz").write_bytes(steps)
-        code, err = run_cli(["replay", "f.tlog", "--design", paper_ts_artifact,
+        code, err = run_cli(["replay", "f.tlog", "--controller-folder", paper_ts_artifact,
                              "--controller", "python"], capsys)
         assert code == 2, err
         if steps is not None:

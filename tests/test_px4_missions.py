@@ -264,7 +264,7 @@ def test_a_companion_killed_mid_flight_leaves_px4_to_its_offboard_loss_failsafe(
     with Px4Sitl(ready_timeout_s=90.0, lock_timeout_s=900.0):
         station = Station(GCS_PORT)
         proc = subprocess.Popen([str(Path(sys.executable).with_name("apc")), "bridge",
-                                 "--connect", OFFBOARD_PORT, "--design", str(generated),
+                                 "--connect", OFFBOARD_PORT, "--controller-folder", str(generated),
                                  "--mission", "hover", "--no-plots"], cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:

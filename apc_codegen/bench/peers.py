@@ -20,13 +20,13 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-import jinja2
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from apc_codegen.emit.codegen import PREFIXES, _c_array, template_dir
+from apc_codegen.emit.context import PREFIXES, c_array
 from apc_codegen.emit.sources import DAQP_VERSION, daqp_sources
+from apc_codegen.emit.writer import render_file
 from apc_codegen.errors import ToolchainError
 from apc_codegen.qp import problems
 
@@ -53,18 +53,12 @@ def write_qp_data(path: Path, qps: dict, thetas: dict) -> Path:
 
 
 def _render(art, qps: dict, out: Path) -> Path:
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
-                             undefined=jinja2.StrictUndefined, trim_blocks=True,
-                             lstrip_blocks=True, keep_trailing_newline=True)
     qp_list = [{"key": key, "n": qps[name].n_var, "m": qps[name].n_con, "nt": qps[name].n_theta,
-                "H": _c_array(qps[name].P.toarray()), "A": _c_array(qps[name].A.toarray())}
+                "H": c_array(qps[name].P.toarray()), "A": c_array(qps[name].A.toarray())}
                for name, key in PREFIXES]
     context = {"name": art.name, "hash": art.hash, "daqp_version": DAQP_VERSION, "qps": qp_list,
                "max_n": max(q["n"] for q in qp_list), "max_m": max(q["m"] for q in qp_list)}
-    path = out / "bench_peers.c"
-    template = "bench_peers.c.j2"
-    path.write_text(env.get_template(template).render(template=template, **context))
-    return path
+    return render_file("bench_peers.c.j2", out / "bench_peers.c", context)
 
 
 def _cc(out: Path, exe: str, sources, includes, define: str) -> Path:

@@ -1,173 +1,109 @@
-"""Code emission: design artifact -> OSQP's generated solvers + the templated C controller.
+"""Code emission: design artifact -> the C controller folder, in three stages.
 
-``generate`` is a list of named stages, each short: build the three QPs from the artifact,
-let OSQP generate each solver (one prefix each), keep one copy of OSQP's library sources,
-strip OSQP's timestamps so the same design gives byte-identical files, and render every
-template of :data:`TEMPLATES` from one context. The templates carry data and glue; the
-algorithm of a control step is the plain C of ``templates/apc_controller.c.j2``.
+1. **canonicalise**: the options resolved once (:class:`~.options.CodegenOptions`, the
+   target's precision unless asked), the three QPs built from the artifact, the solver's
+   sources placed (OSQP generates each solver, one prefix each, its library kept once with
+   its timestamps replaced by the design hash; DAQP's library sources, those the target
+   reaches);
+2. **context**: :func:`~.context.build_context`, one frozen context from the artifact, the
+   QPs, the options and the :class:`~.targets.Target` (the host is one more target);
+3. **write**: :func:`~.writer.render_folder` renders every template of the one table for
+   the backend and the kind of target, then design.json, codegen.json (with the context's
+   digest) and, for an MCU, target.json.
 
-Every external symbol of the generated C starts with the design's name and ``_`` (the context's
-``prefix``: ``drone_apc_step``, ``drone_backend_solve``, ``drone_pn_solver``; macros of the
-public headers with ``PREFIX``, ``DRONE_APC_NX``), apart from the solver library's own (OSQP's
-or DAQP's sources, built as a library of their own), so several designs link into one program.
-``codegen.json`` says what a program or the binding needs to know of the folder (the prefix, the
-backend, the precision, how many instances a process may have).
+The templates carry data and glue; the algorithm of a control step is the plain C of
+``templates/apc_controller.c.j2``. Every external symbol of the generated C starts with the
+design's name and ``_`` (the context's ``prefix``: ``drone_apc_step``, ``drone_backend_solve``,
+``drone_pn_solver``; macros of the public headers with ``PREFIX``, ``DRONE_APC_NX``), apart
+from the solver library's own (OSQP's or DAQP's sources, built as a library of their own), so
+several designs link into one program.
 """
 
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass, replace
 from pathlib import Path
 
-import jinja2
-import numpy as np
 import osqp
 import scipy.sparse as sp
 
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.design.config import check_codegen_table, check_name
-from apc_codegen.design.saturation import InputSaturation
-from apc_codegen.emit.binding import C_TYPES, INFO_FIELDS, INIT_CODES, QP_INFO_FIELDS
-from apc_codegen.emit.ldp import certified_rows, compose, daqp_setup
-from apc_codegen.emit.sources import DAQP_VERSION, daqp_sources
-from apc_codegen.errors import DesignFileError, UnsupportedDesignError
-from apc_codegen.qp import problems
-from apc_codegen.qp.blocks import qp_blocks
-
-__all__ = ["CodegenOptions", "TEMPLATES", "generate_host", "template_dir",
-           "write_codegen_info"]
-
-BACKENDS = ("osqp", "daqp")
-#: Every file rendered from a template: (template, output, the backends that use it);
-#: ``{backend}`` is the solver's.
-TEMPLATES = (
-    ("apc_controller.h.j2", "apc_controller.h", BACKENDS),
-    ("apc_workspace.h.j2", "apc_workspace.h", BACKENDS),
-    ("apc.h.j2", "apc.h", BACKENDS),
-    ("apc_controller.c.j2", "apc_controller.c", BACKENDS),
-    ("apc_backend.h.j2", "apc_backend.h", BACKENDS),
-    ("backend_{backend}.c.j2", "apc_backend.c", BACKENDS),
-    ("daqp_workspace.h.j2", "apc_daqp_workspace.h", ("daqp",)),
-    ("apc_polish.h.j2", "apc_polish.h", ("osqp",)),
-    ("apc_polish.c.j2", "apc_polish.c", ("osqp",)),
-    ("apc_data.h.j2", "apc_data.h", BACKENDS),
-    ("apc_data.c.j2", "apc_data.c", BACKENDS),
-    ("bench_main.c.j2", "bench_main.c", BACKENDS),
-    ("Makefile.j2", "Makefile", BACKENDS),
-    ("README.md.j2", "README.md", BACKENDS),
+from apc_codegen.design.config import check_name
+from apc_codegen.emit.context import PREFIXES, build_context, build_qps
+from apc_codegen.emit.options import (
+    OSQP_SETTINGS,
+    STATIC_QP_SETTINGS,
+    STATIC_QP_SETTINGS_FLOAT,
+    CodegenOptions,
 )
+from apc_codegen.emit.sources import daqp_sources
+from apc_codegen.emit.targets import Target, target_named
+from apc_codegen.emit.writer import (
+    render_folder,
+    write_artifact,
+    write_codegen_info,
+    write_target_info,
+)
+from apc_codegen.errors import UsageError
+from apc_codegen.qp import problems
 
-#: The QPs of Algorithm 1 with their C keys (pd_workspace.c, PD_NVAR, drone_pd_solver).
-PREFIXES = (("p_d", "pd"), ("p_r", "pr"), ("p_n", "pn"))
-QP_TITLES = {"pd": "P_d", "pr": "P_r", "pn": "P_N"}
-#: The per-backend part of apc_backend.h (the solver's state in a workspace).
-BACKEND_HEADERS = {"osqp": "backend_osqp.h.j2", "daqp": "backend_daqp.h.j2"}
-
-#: OSQP settings baked into each generated workspace (embedded mode 2). P_N's pair with the
-#: back-off and the polishing (see qp.EMBEDDED_OSQP_SETTINGS); the static QPs are tiny
-#: projections, solved tightly with a fixed rho.
-OSQP_SETTINGS = problems.EMBEDDED_OSQP_SETTINGS
-STATIC_QP_SETTINGS = {**OSQP_SETTINGS, "eps_abs": 1e-8, "eps_rel": 1e-8, "rho": 1.0,
-                      "adaptive_rho": 0}
-#: Single precision cannot resolve 1e-8: the static QPs then stop at 1e-5.
-STATIC_QP_SETTINGS_FLOAT = {**STATIC_QP_SETTINGS, "eps_abs": 1e-5, "eps_rel": 1e-5}
+__all__ = ["generate"]
 
 _STAMP = re.compile(r"This file was autogenerated by OSQP on [^\n]*")
+#: What an earlier generation may have left that this one does not write, per target kind.
+_STALE = {"host": (("osqp", "daqp"), ("p?_workspace.[ch]", "daqp_render.c",
+                                      "apc_daqp_workspace.h", "target.json")),
+          "mcu": (("osqp", "daqp", "obj", "host"), ("bench_main.c", "libapc.so", "bench"))}
 
 
-@dataclass(frozen=True)
-class CodegenOptions:
-    """What the ``[codegen]`` table of a design file may set."""
-
-    backend: str = "osqp"
-    float_type: str = "double"
-    #: Rows of P_N are backed off by this much (in the units of each set's row), so an
-    #: approximate solution still satisfies the certified constraints; every solution is
-    #: then checked against the certified rows in C before it is used. Default: 6e-5 for
-    #: OSQP (its primal residual at termination is at most eps_abs + eps_rel |z|_inf, about
-    #: 1e-5 (1 + 5) on these designs; 1e-4 took 70 % off the width of D_s's thin rows and
-    #: made ADMM slower), 1e-8 for DAQP (run with primal_tol 1e-9).
-    backoff: float | None = None
-    #: Largest violation of a certified row that the check in C accepts (rounding): 1e-9 in
-    #: double, 1e-6 in single precision (where the back-off defaults to 1e-4 for both).
-    accept_tol: float | None = None
-
-    @classmethod
-    def from_artifact(cls, art: Artifact, **override) -> "CodegenOptions":
-        where = f"design {art.name}: [codegen]"
-        table = {**check_codegen_table(art.extra.get("codegen", {}), where),
-                 **{k: v for k, v in override.items() if v is not None}}
-        check_codegen_table(table, where)
-        opts = cls(**{k: (float(v) if k in ("backoff", "accept_tol") else v)
-                      for k, v in table.items()})
-        single = opts.float_type == "float"
-        if opts.backoff is None:
-            opts = replace(opts, backoff=1e-4 if single else 6e-5 if opts.backend == "osqp"
-                           else 1e-8)
-        if opts.accept_tol is None:
-            opts = replace(opts, accept_tol=1e-6 if single else 1e-9)
-        if opts.backend not in BACKENDS:
-            raise DesignFileError(f"[codegen].backend = {opts.backend!r}: expected one of "
-                                  f"{list(BACKENDS)}")
-        if opts.float_type not in ("double", "float"):
-            raise DesignFileError(f"[codegen].float_type = {opts.float_type!r}: "
-                                  "expected 'double' or 'float'")
-        return opts
-
-
-def template_dir() -> Path:
-    """``templates/`` of the source tree, or the copy installed as package data."""
-    package = Path(__file__).resolve().parents[1]
-    for cand in (package.parent / "templates", package / "templates"):
-        if cand.is_dir():
-            return cand
-    raise FileNotFoundError("templates/ not found next to apc_codegen")
-
-
-def generate_host(art: Artifact, out_dir: str | Path, **override) -> list[Path]:
-    """Emit the C controller of ``art`` for this machine into ``out_dir``; returns the files."""
-    opts = CodegenOptions.from_artifact(art, **override)
+def generate(art: Artifact, out_dir: str | Path, target: str = "host",
+             **override) -> list[Path]:
+    """Emit the C controller of ``art`` for ``target`` (``"host"`` or an MCU of
+    :data:`~apc_codegen.emit.targets.TARGETS`) into ``out_dir``; returns the files written.
+    ``override``: the ``[codegen]`` settings given on the command line (None: not given)."""
+    check_name(art.name, "design name")              # before anything is written
+    tgt = target_named(target)
+    opts = CodegenOptions.from_artifact(art, default_float=tgt.float_type, **override)
+    if tgt.kind == "mcu" and opts.backend != "daqp":
+        raise UsageError(f"--target {target}: only the daqp backend runs without a heap "
+                         f"(the design asks for {opts.backend!r}; pass --backend daqp)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _remove_stale(out, tgt)
     qps = build_qps(art, opts)
-    for stale in ("osqp", "daqp"):
-        shutil.rmtree(out / stale, ignore_errors=True)
-    for stale in [*out.glob("p?_workspace.[ch]"), out / "daqp_render.c",
-                  out / "apc_daqp_workspace.h"]:
-        stale.unlink(missing_ok=True)
-    context = template_context(art, qps, opts)
-    if opts.backend == "osqp":
-        written = emit_osqp(art, qps, out, opts)
-    else:
-        written = emit_daqp(out)
-        context.update(daqp_context(context, qps, opts, out))
+    written = (emit_osqp(art, qps, out, opts) if opts.backend == "osqp"
+               else emit_daqp(out, tgt))
+    context = build_context(art, qps, opts, tgt, out)
+    if opts.backend == "daqp":
         written.append(out / "daqp_render.c")
-    written += render_templates(context, out)
-    written.append(write_artifact(art, out))
-    written.append(write_codegen_info(context, out))
+    written += render_folder(context, out)
+    written += [write_artifact(art.body, out), write_codegen_info(context, out)]
+    if tgt.kind == "mcu":
+        written.append(write_target_info(context, out))
     return sorted(written)
 
 
-def build_qps(art: Artifact, opts: CodegenOptions) -> dict:
-    """The three QPs; P_N's rows are backed off by ``opts.backoff``."""
-    return {"p_d": problems.p_d(art), "p_r": problems.p_r(art),
-            "p_n": problems.backed_off(problems.p_n(art), opts.backoff)}
+def _remove_stale(out: Path, target: Target) -> None:
+    folders, patterns = _STALE[target.kind]
+    for stale in folders:
+        shutil.rmtree(out / stale, ignore_errors=True)
+    for pattern in patterns:
+        for path in out.glob(pattern):
+            path.unlink(missing_ok=True)
 
 
 def emit_osqp(art: Artifact, qps: dict, out: Path, opts: CodegenOptions) -> list[Path]:
     """OSQP's codegen for each QP; its library sources are kept once, in ``osqp/``."""
     written: list[Path] = []
+    single = opts.float_type == "float"
     with tempfile.TemporaryDirectory() as tmp:
         for name, prefix in PREFIXES:
             qp = qps[name]
             # The setup fixes OSQP's scaling, its cost scaling from q included.
             q, l, u = qp.vectors(problems.typical_theta(art, qp))
             solver = osqp.OSQP()
-            single = opts.float_type == "float"
             if name == "p_n":
                 settings = OSQP_SETTINGS
             else:
@@ -177,7 +113,7 @@ def emit_osqp(art: Artifact, qps: dict, out: Path, opts: CodegenOptions) -> list
             # Embedded mode 2 ("matrices") is the one in which OSQP can adapt rho.
             # Its symbols carry the design's name (drone_pd_solver); its files keep the QP's.
             solver.codegen(str(folder), parameters="matrices", prefix=f"{art.name}_{prefix}_",
-                           use_float=opts.float_type == "float", force_rewrite=True,
+                           use_float=single, force_rewrite=True,
                            compile=False, include_codegen_src=True)
             for ext in ("c", "h"):
                 src = folder / f"{art.name}_{prefix}_workspace.{ext}"
@@ -192,82 +128,18 @@ def emit_osqp(art: Artifact, qps: dict, out: Path, opts: CodegenOptions) -> list
     return written
 
 
-def emit_daqp(out: Path) -> list[Path]:
-    """DAQP's library sources into ``daqp/`` (the glue is rendered from a template)."""
+def emit_daqp(out: Path, target: Target) -> list[Path]:
+    """DAQP's library sources into ``daqp/``: every header, and the sources the target
+    compiles (all of them on the host). The glue is rendered from a template."""
     csrc, written = daqp_sources(), []
-    for sub, pattern in (("src", "*.c"), ("include", "*.h")):
-        for src in sorted((csrc / sub).glob(pattern)):
-            dst = out / "daqp" / sub / src.name
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
-            written.append(dst)
+    names = target.daqp_sources
+    sources = [csrc / "src" / n for n in names] if names else sorted((csrc / "src").glob("*.c"))
+    for src in [*sources, *sorted((csrc / "include").glob("*.h"))]:
+        dst = out / "daqp" / src.parent.name / src.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+        written.append(dst)
     return written
-
-
-#: DAQP's iteration limit on the host, where no real-time budget caps it (its default).
-HOST_ITER_LIMIT = 10000
-
-
-def daqp_context(context: dict, qps: dict, opts: CodegenOptions, out: Path) -> dict:
-    """The DAQP backend's part of the context: every QP block (:func:`qp_blocks`) with the LDP
-    DAQP's setup forms for it (``daqp_render.c``, run here) and its bounds composed as affine
-    maps of θ (:func:`apc_codegen.emit.ldp.compose`), as C initialisers in the build's
-    precision; ``block_first``: each QP's first block; ``max_nt``."""
-    backoff = {"p_d": np.zeros(qps["p_d"].n_con), "p_r": np.zeros(qps["p_r"].n_con),
-               "p_n": problems.backoff_vector(qps["p_n"], opts.backoff)}
-    single = opts.float_type == "float"
-    cast = (lambda v: np.asarray(v, np.float32).astype(float)) if single else np.asarray  # noqa: E731
-    blocks, first, parts = [], [0], []
-    for index, (name, key) in enumerate(PREFIXES):
-        qp = qps[name]
-        H, A = qp.P.toarray(), qp.A.toarray()
-        for i, blk in enumerate(qp_blocks(qp)):
-            v, r = blk.vars, blk.rows
-            parts.append((qp, blk, name))
-            blocks.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],
-                           "qp_index": index, "n": len(v), "m": len(r),
-                           "vars": _c_ints(v), "rows": _c_ints(r),
-                           "H": _c_array(H[np.ix_(v, v)]), "A": _c_array(A[np.ix_(r, v)])})
-        first.append(len(blocks))
-    render_templates({**context, "blocks": blocks}, out,
-                     (("daqp_render.c.j2", "daqp_render.c", BACKENDS),))
-    setups = daqp_setup(out / "daqp_render.c", daqp_sources())
-    group_cols = [1]
-    for entry, (qp, blk, name) in zip(blocks, parts):
-        setup = setups[entry["key"]]
-        ldp = compose(qp, blk, setup)
-        rows = None
-        if name == "p_n":   # the QP whose rows are certified (and backed off)
-            rows = certified_rows(qp, blk, setup, ldp, backoff[name], opts.accept_tol)
-            group_cols += [len(g.plus) for g in rows.groups]
-        entry.update(nt=len(ldp.theta), theta=_c_ints(ldp.theta), state=setup.state,
-                     diagonal=int(setup.diagonal), sense=_c_ints(setup.sense),
-                     **{k: _c_array(cast(getattr(source, k)))
-                        for source, keys in ((setup, ("M", "scaling")),
-                                             (ldp, ("D", "d0", "width", "V", "v0")))
-                        for k in keys},
-                     rinv=_c_array(cast(setup.rinv_packed)),
-                     W=None if ldp.W is None else _c_array(cast(ldp.W)),
-                     certified=None if rows is None else _certified_context(rows, cast))
-    return {"blocks": blocks, "block_first": first,
-            "max_nt": max(1, max(e["nt"] for e in blocks)), "max_group_cols": max(group_cols)}
-
-
-#: A group column without a pair (apc_daqp_workspace.h).
-NO_PAIR = 255
-
-
-def _certified_context(rows, cast) -> dict:
-    """:class:`~apc_codegen.emit.ldp.CertifiedRows` as C initialisers."""
-    groups = [{"first": g.first, "rows": len(g.Q), "cols": len(g.plus), "plus": _c_ints(g.plus),
-               "minus": _c_ints(np.where(g.minus >= 0, g.minus, NO_PAIR)),
-               "Q": _c_array(cast(g.Q))} for g in rows.groups]
-    return {"groups": groups, **{k: _c_array(cast(getattr(rows, k)))
-                                 for k in ("u0", "width", "margin", "keep")}}
-
-
-def _c_ints(values) -> str:
-    return "{" + ", ".join(str(int(v)) for v in values) + "}" if len(values) else "{0}"
 
 
 def _copy_stripped(src: Path, dst: Path, design_hash: str) -> Path:
@@ -277,163 +149,3 @@ def _copy_stripped(src: Path, dst: Path, design_hash: str) -> Path:
                       f"design {design_hash[:16]}; do not edit", src.read_text())
     dst.write_text(text)
     return dst
-
-
-def _c_array(values) -> str:
-    """Numbers as a C initialiser, round-trip exact (repr, never %f)."""
-    flat = np.asarray(values, float).reshape(-1)
-    if flat.size == 0:
-        return "{0}"
-    items = [repr(float(v)) for v in flat]
-    lines = [", ".join(items[i:i + 6]) for i in range(0, len(items), 6)]
-    return "{\n    " + ",\n    ".join(lines) + "\n}"
-
-
-def _csr(G: np.ndarray) -> dict:
-    """A parameter map as CSR initialisers (most of its entries are zero)."""
-    M = sp.csr_matrix(np.where(np.abs(G) > 0, G, 0.0))
-    M.eliminate_zeros()
-    return {"p": "{" + ", ".join(map(str, M.indptr)) + "}",
-            "i": "{" + ", ".join(map(str, M.indices)) + "}" if M.nnz else "{0}",
-            "x": _c_array(M.data), "nnz": max(1, int(M.nnz))}
-
-
-def _cholesky(H: np.ndarray, name: str) -> np.ndarray:
-    """L with H = L Lᵀ (the polishing's factor; every QP of a design is strictly convex)."""
-    try:
-        return np.linalg.cholesky(H)
-    except np.linalg.LinAlgError:
-        raise UnsupportedDesignError(f"{name}: the cost matrix is not positive definite; "
-                                     "check the weights Q, R, P_y, P_d of the design file"
-                                     ) from None
-
-
-def _qp_context(qp: problems.ParametricQP, key: str) -> dict:
-    """Sizes, affine maps and (for DAQP) dense matrices of one QP, as C initialisers."""
-    H = qp.P.toarray()
-    return {"key": key, "KEY": key.upper(), "title": QP_TITLES[key], "n": qp.n_var, "m": qp.n_con,
-            "nt": qp.n_theta, "H": _c_array(H), "H_chol": _c_array(_cholesky(H, qp.name)),
-            "A": _c_array(qp.A.toarray()),
-            **{k: _c_array(getattr(qp, k)) for k in ("q0", "l0", "u0")},
-            **{k: _csr(getattr(qp, k)) for k in ("Gq", "Gl", "Gu")}}
-
-
-def template_context(art: Artifact, qps: dict, opts: CodegenOptions) -> dict:
-    """The one context every template is rendered from."""
-    pn = qps["p_n"]
-    L, A, B, Bd = art.L, art.A, art.B, art.Bd
-    A_csc = pn.A.tocsc()
-    maps = {k: _c_array(pn.maps[k][0]) for k in ("x[1]", f"x[{art.N}]")}
-    sat = InputSaturation(art.U)
-    # The name reaches C comments, a C string, the Makefile and README: it must be an
-    # identifier (checked at load already; checked again here, where it is pasted).
-    check_name(art.name, "design name")
-    if not re.fullmatch(r"[0-9a-f]{64}", str(art.hash)):
-        raise DesignFileError(f"design {art.name}: hash: not a SHA-256 digest")
-    qp_list = [_qp_context(qps[name], key) for name, key in PREFIXES]
-    prefix = f"{art.name}_"
-    return {
-        "name": art.name, "hash": art.hash, "osqp_version": osqp.__version__,
-        "prefix": prefix, "PREFIX": prefix.upper(), "signals": art.signals,
-        "qp_info_fields": _struct_fields(QP_INFO_FIELDS, prefix),
-        "info_fields": _struct_fields(INFO_FIELDS, prefix), "init_codes": INIT_CODES,
-        "backend_header": BACKEND_HEADERS[opts.backend],
-        "max_n": max(q["n"] for q in qp_list), "max_m": max(q["m"] for q in qp_list),
-        "daqp_version": DAQP_VERSION, "backend": opts.backend, "target": "host",
-        "float_type": opts.float_type, "backoff": repr(float(opts.backoff)),
-        "primal_tol": "(c_float)1e-6" if opts.float_type == "float" else "1e-9",
-        "caps": [HOST_ITER_LIMIT] * len(PREFIXES),
-        "accept_tol": repr(float(opts.accept_tol)),
-        "nx": art.n, "nu": art.m, "nd": art.nd, "ny": art.p, "N": art.N,
-        "qps": qp_list,
-        "K": _c_array(art.K), "K_bar": _c_array(art.K_bar), "L": _c_array(L),
-        "obs_Az": _c_array(np.eye(art.nd) - L @ Bd),
-        "obs_Gx": _c_array(L - L @ A - L @ Bd @ L),
-        "obs_Gu": _c_array(-L @ B),
-        "pn_x0": pn.z_parts["x0"].start, "pn_u": pn.z_parts["u"].start,
-        "pn_map_x1": maps["x[1]"], "pn_map_xN": maps[f"x[{art.N}]"],
-        **_steady_offsets(pn, art.n),
-        "pn_Ap": "{" + ", ".join(map(str, A_csc.indptr)) + "}",
-        "pn_Ai": "{" + ", ".join(map(str, A_csc.indices)) + "}",
-        "pn_Ax": _c_array(A_csc.data), "pn_nnz": int(A_csc.nnz),
-        "pn_backoff": _c_array(problems.backoff_vector(pn, opts.backoff)),
-        "index_type": _index_type(max(max(q.n_var, q.n_con, q.n_theta, q.A.nnz, q.Gq.size,
-                                          q.Gl.size, q.Gu.size) for q in qps.values())),
-        **_input_set_context(sat),
-    }
-
-
-def _steady_offsets(pn: problems.ParametricQP, n: int) -> dict:
-    """Where x_s and u_s are in P_N's z: its steady part, read directly (not through a map)."""
-    start = pn.z_parts["steady"].start
-    for key, offset in (("x_s", start), ("u_s", start + n)):
-        E, E_t = pn.maps[key]
-        pick = np.eye(pn.n_var)[offset:offset + E.shape[0]]
-        if not (np.array_equal(E, pick) and not np.any(E_t)):
-            raise UnsupportedDesignError(f"{pn.name}: {key} is not a part of z")
-    return {"pn_xs": start, "pn_us": start + n}
-
-
-def _index_type(largest: int) -> str:
-    """The C type of the sparse maps' indices: 16 bits where they fit (half the flash)."""
-    return "uint16_t" if largest < 2 ** 16 else "int32_t"
-
-
-def _struct_fields(fields, prefix: str) -> list[dict]:
-    """A field list of binding.py as C declarations (``decl``) with their comments."""
-    out = []
-    for name, kind, count, doc in fields:
-        size = f"[{prefix.upper()}APC_{count}]" if count else ""
-        out.append({"decl": f"{C_TYPES[kind].format(prefix=prefix)} {name}{size};", "doc": doc})
-    return out
-
-
-def _input_set_context(sat: InputSaturation) -> dict:
-    """U for the saturation of the applied input: its box, or its rows (a general polytope)."""
-    if sat.is_box:
-        return {"u_box": True, "u_lo": _c_array(sat.box[0]), "u_hi": _c_array(sat.box[1])}
-    return {"u_box": False, "u_rows": int(sat.A.shape[0]), "u_A": _c_array(sat.A),
-            "u_b": _c_array(sat.b)}
-
-
-def render_templates(context: dict, out: Path, templates=TEMPLATES) -> list[Path]:
-    """Render ``templates`` ((template, output, backends) each) that the context's backend
-    uses into ``out``."""
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
-                             undefined=jinja2.StrictUndefined, trim_blocks=True,
-                             lstrip_blocks=True, keep_trailing_newline=True)
-    written = []
-    for template, output, backends in templates:
-        if context["backend"] not in backends:
-            continue
-        template = template.format(backend=context["backend"])
-        path = out / output
-        path.write_text(env.get_template(template).render(template=template, **context))
-        written.append(path)
-    return written
-
-
-#: How many controllers of one generated folder a process may run at once, per backend: OSQP's
-#: generated solvers are static (one per design), DAQP's live in each workspace.
-INSTANCES = {"osqp": 1, "daqp": None}
-
-
-def write_codegen_info(context: dict, out: Path, **extra) -> Path:
-    """codegen.json: what a program or the binding reads about this folder's C."""
-    info = {"design": context["name"], "hash": context["hash"], "prefix": context["prefix"],
-            "backend": context["backend"], "float_type": context["float_type"],
-            "target": context["target"], "instances_per_process": INSTANCES[context["backend"]],
-            **extra}
-    if "blocks" in context:   # DAQP: the QP blocks' sizes (apc bench counts a step's work)
-        info["ldp_blocks"] = [{"qp": PREFIXES[b["qp_index"]][0], "n": b["n"], "m": b["m"],
-                               "nt": b["nt"]} for b in context["blocks"]]
-    path = out / "codegen.json"
-    path.write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
-    return path
-
-
-def write_artifact(art: Artifact, out: Path) -> Path:
-    """The design.json the code came from (byte-identical to ``apc design``'s)."""
-    path = out / "design.json"
-    path.write_text(json.dumps(art.body, indent=1, sort_keys=True) + "\n")
-    return path

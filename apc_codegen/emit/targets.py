@@ -1,4 +1,5 @@
-"""Embedded targets: the generated controller for a Cortex-M MCU, freestanding and static.
+"""Where a generated controller runs: the host (:data:`HOST`) or a Cortex-M MCU
+(:data:`TARGETS`), freestanding and static.
 
 ``apc codegen DESIGN --target cortex-m4f`` (or ``cortex-m7``) emits a folder whose Makefile
 builds ``libapc.a`` with arm-none-eabi-gcc: no POSIX (time comes through the firmware's tick
@@ -14,79 +15,51 @@ instruction-counting timer, and the same sources for the host (the bit-identity 
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
 from apc_codegen.emit.binding import BuildError
-from apc_codegen.emit.codegen import (
-    CodegenOptions,
-    build_qps,
-    daqp_context,
-    render_templates,
-    template_context,
-    write_artifact,
-    write_codegen_info,
-)
-from apc_codegen.emit.sources import daqp_sources
 from apc_codegen.errors import ToolchainError, UsageError
-from apc_codegen.qp.blocks import qp_blocks
 
-__all__ = ["Target", "TARGETS", "generate_target", "build_target", "is_target_folder",
+__all__ = ["Target", "HOST", "TARGETS", "target_named", "build_target", "is_target_folder",
            "toolchain", "iteration_caps", "make"]
 
 #: DAQP's sources that a design with a positive definite Hessian and plain inequality rows
 #: reaches; templates/target/daqp_unused.c stands in for the rest.
 DAQP_CORE = ("api.c", "auxiliary.c", "daqp.c", "factorization.c", "utils.c")
 
-#: Files rendered for a target: (template, output, backends). Those under target/ are
-#: target-only.
-TARGET_TEMPLATES = (
-    ("apc_controller.h.j2", "apc_controller.h", ("daqp",)),
-    ("apc_workspace.h.j2", "apc_workspace.h", ("daqp",)),
-    ("apc.h.j2", "apc.h", ("daqp",)),
-    ("apc_controller.c.j2", "apc_controller.c", ("daqp",)),
-    ("apc_backend.h.j2", "apc_backend.h", ("daqp",)),
-    ("apc_data.h.j2", "apc_data.h", ("daqp",)),
-    ("apc_data.c.j2", "apc_data.c", ("daqp",)),
-    ("backend_daqp.c.j2", "apc_backend.c", ("daqp",)),
-    ("daqp_workspace.h.j2", "apc_daqp_workspace.h", ("daqp",)),
-    ("target/daqp_unused.c.j2", "daqp_unused.c", ("daqp",)),
-    ("target/startup.c.j2", "startup.c", ("daqp",)),
-    ("target/link.ld.j2", "link.ld", ("daqp",)),
-    ("target/harness.h.j2", "harness.h", ("daqp",)),
-    ("target/host_io.c.j2", "host_io.c", ("daqp",)),
-    ("target/harness_main.c.j2", "harness_main.c", ("daqp",)),
-    ("target/minimal_main.c.j2", "minimal_main.c", ("daqp",)),
-    ("target/Makefile.j2", "Makefile", ("daqp",)),
-    ("target/README.md.j2", "README.md", ("daqp",)),
-)
-
-
 
 @dataclass(frozen=True)
 class Target:
-    """One MCU class and the QEMU machine that stands in for it."""
+    """Where the generated controller runs: the host (this machine, with its C compiler and
+    an allocator) or one MCU class and the QEMU machine that stands in for it."""
 
     name: str
-    cpu_flags: str
-    float_type: str
-    qemu_machine: str
+    cpu_flags: str = ""
+    float_type: str = "double"
+    qemu_machine: str = ""
     #: The clock at which instructions are turned into time (CPI 1 assumed).
-    clock_mhz: float
-    flash_origin: str
-    flash_kb: int
-    ram_origin: str
-    ram_kb: int
-    timer: str               # "stm32" (TIM2) or "cmsdk" (MPS2 timer 0)
-    icount_shift: int
-    ticks_per_instruction: float
+    clock_mhz: float = 0.0
+    flash_origin: str = ""
+    flash_kb: int = 0
+    ram_origin: str = ""
+    ram_kb: int = 0
+    timer: str = ""          # "stm32" (TIM2) or "cmsdk" (MPS2 timer 0)
+    icount_shift: int = 0
+    ticks_per_instruction: float = 1.0
     #: Real-time budget of one step; the iteration caps are chosen from it.
     budget_us: float = 2000.0
     mcu: str = ""
+    #: ``host`` or ``mcu`` (freestanding, static, built with arm-none-eabi-gcc).
+    kind: str = "mcu"
+    #: DAQP's sources compiled in (all of them on the host).
+    daqp_sources: tuple[str, ...] = DAQP_CORE
 
+
+#: This machine: any backend, DAQP's iteration limit, its whole library.
+HOST = Target("host", kind="host", daqp_sources=())
 
 TARGETS = {
     "cortex-m4f": Target(
@@ -136,59 +109,13 @@ def iteration_caps(qps, blocks, target: Target) -> list[int]:
     return small + [max(1, int(left // (COST["margin"] * per_iter[2])))]
 
 
-def generate_target(art, out_dir, target: str, **override) -> list[Path]:
-    """Emit the controller of ``art`` for ``target`` into ``out_dir``; returns the files."""
-    tgt = TARGETS[target]
-    if override.get("float_type") is None:
-        override["float_type"] = tgt.float_type
-    if override["float_type"] == "float" and override.get("accept_tol") is None:
-        # Set and verified for float (apc bench's violations and fallbacks): the certified rows
-        # can be checked in single precision only to about 1e-5 (rounding of A z), so 1e-6
-        # rejected a third of DAQP's correct solutions; P_N's back-off stays 1e-4 (smaller
-        # back-offs made DAQP report the thin rows of D_s infeasible in float).
-        override["accept_tol"] = 1e-5
-    opts = CodegenOptions.from_artifact(art, **override)
-    if opts.backend != "daqp":
-        raise UsageError(f"--target {target}: only the daqp backend runs without a heap "
-                              f"(the design asks for {opts.backend!r}; pass --backend daqp)")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in ("osqp", "daqp", "obj", "host"):
-        shutil.rmtree(out / stale, ignore_errors=True)
-    for stale in ("bench_main.c", "libapc.so", "bench"):
-        (out / stale).unlink(missing_ok=True)
-    qps = build_qps(art, opts)
-    qp_list = [qps[k] for k in ("p_d", "p_r", "p_n")]
-    blocks = [qp_blocks(q) for q in qp_list]
-    context = {**template_context(art, qps, opts), "target": target,
-               "cpu_flags": tgt.cpu_flags, "qemu_machine": tgt.qemu_machine,
-               "clock_mhz": tgt.clock_mhz, "budget_us": tgt.budget_us,
-               "flash_origin": tgt.flash_origin, "flash_kb": tgt.flash_kb,
-               "ram_origin": tgt.ram_origin, "ram_kb": tgt.ram_kb, "timer": tgt.timer,
-               "icount_shift": tgt.icount_shift,
-               "ticks_per_instruction": tgt.ticks_per_instruction, "mcu": tgt.mcu,
-               "daqp_sources": DAQP_CORE, "caps": iteration_caps(qp_list, blocks, tgt)}
-    context.update(daqp_context(context, qps, opts, out))
-    written = [out / "daqp_render.c", *render_templates(context, out, TARGET_TEMPLATES)]
-    csrc = daqp_sources()
-    for sub, names in (("src", DAQP_CORE), ("include", None)):
-        files = ([csrc / sub / n for n in names] if names
-                 else sorted((csrc / sub).glob("*.h")))
-        for src in files:
-            dst = out / "daqp" / sub / src.name
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
-            written.append(dst)
-    written.append(write_artifact(art, out))
-    written.append(write_codegen_info(context, out))
-    (out / "target.json").write_text(json.dumps(
-        {"target": target, "float_type": opts.float_type, "clock_mhz": tgt.clock_mhz,
-         "budget_us": tgt.budget_us, "iteration_caps": context["caps"],
-         "blocks": {b["key"]: [b["n"], b["m"]] for b in context["blocks"]},
-         "qemu_machine": tgt.qemu_machine, "icount_shift": tgt.icount_shift,
-         "ticks_per_instruction": tgt.ticks_per_instruction}, indent=1) + "\n")
-    written.append(out / "target.json")
-    return sorted(written)
+def target_named(name: str) -> Target:
+    """``host`` or an MCU of :data:`TARGETS`, or a :class:`UsageError` naming them."""
+    if name == "host":
+        return HOST
+    if name not in TARGETS:
+        raise UsageError(f"--target {name!r}: expected one of {['host', *TARGETS]}")
+    return TARGETS[name]
 
 
 def is_target_folder(folder: Path) -> bool:

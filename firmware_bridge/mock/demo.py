@@ -22,6 +22,7 @@ import numpy as np
 
 from apc_codegen.errors import result_exit_code
 from firmware_bridge.bridge import Bridge, BridgeConfig
+from firmware_bridge.bridge_config import add_controller_folder
 from firmware_bridge.mock.physics import WIND_LEVELS
 from firmware_bridge.plots import write_flight_plots
 
@@ -90,7 +91,7 @@ def main(argv=None) -> int:
     """Command line of the demo; returns the exit status."""
     p = argparse.ArgumentParser(prog="python -m firmware_bridge.mock.demo",
                                 description=__doc__.splitlines()[0])
-    p.add_argument("--design", default="generated/drone", help="generated controller folder")
+    add_controller_folder(p)
     p.add_argument("--out", default="build/demo", help="output folder")
     p.add_argument("--wind", choices=sorted(WIND_LEVELS, key=WIND_LEVELS.get), default="middle")
     p.add_argument("--duration-scale", type=float, default=0.5, help="factor on hold durations")

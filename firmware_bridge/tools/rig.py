@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_bridge.bridge_config import add_controller_folder
 from firmware_bridge.tools.px4_sitl import MOCAP_RIG_PARAMS, STARTED_TEXT, Px4Sitl, load_params
 
 __all__ = ["Flight", "IDENTIFY", "VALIDATE", "fly", "identify", "validate", "write_page"]
@@ -147,7 +148,7 @@ def identify(design_file: Path, design: str, out: Path, flights=IDENTIFY,
     add_parsers(parser.add_subparsers())
     args = parser.parse_args(["identify", "--sets", *(str(out / f"{f.name}.steps.npz")
                                                       for f in flights),
-                              "--design", str(design_file), "--coverage", str(coverage),
+                              "--design-file", str(design_file), "--coverage", str(coverage),
                               "--out", str(out)])
     args.func(args)
     return out
@@ -336,7 +337,7 @@ def main(argv=None) -> int:
     for name in ("identify", "identify-gps", "validate"):
         q = sub.add_parser(name)
         q.add_argument("--out", default="build/rig")
-        q.add_argument("--design", default="generated/drone")
+        add_controller_folder(q)
         q.add_argument("--design-file", default="designs/drone.toml")
         q.add_argument("--sets", default="designs/drone.sets.toml")
         q.add_argument("--only", nargs="*", help="fly only these flights (by name)")
