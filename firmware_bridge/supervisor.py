@@ -298,6 +298,11 @@ class Supervisor:
         self._signals_taken = 0
         self._losses: list[float] = []   # times of the state losses within the window
 
+    def start_in(self, phase: Phase, now: float) -> None:
+        """Start over in ``phase`` at ``now`` (resuming MISSION, no result yet): how the
+        table's tests put a supervisor in each phase without flying there."""
+        self.phase, self.t0, self.resume, self.result = phase, now, Phase.MISSION, None
+
     def request_stop(self) -> None:
         """One operator request: the first lands, the second aborts (:meth:`take_signal`).
         Thread-safe: it only counts."""

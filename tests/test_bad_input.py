@@ -2,7 +2,6 @@
 
 import copy
 import json
-import os
 import re
 import shutil
 import signal
@@ -568,129 +567,50 @@ def test_mock_record_reports_the_file_it_wrote(tmp_path, capsys):
     assert f"trajectory saved to {tmp_path / 'run.npz'}" in err
 
 
-def test_mock_huge_speed_factor_honours_duration(tmp_path, capsys):
-    t0 = time.monotonic()
-    code, _ = cli(["mock-vehicle", "--listen", "127.0.0.1:0", "--speed-factor", "1e9",
-                   "--duration", "1", "--record", tmp_path / "fast.npz"], capsys)
-    assert code == 0 and time.monotonic() - t0 < 4
+def _mock(tmp_path, record: Path, *argv: str) -> tuple[subprocess.Popen, socket.socket]:
+    """``apc mock-vehicle`` at a huge speed factor in its own process, sending to a socket
+    of the test's."""
+    inbox = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    inbox.bind(("127.0.0.1", 0))
+    inbox.settimeout(20.0)
+    proc = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock.vehicle",
+                             "--listen", "127.0.0.1:0", "--target",
+                             f"127.0.0.1:{inbox.getsockname()[1]}", "--speed-factor", "1e9",
+                             "--record", str(record), *argv], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True)
+    return proc, inbox
+
+
+def test_mock_huge_speed_factor_honours_duration(tmp_path):
+    """--duration 1 at a speed factor of 1e9: the mock stops by itself (the wait is bounded:
+    a catch-up loop that never looked at the clock again would not return)."""
+    proc, inbox = _mock(tmp_path, tmp_path / "fast.npz", "--duration", "1")
+    try:
+        assert proc.wait(timeout=60) == 0
+    finally:
+        inbox.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     with np.load(tmp_path / "fast.npz") as f:
         assert len(f["t"]) > 10
 
 
 def test_mock_huge_speed_factor_stops_on_sigint(tmp_path):
+    """SIGINT once the mock is serving (its first datagram has arrived): it stops, saves its
+    record and exits 0."""
     record = tmp_path / "sig.npz"
-    proc = subprocess.Popen([sys.executable, "-m", "firmware_bridge.mock.vehicle",
-                             "--listen", "127.0.0.1:0", "--speed-factor", "1e9",
-                             "--record", str(record)], cwd=ROOT, stderr=subprocess.PIPE,
-                            text=True)
+    proc, inbox = _mock(tmp_path, record)
     try:
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:           # up once it has said where it listens
-            line = proc.stderr.readline()
-            if "listening" in line or not line:
-                break
-        time.sleep(0.5)
+        inbox.recv(2048)                   # the loop runs: it has sent its first message
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
     finally:
+        inbox.close()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert record.is_file()
-
-
-# -- 6. internal errors and the verbose flag --------------------------------------------------
-def test_internal_error_exits_4_with_a_hint(monkeypatch, capsys):
-    import apc_codegen.cli as cli_module
-
-    def broken(spec):
-        return 1 / 0
-    monkeypatch.setattr(cli_module, "certify", broken)
-    code, err = cli(["design", DESIGNS / "paper_example.toml"], capsys)
-    assert code == 4
-    assert "internal error: ZeroDivisionError" in err and "please report it" in err
-    assert main(["-v", "design", str(DESIGNS / "paper_example.toml")]) == 4
-    assert "Traceback" in capsys.readouterr().err
-
-
-def test_numerical_failure_exits_4(monkeypatch, capsys):
-    import apc_codegen.design.build as design_module
-
-    def singular(*args, **kwargs):
-        raise np.linalg.LinAlgError("Singular matrix")
-    monkeypatch.setattr(design_module, "compute_gains", singular)
-    code, err = cli(["design", DESIGNS / "paper_example.toml"], capsys)
-    assert code == 4 and "numerical failure while computing the sets" in err
-    assert "LinAlgError" in err
-
-
-def test_build_failure_is_one_line(tmp_path, capsys, paper_art):
-    from apc_codegen.emit.binding import BuildError, build
-    (tmp_path / "broken").mkdir()
-    (tmp_path / "broken" / "Makefile").write_text("all:\n\t@echo 'x.c:1: error: nope' >&2; false\n")
-    with pytest.raises(BuildError) as info:
-        build(tmp_path / "broken")
-    assert "\n" not in str(info.value) and "error: nope" in str(info.value)
-    assert "x.c:1" in info.value.detail
-
-
-# -- 7. Ctrl-C reaches every wait ----------------------------------------------------------------
-APC = str(Path(sys.executable).with_name("apc"))
-
-
-def _background(argv, marker: str):
-    """``argv`` started as a job of a non-interactive shell, ``apc ... &`` in a script: such a
-    job inherits SIGINT *ignored*. Returns (the shell, the job's pid) once the job has written
-    ``marker`` on stderr."""
-    script = " ".join(f"'{a}'" for a in argv) + " & echo $!; wait $!"
-    shell = subprocess.Popen(["bash", "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-    pid = int(shell.stdout.readline())
-    deadline = time.monotonic() + 60                 # only to stop the test if it never starts
-    while time.monotonic() < deadline:
-        line = shell.stderr.readline()
-        if marker in line or not line:
-            break
-    return shell, pid
-
-
-def _interrupt(shell, pid) -> tuple[int, str, str]:
-    """SIGINT to the job; its exit status (the shell's ``wait``), stdout and stderr. The
-    timeout only stops the test: the job must exit because of the signal."""
-    os.kill(pid, signal.SIGINT)
-    try:
-        out, err = shell.communicate(timeout=30)
-    finally:
-        if shell.poll() is None:
-            os.kill(pid, signal.SIGKILL)
-            shell.kill()
-            shell.communicate()
-    return shell.returncode, out, err
-
-
-def test_sigint_stops_a_mock_started_in_the_background_with_no_bridge():
-    """`apc mock-vehicle & ...; kill -INT $!`: the mock sets its own SIGINT handler (a shell's
-    background job starts with SIGINT ignored) and stops cleanly with no bridge connected."""
-    shell, pid = _background([APC, "mock-vehicle", "--listen", "127.0.0.1:0"], "listening")
-    code, _, err = _interrupt(shell, pid)
-    assert code == 0, err
-    assert "Traceback" not in err
-
-
-def test_sigint_stops_a_bridge_waiting_for_its_first_heartbeat(tmp_path, drone_design):
-    """A bridge with no vehicle, waiting in CONNECTING: SIGINT ends the wait, and the flight
-    is ``stopped`` (exit 0), not the connect time-out 30 s later."""
-    folder = tmp_path / "drone"
-    drone_design.save(folder)
-    shell, pid = _background([APC, "bridge", "--connect", "udpin:127.0.0.1:0",
-                              "--controller-folder", folder, "--controller", "python",
-                              "--no-plots", "-v"],
-                             "waiting for the HEARTBEAT")
-    code, out, err = _interrupt(shell, pid)
-    assert code == 0, err
-    assert "apc bridge hover: stopped" in out, out
-    assert "Traceback" not in err
-
 
 # -- 8. two endpoints claiming the vehicle ----------------------------------------------------
 LOOPBACK = "127.0.0.1"

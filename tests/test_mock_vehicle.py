@@ -326,6 +326,8 @@ def test_prearm_bit_becomes_healthy(fly):
 
 
 def _position_period_ms(client: Client, duration: float) -> float:
+    """The median period of LOCAL_POSITION_NED on the vehicle's own clock (its time_boot_ms
+    stamps, not the arrival times)."""
     stamps = [m.time_boot_ms for m in client.messages(duration)
               if m.get_type() == "LOCAL_POSITION_NED"]
     assert len(stamps) >= 3

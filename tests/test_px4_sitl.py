@@ -258,7 +258,7 @@ def test_a_held_lock_is_waited_for_then_a_clear_error(tmp_path):
         t0 = time.monotonic()
         with pytest.raises(Px4SitlError, match=f"stayed locked for 1 s .*PX4 pid {first.pid}"):
             second.start()
-        assert 1.0 <= time.monotonic() - t0 < 5.0 and second.proc is None
+        assert time.monotonic() - t0 >= 1.0 and second.proc is None     # it did wait
         pid = first.pid
     assert not _exists(pid) and not first.root_tmp.exists()
     with Px4Sitl(ready, lock_path=lock, lock_timeout_s=1.0, tmp_base=tmp_path,

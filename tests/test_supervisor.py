@@ -135,7 +135,7 @@ def _feed(b: Bridge, now: float, altitude: float, armed: bool = True) -> None:
 
 
 def _start(b: Bridge, phase: Phase, now: float) -> None:
-    b.sup.phase, b.sup.t0, b.sup.resume, b.sup.result = phase, now, Phase.MISSION, None
+    b.sup.start_in(phase, now)
     b.scratch = type(b.scratch)(entered_n=b.telemetry.received)
     b.engagement.handover = type(b.engagement.handover)(engaged=False, mission_t0=now)
     b.watch.believe(VehicleReport(armed=True, offboard=True))
