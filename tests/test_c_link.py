@@ -41,7 +41,9 @@ MAIN_C = r"""
 #include <stdlib.h>
 
 #include "paper_example/apc_controller.h"
+#include "paper_example/apc_hooks.h"   /* the float size, checked below */
 #include "drone/apc_controller.h"
+#include "drone/apc_hooks.h"
 
 typedef struct {
     int steps, nx, ny, nd;

@@ -34,6 +34,7 @@ ANY = ("host", "mcu")
 TEMPLATES = (
     ("apc_controller.h.j2", "apc_controller.h", BOTH, ANY),
     ("apc_workspace.h.j2", "apc_workspace.h", BOTH, ANY),
+    ("apc_hooks.h.j2", "apc_hooks.h", BOTH, ANY),
     ("apc.h.j2", "apc.h", BOTH, ANY),
     ("apc_controller.c.j2", "apc_controller.c", BOTH, ANY),
     ("apc_backend.h.j2", "apc_backend.h", BOTH, ANY),
