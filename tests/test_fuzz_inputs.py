@@ -17,6 +17,7 @@ runs the same ones every time; ``APC_HYPOTHESIS_PROFILE=apc-explore`` draws new 
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import math
@@ -420,7 +421,9 @@ def stub_commands(monkeypatch, stub_builds):
 def test_random_flag_values(command, data, capsys, stub_commands, paper_ts_artifact,
                             one_parser):
     parser = _subparsers()[command]
-    actions = [a for a in parser._actions if a.dest not in ("help", "verbose")]
+    # The documented flags (an old name kept as a hidden alias warns on stderr by design).
+    actions = [a for a in parser._actions if a.dest not in ("help", "verbose")
+               and a.help != argparse.SUPPRESS]
     with workdir() as root:
         (root / "afile").write_text("x")
         (root / "paper.toml").write_text(REFERENCE["paper_example"])   # never a repo path
