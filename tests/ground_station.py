@@ -23,7 +23,6 @@ class Station:
         self.times = collections.defaultdict(list)
         self.heartbeats: list[tuple[float, object]] = []
         self.modes: list[tuple[float, object]] = []       # HEARTBEAT and CURRENT_MODE of PX4
-        self.px4_clock: list[tuple[float, int]] = []      # (arrival, PX4's time_boot_ms)
         self.sources = collections.defaultdict(set)       # type -> {(system, component)}
         self.received: list = []                          # COMMAND_ACK and NAMED_VALUE_FLOAT
         self._stop, self._end = threading.Event(), time.monotonic() + limit_s
@@ -45,9 +44,6 @@ class Station:
                 self.heartbeats.append((now, msg))
             if kind in ("HEARTBEAT", "CURRENT_MODE") and msg.get_srcComponent() == 1:
                 self.modes.append((now, msg))
-            boot_ms = getattr(msg, "time_boot_ms", None)
-            if boot_ms is not None and msg.get_srcComponent() == 1:
-                self.px4_clock.append((now, int(boot_ms)))
 
     def rate(self, key: str, t0: float, t1: float) -> float:
         n = sum(t0 <= t <= t1 for t in self.times.get(key, []))
@@ -60,17 +56,6 @@ class Station:
             if t > after and (px4_main_mode(hb.custom_mode) == OFFBOARD_MAIN_MODE) == offboard:
                 return t
         return None
-
-    def px4_time(self, t: float, after: bool) -> float | None:
-        """PX4's own clock (s) around the arrival time ``t``: the stamp of the first message
-        that arrived after ``t`` (``after=True``; sent later on the same socket, so PX4's clock
-        had not passed it when what arrived at ``t`` was sent) or of the last one before it."""
-        clock = list(self.px4_clock)
-        if after:
-            stamps = [ms for arrival, ms in clock if arrival >= t]
-            return stamps[0] / 1e3 if stamps else None
-        stamps = [ms for arrival, ms in clock if arrival <= t]
-        return stamps[-1] / 1e3 if stamps else None
 
     def close(self):
         self._stop.set()

@@ -15,8 +15,8 @@ one line where the shared build is absent.
   bridge killed with SIGKILL), both on PX4 SIH's GPS setup.
 - The excitation flight of ``apc identify``: the roll loop PX4 flies is the identified one.
 
-Nothing here asserts a wall-clock time of the bridge's loop; the takeover's bound is on PX4's
-and the bridge's own reported events, the lost companion's on PX4's clock.
+Nothing here asserts a wall-clock time of the bridge's loop; the takeover's and the lost
+companion's bounds are on PX4's and the bridge's own reported events.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ GCS_PORT = 14550                       # PX4 SITL's GCS link sends there (from 1
 PX4_STEP_TIMES = (0.100, 0.222, 0.264, 0.418)
 IDENTIFIED = ROOT / "designs" / "px4_sih.identified.toml"
 COM_OF_LOSS_T = 1.0                    # PX4's offboard-loss timeout (default)
+PX4_CHECK_S = 1.0                      # a failsafe decision may wait for PX4's next check
 
 PX4_OK, PX4_REASON = available()
 pytestmark = pytest.mark.skipif(not PX4_OK, reason=PX4_REASON)
@@ -258,9 +259,10 @@ def test_the_pilots_takeover_is_recognised_yielded_to_and_the_bridge_exits_after
 
 def test_a_companion_killed_mid_flight_leaves_px4_to_its_offboard_loss_failsafe(generated,
                                                                                tmp_path):
-    """`apc bridge` killed with SIGKILL mid-mission: PX4 leaves OFFBOARD within its
-    COM_OF_LOSS_T (1 s) + 0.5 s, by its own failsafe (COM_OBL_RC_ACT), seen from a ground
-    station; it then lands and disarms."""
+    """`apc bridge` killed with SIGKILL mid-mission: PX4 leaves OFFBOARD by its own failsafe
+    (COM_OBL_RC_ACT) within its COM_OF_LOSS_T (1 s), plus one of its checks (1 s) when the
+    decision waits for the next, plus 0.5 s, seen from a ground station; it then lands and
+    disarms."""
     with Px4Sitl(ready_timeout_s=90.0, lock_timeout_s=900.0):
         station = Station(GCS_PORT)
         proc = subprocess.Popen([str(Path(sys.executable).with_name("apc")), "bridge",
@@ -302,15 +304,14 @@ def test_a_companion_killed_mid_flight_leaves_px4_to_its_offboard_loss_failsafe(
                 proc.wait(timeout=10)
             station.close()
     assert left is not None, "PX4 never left OFFBOARD"
-    # On PX4's clock (its COM_OF_LOSS_T counts there): from the last stamp before the kill to
-    # the first after the report of the change, an upper bound; the arrival times beside it.
-    on_px4 = station.px4_time(left, after=True) - station.px4_time(killed, after=False)
     reports = [(round(t - killed, 3), m.get_type(), px4_main_mode(m.custom_mode))
                for t, m in station.modes if killed - 0.5 < t < killed + 3.0]
-    print(f"\nlost companion: PX4 left OFFBOARD {on_px4:.2f} s after the kill on its clock "
-          f"({left - killed:.2f} s of arrivals), for main mode {px4_main_mode(after.custom_mode)};"
-          f" mode reports around it {reports}")
-    assert on_px4 <= COM_OF_LOSS_T + 0.5
+    print(f"\nlost companion: PX4 left OFFBOARD {left - killed:.2f} s after the kill, for main "
+          f"mode {px4_main_mode(after.custom_mode)}; mode reports around it {reports}")
+    # PX4 reports the loss at COM_OF_LOSS_T (a status report sent at once) and switches either
+    # then or at its next failsafe check, a second later (measured 1.02-1.06 s and 2.00-2.06 s
+    # over nine runs, with COM_OBL_RC_ACT 0 and 5 alike): the bound is PX4's, one check late.
+    assert left - killed <= COM_OF_LOSS_T + PX4_CHECK_S + 0.5
     assert disarmed
 
 
