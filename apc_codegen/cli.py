@@ -21,7 +21,7 @@ from pathlib import Path
 from apc_codegen.design.build import Design
 from apc_codegen.design.config import load_design_file
 from apc_codegen.errors import EXIT_CODES, ApcError, CertificationError, UsageError, describe
-from apc_codegen.pipeline import certify, load_any_design
+from apc_codegen.pipeline import artifact_of, certify
 from apc_codegen.validate import OneLineArgumentParser, check_flags, check_out_dir
 
 __all__ = ["main", "console_main", "ApcArgumentParser", "EXIT_CODES"]
@@ -93,7 +93,7 @@ def cmd_sim(args) -> int:
     from apc_codegen.sim.scenarios import check_scenario, scenario
     if args.out:
         check_out_dir(args.out)
-    art = load_any_design(args.design, before_build=lambda spec: check_scenario(args.scenario,
+    art = artifact_of(args.design, before_build=lambda spec: check_scenario(args.scenario,
                                                                                 spec))
     if not art.verified:
         if not args.force:
@@ -129,7 +129,7 @@ def cmd_codegen(args) -> int:
     def out_of(name: str) -> Path:
         return Path(args.out) if args.out else Path("generated") / name
 
-    art = load_any_design(args.design, before_build=lambda spec: check_out_dir(
+    art = artifact_of(args.design, before_build=lambda spec: check_out_dir(
         out_of(spec.name), "--out" if args.out else "the default --out generated/<name>"))
     if not art.verified and not args.force:
         raise CertificationError(f"design {art.name!r} does not certify; no code is generated "

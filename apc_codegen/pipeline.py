@@ -3,7 +3,7 @@
 ``design file -> Design (gains, sets, checks) -> P_N's kept rows`` is :func:`certify`; the
 rows are the one result of the QP stage that costs LPs (about 1 s on the drone), so they are
 recorded in ``design.json`` and no later stage (codegen, sim, bench, campaign, the bridge)
-computes them again. :func:`load_any_design` is what every command reads a design with.
+computes them again. :func:`artifact_of` is what every command reads a design with.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from apc_codegen.design.build import Design, build_design
 from apc_codegen.design.config import DesignSpec, load_design_file
 from apc_codegen.qp import problems
 
-__all__ = ["certify", "load_any_design"]
+__all__ = ["certify", "artifact_of"]
 
 
 def certify(spec: DesignSpec) -> Design:
@@ -29,7 +29,7 @@ def certify(spec: DesignSpec) -> Design:
     return replace(design, p_n_rows=tuple(int(i) for i in rows))
 
 
-def load_any_design(path: str | Path, before_build=None) -> Artifact:
+def artifact_of(path: str | Path, before_build=None) -> Artifact:
     """A design file (TOML, certified now) or a design artifact (design.json or its folder).
 
     ``before_build(spec)`` runs once the file is read and validated (``spec`` has the name and

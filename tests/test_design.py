@@ -7,7 +7,7 @@ import pytest
 
 from apc_codegen.cli import main
 from apc_codegen.design import sets as S
-from apc_codegen.design.artifact import load_design
+from apc_codegen.design.artifact import read_artifact_body
 from apc_codegen.design.build import build_design, find_channels
 from apc_codegen.design.gains import dare_gain, riccati_residual
 from tests.conftest import DESIGNS
@@ -130,13 +130,13 @@ def test_artifact_is_byte_identical_and_hash_checked(paper_spec, tmp_path):
     a = build_design(paper_spec).save(tmp_path / "a")
     b = build_design(paper_spec).save(tmp_path / "b")
     assert a.read_bytes() == b.read_bytes()
-    body = load_design(tmp_path / "a")
+    body = read_artifact_body(tmp_path / "a")
     assert body["verified"] and len(body["hash"]) == 64
     body["lambda"] = 0.5
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "design.json").write_text(json.dumps(body))
     with pytest.raises(Exception, match="hash mismatch"):
-        load_design(tmp_path / "c")
+        read_artifact_body(tmp_path / "c")
 
 
 @pytest.mark.parametrize("name", ["paper_example", "drone"])

@@ -25,8 +25,8 @@ from apc_codegen.design.polytope import Polytope
 from apc_codegen.design.reader import TableReader
 from apc_codegen.errors import DesignFileError, describe, short_repr
 
-__all__ = ["FORMAT", "Artifact", "DesignSets", "content_hash", "load_design", "load_artifact",
-           "artifact_from_dict"]
+__all__ = ["FORMAT", "Artifact", "DesignSets", "content_hash", "read_artifact_body",
+           "load_artifact", "artifact_from_dict"]
 
 FORMAT = "apc-design/1"
 
@@ -38,7 +38,7 @@ def content_hash(body: dict) -> str:
     return hashlib.sha256(canon.encode()).hexdigest()
 
 
-def load_design(path: str | Path) -> dict:
+def read_artifact_body(path: str | Path) -> dict:
     """Read a ``design.json`` (or the folder holding one), check its hash and its content.
 
     Every field later stages read is validated as a design file is (a crafted or damaged
@@ -246,7 +246,7 @@ def artifact_from_dict(body: dict) -> Artifact:
 
 def load_artifact(path: str | Path) -> Artifact:
     """Read ``design.json`` (hash and content checked) as an :class:`Artifact`."""
-    body = load_design(path)
+    body = read_artifact_body(path)
     try:
         return artifact_from_dict(body)
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:

@@ -36,7 +36,7 @@ import numpy as np
 
 from apc_codegen.design.artifact import Artifact
 from apc_codegen.errors import CertificationError
-from apc_codegen.pipeline import load_any_design
+from apc_codegen.pipeline import artifact_of
 from apc_codegen.plots import pyplot as plt
 from apc_codegen.qp import problems
 from apc_codegen.qp.controller import CONTROLLERS, make_controller
@@ -315,7 +315,7 @@ def _run_batch(job: _Job, start: int, stop: int) -> tuple[dict, float]:
 def _artifact(design) -> Artifact:
     if isinstance(design, Artifact):
         return design
-    return load_any_design(str(design))
+    return artifact_of(str(design))
 
 
 def _controller_files(art: Artifact, out: Path, backend: str) -> dict:

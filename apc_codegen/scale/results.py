@@ -28,7 +28,7 @@ import numpy as np
 from apc_codegen.bench.host import machine
 from apc_codegen.bench.markdown import machine_line
 from apc_codegen.design.artifact import Artifact
-from apc_codegen.pipeline import load_any_design
+from apc_codegen.pipeline import artifact_of
 from apc_codegen.scale.campaign import campaign
 from apc_codegen.scale.cluster import dask_client
 from apc_codegen.sim import scenario, simulate
@@ -193,7 +193,7 @@ def measure(plan: Plan = PLAN, work: str | Path = "build/controllers",
     for name in plan.designs():
         if name not in arts:
             _say(show_progress, f"certifying {DESIGN_FILES[name]}")
-            arts[name] = load_any_design(DESIGN_FILES[name])
+            arts[name] = artifact_of(DESIGN_FILES[name])
     kept = _reusable(previous, {n: arts[n].hash for n in plan.designs()})
     results = {"sims": [], "campaigns": []}
 
