@@ -112,7 +112,7 @@ class Bridge:
                  controller: Controller | None = None):
         self.config, self.on_step = config, on_step
         self.mission = mission or load_mission(config.mission, config.duration_scale)
-        self.controller = controller or make_controller(config.controller, config.design)
+        self.controller = controller or make_controller(config.controller, config.controller_folder)
         self.art = self.controller.art
         vehicle = self.art.extra.get("vehicle", {})
         self.hover_altitude = float(vehicle.get("hover_altitude", 0.0))

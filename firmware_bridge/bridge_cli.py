@@ -32,7 +32,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "values (NAMED_VALUE_FLOAT, DEBUG_FLOAT_ARRAY) to it")
     p.add_argument("--allow-remote", action="store_true",
                    help="accept a --connect host that is not loopback (a real vehicle)")
-    add_controller_folder(p, d.design)
+    add_controller_folder(p, d.controller_folder)
     p.add_argument("--mission", default=d.mission,
                    help="hover, wind-test, bungee-test or a mission file (TOML/JSON)")
     p.add_argument("--duration-scale", type=float, default=d.duration_scale,
@@ -78,7 +78,7 @@ def add_parsers(subparsers) -> argparse.ArgumentParser:
 
 def _config(args) -> BridgeConfig:
     return BridgeConfig(connect=args.connect, allow_remote=args.allow_remote,
-                        design=args.design, mission=args.mission,
+                        controller_folder=args.controller_folder, mission=args.mission,
                         duration_scale=args.duration_scale, controller=args.controller,
                         log=args.log, hover_thrust=args.hover_thrust,
                         thrust_model_factor=args.thrust_model_factor,

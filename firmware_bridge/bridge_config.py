@@ -38,7 +38,7 @@ class BridgeConfig:
         ``udpout:HOST:PORT``; loopback only unless ``allow_remote``.
     allow_remote : bool
         Accept a non-loopback ``connect`` host (a real vehicle or a remote SITL).
-    design : str
+    controller_folder : str
         Generated controller folder (``generated/drone``).
     mission : str
         ``hover``, ``wind-test``, ``bungee-test`` or a mission file.
@@ -118,7 +118,7 @@ disarm_timeout_s, autopilot_land_timeout_s, yield_timeout_s : float
 
     connect: str = "udpin:127.0.0.1:14540"
     allow_remote: bool = False
-    design: str = "generated/drone"
+    controller_folder: str = "generated/drone"
     mission: str = "hover"
     duration_scale: float = 1.0
     controller: str = "c"
@@ -227,7 +227,9 @@ class _OldFolderFlag(argparse.Action):
 def add_controller_folder(p: argparse.ArgumentParser, default: str = "generated/drone") -> None:
     """``--controller-folder FOLDER``: the generated C controller (``apc codegen``'s output)
     a command flies or replays; ``--design`` still means it, with a warning."""
-    p.add_argument("--controller-folder", dest="design", metavar="FOLDER", default=default,
+    p.add_argument("--controller-folder", dest="controller_folder", metavar="FOLDER",
+                   default=default,
                    help="the generated controller folder (apc codegen --out; default "
                         "%(default)s)")
-    p.add_argument("--design", dest="design", action=_OldFolderFlag, help=argparse.SUPPRESS)
+    p.add_argument("--design", dest="controller_folder", action=_OldFolderFlag,
+                   help=argparse.SUPPRESS)

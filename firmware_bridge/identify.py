@@ -149,7 +149,7 @@ def fly_excitation(connect: str, design: str, log: str, excitation: Excitation,
     from apc_codegen.design.artifact import load_artifact
     from firmware_bridge.bridge import Bridge, BridgeConfig
     from firmware_bridge.missions import Hold, Mission
-    config = BridgeConfig(connect=connect, design=design, controller="python", log=log,
+    config = BridgeConfig(connect=connect, controller_folder=design, controller="python", log=log,
                           hover_thrust=hover_thrust, lockstep=lockstep,
                           max_wall_s=excitation.duration + 120.0)
     art = load_artifact(design)
@@ -426,7 +426,7 @@ def cmd_identify(args) -> int:
     tlog = args.tlog
     if args.connect:
         tlog = str(out / "excitation.tlog")
-        summary = fly_excitation(args.connect, args.design, tlog, Excitation(),
+        summary = fly_excitation(args.connect, args.controller_folder, tlog, Excitation(),
                                  args.hover_thrust)
         if summary["result"] != "completed":
             raise IdentifyError(f"the excitation flight ended {summary['result']!r}")
@@ -467,7 +467,7 @@ def _cmd_sets(args) -> int:
     from apc_codegen.design.config import parse_design, read_text_file
     from firmware_bridge import disturbance_sets as ds
     # The old spelling (--design with the TOML) still names it, with the flag's warning.
-    design = Path(args.design_file or args.design)
+    design = Path(args.design_file or args.controller_folder)
     if design.suffix != ".toml":
         raise UsageError(f"--design-file {design}: --sets needs the design file (TOML) whose "
                          "model and D_1 rows the sets are identified for")

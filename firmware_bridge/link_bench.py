@@ -109,7 +109,8 @@ def fly_flooded(design: str, flood: str, out: Path, scale: float = 0.5) -> dict:
         if proc is not None and "t1" not in flooder and proc.poll() is not None:
             flooder["t1"] = time.monotonic()
     try:
-        bridge = Bridge(BridgeConfig(connect=f"udpin:127.0.0.1:{bridge_port}", design=design,
+        bridge = Bridge(BridgeConfig(connect=f"udpin:127.0.0.1:{bridge_port}",
+                                     controller_folder=design,
                                      mission="hover", duration_scale=scale, log=str(log),
                                      max_wall_s=120.0), on_step=on_step)
         summary = bridge.run()
@@ -144,7 +145,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="apc-link-bench-"))
     out.mkdir(parents=True, exist_ok=True)
-    report = [fly_flooded(args.design, f, out) for f in (args.flood or sorted(FLOODS))]
+    report = [fly_flooded(args.controller_folder, f, out) for f in (args.flood or sorted(FLOODS))]
     text = json.dumps(report, indent=1)
     (out / "link-bench.json").write_text(text + "\n")
     print(text)

@@ -489,7 +489,7 @@ def cmd_replay(args) -> int:
               file=sys.stderr)
         return 2
     try:
-        report = replay(args.log, args.design, args.controller, args.reference,
+        report = replay(args.log, args.controller_folder, args.controller, args.reference,
                         (args.target_system, args.target_component))
     except (ValueError, OSError, ApcError) as exc:
         print(f"apc replay: error: {exc}", file=sys.stderr)

@@ -801,7 +801,7 @@ def hover_log(drone_folder, tmp_path_factory) -> Path:
     from firmware_bridge.bridge import Bridge, BridgeConfig
     from firmware_bridge.mock.vehicle import MockConfig, MockVehicle
     log = tmp_path_factory.mktemp("hover") / "hover.tlog"
-    bridge = Bridge(BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(drone_folder),
+    bridge = Bridge(BridgeConfig(connect=f"udpin:{LOOPBACK}:0", controller_folder=str(drone_folder),
                                  controller="python", duration_scale=0.1, lockstep=True,
                                  log=str(log), max_wall_s=120.0))
     vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=bridge.address, lockstep=True))

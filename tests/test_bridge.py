@@ -148,7 +148,8 @@ def fly(generated, tmp_path, mission="hover", scale=0.2, wind="none", bungee=Fal
     """One flight of the bridge against the lockstep mock, in this process (``hook(ctx)``
     makes the bridge's ``on_step`` instead of ``actions``)."""
     log = tmp_path / f"{name}.tlog"
-    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), mission=mission,
+    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", controller_folder=str(generated),
+                       mission=mission,
                        duration_scale=scale, controller=controller, lockstep=True, log=str(log),
                        max_wall_s=150.0, **config)
     bridge = Bridge(cfg)
@@ -318,10 +319,10 @@ def test_cli_glue_parses_the_manual_commands(middle, generated, capsys):
                               "--controller-folder", "generated/drone", "--mission", "wind-test",
                               "--log", "build/flight.tlog"])
     assert args.func is bridge_cli.cmd_bridge and args.mission == "wind-test"
-    assert args.design == "generated/drone" and capsys.readouterr().err == ""
+    assert args.controller_folder == "generated/drone" and capsys.readouterr().err == ""
     # The flag's old name still works for a release, with one line on stderr that says so.
     old = parser.parse_args(["replay", "f.tlog", "--design", "generated/paper"])
-    assert old.design == "generated/paper"
+    assert old.controller_folder == "generated/paper"
     warned = capsys.readouterr().err
     assert warned.count("\n") == 1 and "--design is now --controller-folder" in warned
     args = parser.parse_args(["mock-vehicle", "--wind", "middle"])
@@ -847,7 +848,8 @@ def test_a_vehicle_lost_in_any_phase_exits_7(generated, tmp_path, phase):
 def test_no_vehicle_at_all_exits_7(generated, tmp_path):
     """Nobody answers: CONNECTING's time limit ends the flight with ``no-vehicle``, exit 7
     (the same code as a vehicle lost later; no longer 6)."""
-    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), lockstep=True,
+    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", controller_folder=str(generated),
+                       lockstep=True,
                        connect_timeout_s=0.5, max_wall_s=30.0)
     summary = Bridge(cfg).run()
     assert summary["result"] == "no-vehicle" and result_exit_code(summary["result"]) == 7

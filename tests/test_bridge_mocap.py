@@ -25,7 +25,8 @@ def generated(drone_daqp):
 
 def _fly(generated, tmp_path, **config):
     log = tmp_path / "rig.tlog"
-    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", design=str(generated), mission="hover",
+    cfg = BridgeConfig(connect=f"udpin:{LOOPBACK}:0", controller_folder=str(generated),
+                       mission="hover",
                        duration_scale=0.25, log=str(log), max_wall_s=90.0, **config)
     bridge = Bridge(cfg)
     vehicle = MockVehicle(MockConfig(listen=(LOOPBACK, 0), target=bridge.address))

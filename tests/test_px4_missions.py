@@ -120,7 +120,7 @@ def test_the_rig_flies_the_wind_test_over_serial_offset_free_on_the_truth(genera
         station = Station()
         try:
             cfg = BridgeConfig(connect=f"serial://{line.bridge_device}:921600",
-                               design=str(generated), mission="wind-test", log=str(log),
+                               controller_folder=str(generated), mission="wind-test", log=str(log),
                                mocap="sih:seed=11", gcs=f"udpout:127.0.0.1:{station.port}",
                                max_wall_s=300.0)
             bridge = Bridge(cfg)
@@ -176,7 +176,7 @@ def test_the_rig_hovers_and_ignores_heartbeats_forged_from_another_endpoint(gene
                                                                             tmp_path):
     spoofer = _Spoofer()
     with rig():
-        cfg = BridgeConfig(connect=OFFBOARD_PORT, design=str(generated), mission="hover",
+        cfg = BridgeConfig(connect=OFFBOARD_PORT, controller_folder=str(generated), mission="hover",
                            duration_scale=0.5, log=str(tmp_path / "hover.tlog"),
                            mocap="sih:seed=12", max_wall_s=200.0)
         s = Bridge(cfg, on_step=spoofer).run()
@@ -196,7 +196,7 @@ def test_a_57600_baud_radio_line_carries_the_hover_with_margin(generated, tmp_pa
     PX4's other streams off; both directions stay below 80 % of the line."""
     with Px4Sitl(ready_timeout_s=90.0, lock_timeout_s=900.0) as px4, PtyRelay(57600) as line:
         serve_serial(px4, line.px4_device, 57600, 5760)
-        cfg = BridgeConfig(connect=line.bridge_device, baud=57600, design=str(generated),
+        cfg = BridgeConfig(connect=line.bridge_device, baud=57600, controller_folder=str(generated),
                            mission="hover", duration_scale=0.5,
                            log=str(tmp_path / "radio.tlog"), max_wall_s=200.0)
         s = Bridge(cfg).run()
@@ -234,7 +234,7 @@ def test_the_pilots_takeover_is_recognised_yielded_to_and_the_bridge_exits_after
                                                  0, 0, 0, math.nan, math.nan, math.nan, 0)
                 events["land"] = time.monotonic()
 
-        cfg = BridgeConfig(connect=OFFBOARD_PORT, design=str(generated), mission="hover",
+        cfg = BridgeConfig(connect=OFFBOARD_PORT, controller_folder=str(generated), mission="hover",
                            log=str(tmp_path / "takeover.tlog"), max_wall_s=200.0)
         s = Bridge(cfg, on_step=switch).run()
         exited = time.monotonic()

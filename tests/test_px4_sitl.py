@@ -79,7 +79,7 @@ def px4(sitl_build, generated):
 def hover(generated, px4, tmp_path_factory):
     """The ``hover`` mission flown once through the bridge, in this process, against PX4."""
     log = tmp_path_factory.mktemp("px4-hover") / "hover.tlog"
-    cfg = BridgeConfig(connect=OFFBOARD_PORT, design=str(generated), mission="hover",
+    cfg = BridgeConfig(connect=OFFBOARD_PORT, controller_folder=str(generated), mission="hover",
                        duration_scale=SCALE, log=str(log), max_wall_s=120.0)
     bridge = Bridge(cfg)
     t0 = time.monotonic()

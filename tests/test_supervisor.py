@@ -111,7 +111,7 @@ class _Sink:
 def bridge(drone_design, tmp_path_factory):
     folder = tmp_path_factory.mktemp("supervisor") / "drone"
     drone_design.save(folder)
-    b = Bridge(BridgeConfig(connect="udpin:127.0.0.1:0", design=str(folder),
+    b = Bridge(BridgeConfig(connect="udpin:127.0.0.1:0", controller_folder=str(folder),
                             controller="python", mission="hover"))
     yield b
     b.port.close()

@@ -51,7 +51,8 @@ def run_demo(design: str = "generated/drone", out: str = "build/demo", wind: str
     """Fly the shortened wind test against the mock; returns (summary, figure paths)."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    config = BridgeConfig(connect="udpin:127.0.0.1:0", design=design, mission="wind-test",
+    config = BridgeConfig(connect="udpin:127.0.0.1:0", controller_folder=design,
+                          mission="wind-test",
                           duration_scale=duration_scale, lockstep=lockstep,
                           log=str(out_dir / "flight.tlog"), max_wall_s=600.0)
     bridge = Bridge(config)
@@ -98,14 +99,14 @@ def main(argv=None) -> int:
     p.add_argument("--lockstep", action="store_true", help="faster than real time")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(message)s")
-    if not (Path(args.design) / "libapc.so").exists():
-        print(f"demo: {args.design}/libapc.so not found: run `make codegen` first",
+    if not (Path(args.controller_folder) / "libapc.so").exists():
+        print(f"demo: {args.controller_folder}/libapc.so not found: run `make codegen` first",
               file=sys.stderr)
         return 2
     mode = "lockstep" if args.lockstep else "real time"
     print(f"demo: mocked vehicle ({args.wind} wind, {mode}) + bridge, wind test at "
           f"{args.duration_scale:g} x the paper's durations ...", flush=True)
-    summary, figures = run_demo(args.design, args.out, args.wind, args.duration_scale,
+    summary, figures = run_demo(args.controller_folder, args.out, args.wind, args.duration_scale,
                                 args.lockstep)
     _print(summary, figures, Path(args.out))
     return result_exit_code(summary["result"])

@@ -107,7 +107,8 @@ def fly(flight: Flight, design: str, out: Path) -> dict:
                 mode=flight.controller[4:], connect=OFFBOARD_PORT, mission=flight.mission,
                 duration_scale=flight.scale, mocap=mocap))
         else:
-            cfg = BridgeConfig(connect=OFFBOARD_PORT, design=design, mission=flight.mission,
+            cfg = BridgeConfig(connect=OFFBOARD_PORT, controller_folder=design,
+                               mission=flight.mission,
                                duration_scale=flight.scale, controller=flight.controller,
                                log=str(out / f"{flight.name}.tlog"), mocap=mocap,
                                truth=True, max_wall_s=120.0 * flight.scale + 150.0)
@@ -353,9 +354,9 @@ def main(argv=None) -> int:
     if a.only:
         chosen = tuple(f for f in chosen if f.name in a.only)
     if a.cmd.startswith("identify"):
-        identify(Path(a.design_file), a.design, Path(a.out), chosen)
+        identify(Path(a.design_file), a.controller_folder, Path(a.out), chosen)
     else:
-        print(validate(a.design, Path(a.sets), Path(a.out), chosen))
+        print(validate(a.controller_folder, Path(a.sets), Path(a.out), chosen))
     return 0
 
 
