@@ -289,7 +289,7 @@ def _precheck(args) -> None:
         from apc_codegen.design.artifact import load_artifact
         from apc_codegen.validate import check_out_file
         from firmware_bridge.missions import load_mission
-        load_artifact(args.design).require_ts("apc bridge")
+        load_artifact(args.controller_folder).require_ts("apc bridge")
         load_mission(args.mission, args.duration_scale)
         if args.log:
             check_out_file(args.log, "--log")
