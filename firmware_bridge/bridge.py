@@ -168,7 +168,7 @@ class Bridge:
         log.info("waiting for the HEARTBEAT of system %d/%d on %s (bound to %s:%d)",
                  *self.config.autopilot, self.config.connect, *self.address)
         # What exists before the flight (modules, the design, the controller) is moved out of
-        # the collector's reach: a full collection over it took 80-100 ms, three periods, in
+        # the collector's reach: a full collection over it took 55-100 ms, three periods, in
         # the middle of a flight. What the flight allocates is young and quick to collect.
         gc.collect()
         gc.freeze()
