@@ -37,6 +37,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -522,6 +523,10 @@ def cmd_mock_vehicle(args) -> int:
           f"{config.target[0]}:{config.target[1]} ({'lockstep' if config.lockstep else 'real time'}"
           f", wind {config.wind}, bungee {'on' if config.bungee else 'off'})", file=sys.stderr)
     try:
+        # As the bridge does: what exists before serving is out of the collector's walk, so
+        # a full collection cannot hold the vehicle's streams back mid-flight.
+        gc.collect()
+        gc.freeze()
         vehicle.serve_forever(stop, duration=args.duration)
     except KeyboardInterrupt:
         pass
