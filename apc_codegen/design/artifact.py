@@ -26,7 +26,7 @@ from apc_codegen.design.reader import TableReader
 from apc_codegen.errors import DesignFileError, describe, short_repr
 
 __all__ = ["FORMAT", "Artifact", "DesignSets", "content_hash", "read_artifact_body",
-           "load_artifact", "artifact_from_dict"]
+           "save_artifact_body", "load_artifact", "artifact_from_dict"]
 
 FORMAT = "apc-design/1"
 
@@ -36,6 +36,17 @@ def content_hash(body: dict) -> str:
     canon = json.dumps({k: v for k, v in body.items() if k != "hash"}, sort_keys=True,
                        separators=(",", ":"))
     return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def save_artifact_body(body: dict, out_dir: str | Path) -> Path:
+    """Write ``design.json`` of ``body`` into ``out_dir``: sorted keys, one space of indent,
+    so the same design gives the same bytes wherever it is written (``apc design``, a
+    generated controller folder)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "design.json"
+    path.write_text(json.dumps(body, indent=1, sort_keys=True) + "\n")
+    return path
 
 
 def read_artifact_body(path: str | Path) -> dict:

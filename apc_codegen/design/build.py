@@ -11,7 +11,6 @@ code generation, the bridge) read only that file.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
@@ -27,6 +26,7 @@ from apc_codegen.design.artifact import (
     DesignSets,
     artifact_from_dict,
     content_hash,
+    save_artifact_body,
 )
 from apc_codegen.design.config import DesignSpec
 from apc_codegen.design.gains import Gains, compute_gains
@@ -282,11 +282,7 @@ class Design:
 
     def save(self, out_dir: str | Path) -> Path:
         """Write ``design.json`` (byte-identical for the same design) into ``out_dir``."""
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        path = out / "design.json"
-        path.write_text(json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n")
-        return path
+        return save_artifact_body(self.to_dict(), out_dir)
 
 
 # ---------------------------------------------------------------------- the offline stage

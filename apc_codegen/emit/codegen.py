@@ -29,7 +29,7 @@ from pathlib import Path
 import osqp
 import scipy.sparse as sp
 
-from apc_codegen.design.artifact import Artifact
+from apc_codegen.design.artifact import Artifact, save_artifact_body
 from apc_codegen.design.config import check_name
 from apc_codegen.emit.context import PREFIXES, build_context, build_qps
 from apc_codegen.emit.options import (
@@ -42,7 +42,6 @@ from apc_codegen.emit.sources import daqp_sources
 from apc_codegen.emit.targets import Target, target_named
 from apc_codegen.emit.writer import (
     render_folder,
-    write_artifact,
     write_codegen_info,
     write_target_info,
 )
@@ -79,7 +78,7 @@ def generate(art: Artifact, out_dir: str | Path, target: str = "host",
     if opts.backend == "daqp":
         written.append(out / "daqp_render.c")
     written += render_folder(context, out)
-    written += [write_artifact(art.body, out), write_codegen_info(context, out)]
+    written += [save_artifact_body(art.body, out), write_codegen_info(context, out)]
     if tgt.kind == "mcu":
         written.append(write_target_info(context, out))
     return sorted(written)

@@ -104,11 +104,12 @@ def build_context(art: Artifact, qps: dict, opts: CodegenOptions, target: Target
                   out: Path) -> Context:
     """The one context of ``art`` for ``target`` (DAQP's setup runs in ``out``)."""
     values = {**_design_context(art, qps, opts), **_target_context(target)}
-    blocks = [qp_blocks(qps[name]) for name, _ in PREFIXES]
+    blocks = {name: qp_blocks(qps[name]) for name, _ in PREFIXES}   # each QP's, split once
     values["caps"] = ([HOST_ITER_LIMIT] * len(PREFIXES) if target.kind == "host" else
-                      iteration_caps([qps[name] for name, _ in PREFIXES], blocks, target))
+                      iteration_caps([qps[name] for name, _ in PREFIXES],
+                                     [blocks[name] for name, _ in PREFIXES], target))
     if opts.backend == "daqp":
-        values.update(_daqp_context(values, qps, opts, out))
+        values.update(_daqp_context(values, qps, blocks, opts, out))
     return Context(_freeze(values))
 
 
@@ -126,8 +127,9 @@ def _target_context(target: Target) -> dict:
     return values
 
 
-def _daqp_context(context: dict, qps: dict, opts: CodegenOptions, out: Path) -> dict:
-    """The DAQP backend's part of the context: every QP block (:func:`qp_blocks`) with the LDP
+def _daqp_context(context: dict, qps: dict, qp_blocks_of: dict, opts: CodegenOptions,
+                  out: Path) -> dict:
+    """The DAQP backend's part of the context: every QP block (``qp_blocks_of``, by QP) with the LDP
     DAQP's setup forms for it (``daqp_render.c``, run here) and its bounds composed as affine
     maps of θ (:func:`apc_codegen.emit.ldp.compose`), as C initialisers in the build's
     precision; ``block_first``: each QP's first block; ``max_nt``."""
@@ -139,7 +141,7 @@ def _daqp_context(context: dict, qps: dict, opts: CodegenOptions, out: Path) -> 
     for index, (name, key) in enumerate(PREFIXES):
         qp = qps[name]
         H, A = qp.P.toarray(), qp.A.toarray()
-        for i, blk in enumerate(qp_blocks(qp)):
+        for i, blk in enumerate(qp_blocks_of[name]):
             v, r = blk.vars, blk.rows
             parts.append((qp, blk, name))
             blocks.append({"key": f"{key}{i}", "KEY": f"{key}{i}".upper(), "qp": QP_TITLES[key],

@@ -5,9 +5,9 @@ Every file apc renders comes through :func:`render_file`: the controller folder
 (:func:`render_folder`, from :data:`TEMPLATES`), the helper program that runs DAQP's setup at
 code generation (``daqp_render.c``) and the peers' bench program (``bench_peers.c``). The
 context is a :class:`~apc_codegen.emit.context.Context` (a plain dict for the helpers); its
-digest goes into
-``codegen.json`` (:func:`write_codegen_info`), so two folders rendered from the same context
-are told apart from two that only share a design.
+digest goes into ``codegen.json`` (:func:`write_codegen_info`), so two folders rendered from
+the same context are told apart from two that only share a design. design.json is the
+artifact's own writer's (:func:`apc_codegen.design.artifact.save_artifact_body`).
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import jinja2
 
 from apc_codegen.emit.options import instances_per_process
 
-__all__ = ["TEMPLATES", "render_file", "render_folder", "template_dir", "write_artifact",
-           "write_codegen_info", "write_target_info"]
+__all__ = ["TEMPLATES", "render_file", "render_folder", "template_dir", "write_codegen_info",
+           "write_target_info"]
 
 BOTH = ("osqp", "daqp")
 HOST, MCU = ("host",), ("mcu",)
@@ -126,11 +126,4 @@ def write_target_info(context, out: Path) -> Path:
          "blocks": {b["key"]: [b["n"], b["m"]] for b in v["blocks"]},
          "qemu_machine": v["qemu_machine"], "icount_shift": v["icount_shift"],
          "ticks_per_instruction": v["ticks_per_instruction"]}, indent=1) + "\n")
-    return path
-
-
-def write_artifact(body: dict, out: Path) -> Path:
-    """The design.json the code came from (byte-identical to ``apc design``'s)."""
-    path = out / "design.json"
-    path.write_text(json.dumps(body, indent=1, sort_keys=True) + "\n")
     return path
