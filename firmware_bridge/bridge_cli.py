@@ -136,8 +136,9 @@ def cmd_bridge(args) -> int:
     if args.log and not args.no_plots:
         from firmware_bridge.plots import write_flight_plots
         summary["figures"] = [str(p) for p in write_flight_plots(args.log)]
-    print(json.dumps(summary, indent=1) if args.json else "", end="\n" if args.json else "")
-    if not args.json:
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
         _print_summary(summary)
     code = result_exit_code(summary["result"])
     if code:

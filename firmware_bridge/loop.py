@@ -171,8 +171,8 @@ class VehicleIO:
     # -- the step's state ---------------------------------------------------------------------
     def state(self, now: float, facts: StepFacts) -> VehicleState | None:
         """The state of this step, or None (``self.state_problem`` says why)."""
-        tel = self.telemetry
-        self._note_truth(facts)
+        tel, wall = self.telemetry, time.monotonic()      # a pose's clock
+        self._note_truth(now, wall, facts)
         source = self.pose if self.use_mocap else tel.position
         if source is None or tel.attitude is None:
             self.state_problem = "no-state"
@@ -181,11 +181,11 @@ class VehicleIO:
         # (PX4 SITL's clock runs about 2 % slower than the wall clock: no common time axis);
         # a pose carries its capture time on the monotonic clock.
         if self.use_mocap:
-            age = time.monotonic() - self.pose.t
+            age = facts.mocap_age
             st = self.state_map.build_mocap(self.pose, tel.attitude.msg, age)
             if self.tilt is not None:
                 self.tilt.update(tel.attitude.msg.roll, tel.attitude.msg.pitch, self.pose,
-                                 time.monotonic())
+                                 wall)
         else:
             age = now - tel.position.t
             st = self.state_map.build(tel.position.msg, tel.attitude.msg, age)
@@ -203,13 +203,14 @@ class VehicleIO:
         self.state_problem = None
         return st
 
-    def _note_truth(self, facts: StepFacts) -> None:
-        """The ground truth and the mocap pose of this step, as received (for the records)."""
+    def _note_truth(self, now: float, wall: float, facts: StepFacts) -> None:
+        """The ground truth and the mocap pose of this step, as received, and their ages at
+        the step (``now`` on the bridge's clock, ``wall`` on the poses')."""
         if self.truth is not None and self.truth.latest is not None:
             facts.truth = self.truth.latest
-            facts.truth_age = self.clock.now() - facts.truth.t
+            facts.truth_age = now - facts.truth.t
         if self.pose is not None:
-            facts.pose, facts.mocap_age = self.pose, time.monotonic() - self.pose.t
+            facts.pose, facts.mocap_age = self.pose, wall - self.pose.t
 
     # -- sending ------------------------------------------------------------------------------
     def send_setpoint(self, sp: Setpoint, st: VehicleState | None, now: float, u_box,

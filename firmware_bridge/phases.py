@@ -142,13 +142,11 @@ def _streaming(b, now: float, st) -> Setpoint:
         if status in _COMMAND_EVENTS:
             b.dispatch(_COMMAND_EVENTS[status], now, b.commander.last_error)
         s.intervals_done += status is Status.ACCEPTED
-    elif not _optional_streams(b, now):
-        pass
-    elif io.mocap is not None and not _mocap_ready(b, now):
-        pass
-    elif io.truth is not None and io.mocap is None and not _truth_origin(b, now):
-        pass
-    elif b.telemetry.prearm_ok and now - b.sup.t0 >= b.config.stream_before_offboard_s:
+    elif (_optional_streams(b, now)                  # each gate works until it is done
+          and (io.mocap is None or _mocap_ready(b, now))
+          and (io.truth is None or io.mocap is not None or _truth_origin(b, now))
+          and b.telemetry.prearm_ok
+          and now - b.sup.t0 >= b.config.stream_before_offboard_s):
         b.dispatch(Event.READY, now)
     return idle()
 
@@ -255,6 +253,12 @@ def _hold_here(b, st: VehicleState | None) -> Setpoint | None:
         b.scratch.hold_at = (st.p_ned[1], st.altitude)
         b.engagement.seed_guide()
     return b.engagement.hold_setpoint(b.scratch.hold_at, st)
+
+
+def _hold_or_level(b, st: VehicleState | None) -> Setpoint:
+    """The hold where the phase found the vehicle, or level without a state (a phase the
+    autopilot is taking over from: it flies either)."""
+    return b.engagement.level() if st is None else _hold_here(b, st)
 
 
 def _takeoff(b, now: float, st: VehicleState | None) -> Setpoint:
@@ -373,7 +377,7 @@ def _disarming(b, now: float, st) -> Setpoint:
 
 # -- failsafe phases ----------------------------------------------------------------------------
 
-def _autopilot_land(b, now: float, st) -> Setpoint | None:
+def _autopilot_land(b, now: float, st) -> Setpoint:
     """AUTO.LAND asked for until confirmed; meanwhile a closed-loop hold with a state, level
     without one (the autopilot takes over from either)."""
     s = b.scratch
@@ -385,16 +389,16 @@ def _autopilot_land(b, now: float, st) -> Setpoint | None:
             s.mode_asked = event is Event.CONFIRMED
             if event is Event.REFUSED:
                 b.commander.cancel()
-    return b.engagement.level() if st is None else _hold_here(b, st)
+    return _hold_or_level(b, st)
 
 
-def _reengage(b, now: float, st: VehicleState | None) -> Setpoint | None:
+def _reengage(b, now: float, st: VehicleState | None) -> Setpoint:
     event = _confirm(b, now, _CMD_MODE, _OFFBOARD, lambda: b.telemetry.offboard)
     if event is not None:
         sp = b.next_phase(event, now, st, b.commander.last_error or "")
         if sp is not SAME:
             return sp
-    return b.engagement.level() if st is None else _hold_here(b, st)  # the switch-over setpoint
+    return _hold_or_level(b, st)                      # the switch-over setpoint
 
 
 def _yielded(b, now: float, st) -> Setpoint | None:

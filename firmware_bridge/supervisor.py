@@ -281,7 +281,8 @@ class Supervisor:
     """The current phase, when it was entered, the phase to resume, the result and signals.
 
     Only its own methods change its state: :meth:`apply` (the table), :meth:`request_stop` and
-    :meth:`request_abort` (the operator, the wall-clock guard), :meth:`finish`.
+    :meth:`request_abort` (the operator, the wall-clock guard), :meth:`finish`, and
+    :meth:`start_in` (the table's tests).
 
     Parameters
     ----------
