@@ -9,11 +9,9 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import development as mavlink  # common + CURRENT_MODE
 
-from firmware_bridge.conventions import (
-    Mode,
-)
+from firmware_bridge.conventions import Mode
 
-__all__ = ['AutopilotModes']
+__all__ = ["AutopilotModes"]
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +43,7 @@ class AutopilotModes:
     def _update_modes(self) -> None:
         """Failsafes and automatic transitions, evaluated every autopilot period."""
         cfg = self.config
-        lost = self._sp_last is None or self.t - self._sp_last > cfg.offboard_loss_s + TIME_EPS
-        if self.mode is Mode.OFFBOARD and lost:
+        if self.mode is Mode.OFFBOARD and not self._offboard_signal_ok():
             self._set_mode(Mode.AUTO_LOITER, "offboard lost: hold", failsafe=True)
         elif (self.failsafe and self.mode is Mode.AUTO_LOITER and self.armed
               and self.t - self._failsafe_since >= cfg.failsafe_hold_s - TIME_EPS):

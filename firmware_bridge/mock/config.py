@@ -22,7 +22,7 @@ from firmware_bridge.mock.physics import (
     Wind,
 )
 
-__all__ = ['MockConfig', 'parse_address']
+__all__ = ["MockConfig", "parse_address"]
 
 
 # -- configuration ------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from firmware_bridge.conventions import (
 )
 from firmware_bridge.mavlink_io import parse_datagram
 
-__all__ = ['Receiving']
+__all__ = ["Receiving"]
 
 log = logging.getLogger(__name__)
 

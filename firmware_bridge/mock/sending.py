@@ -12,7 +12,7 @@ from firmware_bridge.conventions import (
     quaternion_from_euler,
 )
 
-__all__ = ['Sending']
+__all__ = ["Sending"]
 
 
 #: Home of the mock (HOME_POSITION): PX4 SIH's default location, where it boots.

@@ -5,11 +5,9 @@ from __future__ import annotations
 import socket
 from dataclasses import dataclass
 
-from firmware_bridge.conventions import (
-    bind_udp,
-)
+from firmware_bridge.conventions import bind_udp
 
-__all__ = ['UdpLink', 'Stream', 'interval']
+__all__ = ["UdpLink", "Stream", "interval"]
 
 
 # -- message streams ----------------------------------------------------------------------------

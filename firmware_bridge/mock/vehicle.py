@@ -215,9 +215,7 @@ class MockVehicle(AutopilotModes, Receiving, Sending):
         while handled < 256:
             try:
                 data, addr = self._link.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
+            except OSError:                               # none left (or the socket closed)
                 break
             with self._lock:
                 if not self.config.lockstep:
