@@ -1,5 +1,6 @@
 """Each class of bad input gets its exit code and a one-line message, never a traceback."""
 
+import contextlib
 import copy
 import json
 import re
@@ -567,9 +568,10 @@ def test_mock_record_reports_the_file_it_wrote(tmp_path, capsys):
     assert f"trajectory saved to {tmp_path / 'run.npz'}" in err
 
 
-def _mock(tmp_path, record: Path, *argv: str) -> tuple[subprocess.Popen, socket.socket]:
+@contextlib.contextmanager
+def _mock(record: Path, *argv: str):
     """``apc mock-vehicle`` at a huge speed factor in its own process, sending to a socket
-    of the test's."""
+    of the test's: (its process, that socket); killed at the end if it is still running."""
     inbox = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     inbox.bind(("127.0.0.1", 0))
     inbox.settimeout(20.0)
@@ -577,21 +579,21 @@ def _mock(tmp_path, record: Path, *argv: str) -> tuple[subprocess.Popen, socket.
                              "--listen", "127.0.0.1:0", "--target",
                              f"127.0.0.1:{inbox.getsockname()[1]}", "--speed-factor", "1e9",
                              "--record", str(record), *argv], cwd=ROOT,
-                            stderr=subprocess.PIPE, text=True)
-    return proc, inbox
-
-
-def test_mock_huge_speed_factor_honours_duration(tmp_path):
-    """--duration 1 at a speed factor of 1e9: the mock stops by itself (the wait is bounded:
-    a catch-up loop that never looked at the clock again would not return)."""
-    proc, inbox = _mock(tmp_path, tmp_path / "fast.npz", "--duration", "1")
+                            stderr=subprocess.DEVNULL)
     try:
-        assert proc.wait(timeout=60) == 0
+        yield proc, inbox
     finally:
         inbox.close()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_mock_huge_speed_factor_honours_duration(tmp_path):
+    """--duration 1 at a speed factor of 1e9: the mock stops by itself (the wait is bounded:
+    a catch-up loop that never looked at the clock again would not return)."""
+    with _mock(tmp_path / "fast.npz", "--duration", "1") as (proc, _):
+        assert proc.wait(timeout=60) == 0
     with np.load(tmp_path / "fast.npz") as f:
         assert len(f["t"]) > 10
 
@@ -600,16 +602,10 @@ def test_mock_huge_speed_factor_stops_on_sigint(tmp_path):
     """SIGINT once the mock is serving (its first datagram has arrived): it stops, saves its
     record and exits 0."""
     record = tmp_path / "sig.npz"
-    proc, inbox = _mock(tmp_path, record)
-    try:
+    with _mock(record) as (proc, inbox):
         inbox.recv(2048)                   # the loop runs: it has sent its first message
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
-    finally:
-        inbox.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert record.is_file()
 
 # -- 8. two endpoints claiming the vehicle ----------------------------------------------------
