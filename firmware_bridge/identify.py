@@ -354,6 +354,7 @@ def _read_identified(path: str | Path) -> dict:
 def plot_fit(f: Flight, loop: AttitudeLoop, facts: dict, out: Path) -> Path:
     """The measured roll and roll rate against the fitted loop, whole window and one doublet."""
     from apc_codegen.plots import pyplot as plt
+    from apc_codegen.plots import save_figure
     t_a, t_b = facts["window_s"]
     grid = np.arange(t_a, t_b, 1e-3)
     x0 = (float(np.interp(t_a, f.t_att, f.roll)), float(np.interp(t_a, f.t_att, f.roll_rate)))
@@ -380,9 +381,7 @@ def plot_fit(f: Flight, loop: AttitudeLoop, facts: dict, out: Path) -> Path:
                  f"RMS {1e3 * facts['rms_roll_rad']:.1f} mrad")
     fig.tight_layout()
     path = out / "identify.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # -- command line -------------------------------------------------------------------------------

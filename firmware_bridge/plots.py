@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots import save_figure
 from apc_codegen.plots.bench import flight_histogram
 from firmware_bridge.controllers import MODULES
 from firmware_bridge.records import companion_paths, flight_path, load_steps
 
 __all__ = ["write_flight_plots", "write_comparison"]
 
-DPI = 110
 _LETTERS = {"wind-test": "ABC", "bungee-test": "DEF"}
 
 
@@ -116,9 +116,7 @@ def _signals(a: dict, meta: dict, title: str, truth, path: Path, u_s_throttle) -
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_flight_plots(log: str | Path, truth: dict | None = None,
@@ -152,8 +150,7 @@ def write_flight_plots(log: str | Path, truth: dict | None = None,
     ax.set_title(title, fontsize=10)
     phase = stem.with_name(stem.name + "_phase.png")
     fig.tight_layout()
-    fig.savefig(phase, dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, phase)
     signals = _signals(a, meta, title, truth, stem.with_name(stem.name + "_signals.png"),
                        u_s_throttle)
     timing = _timing(a, meta, title, stem.with_name(stem.name + "_timing.png"))
@@ -184,6 +181,4 @@ def write_comparison(logs: dict[str, str | Path], out: str | Path) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

@@ -16,7 +16,7 @@ from apc_codegen.design.saturation import InputSaturation
 from apc_codegen.emit import generate
 from apc_codegen.emit.binding import GeneratedController, build, write_trajectory
 from apc_codegen.emit.options import CodegenOptions
-from apc_codegen.emit.writer import TEMPLATES, folder_files
+from apc_codegen.emit.writer import TEMPLATES, folder_files, output_name
 from apc_codegen.qp import problems
 from apc_codegen.qp.controller import ApcController, solve_with_qpsolvers
 from apc_codegen.sim.closed_loop import simulate
@@ -53,7 +53,7 @@ def generated(arts, tmp_path_factory):
 def test_every_template_is_rendered_with_a_do_not_edit_line(generated, arts):
     folder, art = generated("paper_example", "osqp"), arts["paper_example"]
     rendered = {output for _, output in folder_files("osqp", "host")}
-    for _, output, _, _ in TEMPLATES:
+    for output in {output_name(t) for templates in TEMPLATES.values() for t in templates}:
         if output not in rendered:
             assert not (folder / output).exists(), output
             continue

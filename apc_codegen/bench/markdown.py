@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from apc_codegen.plots.tables import markdown_table
 from apc_codegen.qp.controller import MODULE_LABELS
 
 __all__ = ["load_result", "render", "fmt_us", "fmt_count", "machine_line", "figure_name",
@@ -85,12 +86,6 @@ def _iterations(st: dict) -> str:
     return " / ".join(fmt_count(st[f"iters_{q}"]) for q in ("p50", "p99", "max"))
 
 
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in rows]
-    return out
-
-
 def machine_line(m: dict) -> str:
     """The ``machine`` entry of a bench.json as one line."""
     return (f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('system', '?')}, "
@@ -140,7 +135,7 @@ def _host(result: dict, figure: str | None) -> list[str]:
         st = mods[key]
         rows.append([label, fmt_us(st["p50_us"]), fmt_us(st["p99_us"]), fmt_us(st["max_us"]),
                      _iterations(st), fmt_count(st["unsolved"])])
-    out += _table(["module", "p50", "p99", "max", "iterations p50 / p99 / max",
+    out += markdown_table(["module", "p50", "p99", "max", "iterations p50 / p99 / max",
                    "unsolved (step: fallbacks)"], rows)
     ctrl = mods["controller"]
     if d["backend"] == "osqp" and "polished" in ctrl:
@@ -163,7 +158,7 @@ def _host(result: dict, figure: str | None) -> list[str]:
         rows = [[p["solver"], fmt_us(p["wall_p50_us"]), fmt_us(p.get("wall_p99_us")),
                  _fmt_g(p["max_violation"]), _fmt_g(p["objective_gap"], 1),
                  fmt_count(p["failures"])] for p in d["peers"]]
-        out += _table(["solver", "wall p50 (Python call)", "wall p99", "max violation",
+        out += markdown_table(["solver", "wall p50 (Python call)", "wall p99", "max violation",
                        "objective gap", "failures"], rows)
     if figure:
         out += ["", f"![{d['design']}, {d['backend']}: per-module time histogram]({figure})"]
@@ -189,7 +184,7 @@ def _c_peers(d: dict) -> list[str]:
             f"{len(rounds) or 1} rounds alternating with our harness (per step, µs; DAQP's "
             "C API with its own update of each QP, OSQP's generated code with the backend's "
             "settings but without apc's polish, CVXPYgen's solver of P_N; failures: steps "
-            "not solved; accuracy of P_N against OSQP at 1e-10):", ""] + _table(
+            "not solved; accuracy of P_N against OSQP at 1e-10):", ""] + markdown_table(
         ["solver", "QPs per step", "p50", "p99", "max", "failures", "max violation",
          "objective gap"], ours + rows)
 
@@ -200,7 +195,7 @@ def _against(d: dict) -> list[str]:
     ours = (_median([r["p50_us"] for r in rounds]), _median([r["p99_us"] for r in rounds]))
     return ["", f"Our step beside the generated code of `{a['folder']}` (the same design, "
             f"its harness on the same trajectory, timed in {len(a['rounds'])} rounds "
-            "alternating with ours; µs):", ""] + _table(
+            "alternating with ours; µs):", ""] + markdown_table(
         ["code", "step p50", "step p99"],
         [["this folder", fmt_us(ours[0]), fmt_us(ours[1])],
          [f"`{a['folder']}`", fmt_us(a["p50_us"]), fmt_us(a["p99_us"])],
@@ -225,7 +220,7 @@ def _target(result: dict, figure: str | None) -> list[str]:
         rows.append([label] + [fmt_count(st[f"instructions_{q}"]) for q in ("p50", "p99", "max")]
                     + [fmt_us(st["max_us"]), _iterations(st), fmt_count(st["unsolved"]),
                        fmt_count(st.get("capped"))])
-    out += _table(["module", "instructions p50", "p99", "max", "max µs",
+    out += markdown_table(["module", "instructions p50", "p99", "max", "max µs",
                    "iterations p50 / p99 / max", "unsolved (step: fallbacks)", "capped"], rows)
     ram, caps, worst = d["ram"], d["iteration_caps"], d["worst_step_instructions"]
     items = [
@@ -253,7 +248,7 @@ def _target(result: dict, figure: str | None) -> list[str]:
          f"{d['violations']:,} ({_fmt_g(d['max_constraint_violation'])})"),
     ]
     items += [(name, f"`{version}`") for name, version in d.get("toolchain", {}).items()]
-    out += [""] + _table(["", ""], [[k, v] for k, v in items])
+    out += [""] + markdown_table(["", ""], [[k, v] for k, v in items])
     if figure:
         out += ["", f"![{d['design']} on {d['target']}: instructions per module]({figure})"]
     return out
@@ -280,7 +275,7 @@ def _link(result: dict) -> list[str]:
                      fmt_count(f["overruns"]), rejected or "none",
                      f"{f['tlog_records']:,} / {f['tlog_bad_records']:,}",
                      f"{_yes(f['replay_reproduced'])} ({f['replay_compared_steps']:,} steps)"])
-    out += _table(["flood", "datagrams", "rate target / achieved [1/s]",
+    out += markdown_table(["flood", "datagrams", "rate target / achieved [1/s]",
                    "period during flood p50 / p99 / max", "period over the flight",
                    "result", "failsafes", "overruns", "rejected datagrams",
                    "tlog records / failing CRC", "apc replay reproduces"], rows)

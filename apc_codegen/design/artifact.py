@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from apc_codegen.design.config import (
-    Dimensions,
     Signals,
+    Weighting,
     check_name,
     parse_design,
     read_text_file,
@@ -195,27 +195,15 @@ def _check_p_n_rows(r: TableReader, qp) -> None:
 
 
 @dataclass(frozen=True, eq=False)
-class Artifact(Dimensions):
+class Artifact(Weighting):
     """What the QPs, the code generator and the bridge read: matrices and sets, no checks."""
 
     name: str
     hash: str
     verified: bool
-    A: np.ndarray
-    B: np.ndarray
-    Bd: np.ndarray
-    C: np.ndarray
     ts: float | None
-    Q: np.ndarray
-    R: np.ndarray
-    Py: np.ndarray
-    Pd: np.ndarray
-    K: np.ndarray
-    L: np.ndarray
     P: np.ndarray
     K_bar: np.ndarray
-    N: int
-    lam: float
     X: Polytope
     U: Polytope
     D1: Polytope

@@ -26,11 +26,15 @@ from apc_codegen.design.reader import (
 )
 from apc_codegen.errors import DesignFileError, NumericalError, describe, short_repr
 
-__all__ = ["Dimensions", "DesignSpec", "load_design_file", "parse_design", "NAME_PATTERN",
-           "check_name", "check_codegen_table", "check_vehicle_table", "MAX_ABS", "MAX_DIM",
-           "read_text_file"]
+__all__ = [
+    "Dimensions", "Weighting", "DesignSpec", "Signals", "load_design_file", "parse_design",
+    # the file reader's checks and limits, re-exported for the other readers of design files
+    "NAME_PATTERN", "MAX_ABS", "MAX_DIM", "check_name", "check_codegen_table",
+    "check_vehicle_table", "read_text_file",
+]
 
 
+@dataclass(frozen=True, eq=False)
 class Dimensions:
     """n, m, n_d, p read off the model matrices A, B, B_d, C of a design."""
 
@@ -79,18 +83,10 @@ _SIGNAL_PREFIX = {"states": "x", "inputs": "u", "outputs": "y", "disturbances": 
 
 
 @dataclass(frozen=True, eq=False)
-class DesignSpec(Dimensions):
-    """Everything a design file states: model (1), sets, weights (13), gains, horizon."""
+class Weighting(Dimensions):
+    """The weights (13), the gains K and L, the horizon N and λ: what a design file states
+    and its artifact carries beside the model."""
 
-    name: str
-    A: np.ndarray
-    B: np.ndarray
-    Bd: np.ndarray
-    C: np.ndarray
-    X: Polytope
-    U: Polytope
-    D1: Polytope
-    D2: Polytope
     Q: np.ndarray
     R: np.ndarray
     Py: np.ndarray
@@ -99,6 +95,17 @@ class DesignSpec(Dimensions):
     L: np.ndarray
     N: int
     lam: float
+
+
+@dataclass(frozen=True, eq=False)
+class DesignSpec(Weighting):
+    """Everything a design file states: model (1), sets, weights (13), gains, horizon."""
+
+    name: str
+    X: Polytope
+    U: Polytope
+    D1: Polytope
+    D2: Polytope
     #: ``None`` means "compute from the DARE of (A, B, Q, R)".
     P: np.ndarray | None = None
     K_bar: np.ndarray | None = None

@@ -21,42 +21,33 @@ import jinja2
 
 from apc_codegen.emit.options import instances_per_process
 
-__all__ = ["TEMPLATES", "render_file", "render_folder", "template_dir", "write_codegen_info",
-           "write_target_info"]
+__all__ = ["TEMPLATES", "folder_files", "output_name", "render_file", "render_folder",
+           "template_dir", "write_codegen_info", "write_target_info"]
 
-BOTH = ("osqp", "daqp")
-HOST, MCU = ("host",), ("mcu",)
-ANY = ("host", "mcu")
-#: Every file of a controller folder rendered from a template:
-#: (template, output, the backends that use it, the kinds of target that use it);
-#: ``{backend}`` is the solver's. An MCU folder also builds for the host (the bit-identity
-#: check), from its own Makefile.
-TEMPLATES = (
-    ("apc_controller.h.j2", "apc_controller.h", BOTH, ANY),
-    ("apc_workspace.h.j2", "apc_workspace.h", BOTH, ANY),
-    ("apc_hooks.h.j2", "apc_hooks.h", BOTH, ANY),
-    ("apc.h.j2", "apc.h", BOTH, ANY),
-    ("apc_controller.c.j2", "apc_controller.c", BOTH, ANY),
-    ("apc_backend.h.j2", "apc_backend.h", BOTH, ANY),
-    ("apc_data.h.j2", "apc_data.h", BOTH, ANY),
-    ("apc_data.c.j2", "apc_data.c", BOTH, ANY),
-    ("backend_{backend}.c.j2", "apc_backend.c", BOTH, ANY),
-    ("daqp_workspace.h.j2", "apc_daqp_workspace.h", ("daqp",), ANY),
-    ("apc_polish.h.j2", "apc_polish.h", ("osqp",), HOST),
-    ("apc_polish.c.j2", "apc_polish.c", ("osqp",), HOST),
-    ("bench_main.c.j2", "bench_main.c", BOTH, HOST),
-    ("Makefile.j2", "Makefile", BOTH, HOST),
-    ("README.md.j2", "README.md", BOTH, HOST),
-    ("target/daqp_unused.c.j2", "daqp_unused.c", ("daqp",), MCU),
-    ("target/startup.c.j2", "startup.c", ("daqp",), MCU),
-    ("target/link.ld.j2", "link.ld", ("daqp",), MCU),
-    ("target/harness.h.j2", "harness.h", ("daqp",), MCU),
-    ("target/host_io.c.j2", "host_io.c", ("daqp",), MCU),
-    ("target/harness_main.c.j2", "harness_main.c", ("daqp",), MCU),
-    ("target/minimal_main.c.j2", "minimal_main.c", ("daqp",), MCU),
-    ("target/Makefile.j2", "Makefile", ("daqp",), MCU),
-    ("target/README.md.j2", "README.md", ("daqp",), MCU),
-)
+BOTH, DAQP, OSQP = ("osqp", "daqp"), ("daqp",), ("osqp",)
+HOST, MCU, ANY = ("host",), ("mcu",), ("host", "mcu")
+#: Every template of a controller folder, by who uses it: (the backends, the kinds of target)
+#: -> templates; ``{backend}`` is the solver's. An MCU folder also builds for the host (the
+#: bit-identity check), from its own Makefile.
+TEMPLATES = {
+    (BOTH, ANY): ("apc_controller.h.j2", "apc_workspace.h.j2", "apc_hooks.h.j2", "apc.h.j2",
+                  "apc_controller.c.j2", "apc_backend.h.j2", "apc_data.h.j2", "apc_data.c.j2",
+                  "backend_{backend}.c.j2"),
+    (DAQP, ANY): ("daqp_workspace.h.j2",),
+    (OSQP, HOST): ("apc_polish.h.j2", "apc_polish.c.j2"),
+    (BOTH, HOST): ("bench_main.c.j2", "Makefile.j2", "README.md.j2"),
+    (DAQP, MCU): tuple(f"target/{name}.j2" for name in (
+        "daqp_unused.c", "startup.c", "link.ld", "harness.h", "host_io.c", "harness_main.c",
+        "minimal_main.c", "Makefile", "README.md")),
+}
+#: A file is named as its template without ``target/`` and ``.j2``, but for these.
+OUTPUT_NAMES = {"backend_{backend}.c.j2": "apc_backend.c",
+                "daqp_workspace.h.j2": "apc_daqp_workspace.h"}
+
+
+def output_name(template: str) -> str:
+    """The name in the controller folder of the file rendered from ``template``."""
+    return OUTPUT_NAMES.get(template, template.removeprefix("target/").removesuffix(".j2"))
 
 
 def template_dir() -> Path:
@@ -86,11 +77,11 @@ def render_file(template: str, path: Path, context) -> Path:
 
 
 def folder_files(backend: str, kind: str) -> list[tuple[str, str]]:
-    """(template, output) of every :data:`TEMPLATES` row for ``backend`` on a ``kind``
+    """(template, output) of every :data:`TEMPLATES` entry for ``backend`` on a ``kind``
     target."""
-    return [(template.format(backend=backend), output)
-            for template, output, backends, kinds in TEMPLATES
-            if backend in backends and kind in kinds]
+    return [(template.format(backend=backend), output_name(template))
+            for (backends, kinds), templates in TEMPLATES.items()
+            if backend in backends and kind in kinds for template in templates]
 
 
 def render_folder(context, out: Path) -> list[Path]:

@@ -10,4 +10,14 @@ matplotlib.use("Agg")
 
 from matplotlib import pyplot  # noqa: E402  (after the backend is chosen)
 
-__all__ = ["pyplot"]
+__all__ = ["DPI", "pyplot", "save_figure"]
+
+#: The resolution of every figure apc writes.
+DPI = 110
+
+
+def save_figure(fig, path):
+    """Write ``fig`` to ``path`` at :data:`DPI` and close it; returns ``path``."""
+    fig.savefig(path, dpi=DPI)
+    pyplot.close(fig)
+    return path

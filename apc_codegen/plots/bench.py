@@ -8,6 +8,7 @@ import numpy as np
 
 from apc_codegen.emit.targets import Target
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots import save_figure
 from apc_codegen.qp.controller import MODULE_LABELS, MODULES
 
 __all__ = ["write_histograms", "target_histogram", "flight_histogram"]
@@ -36,9 +37,7 @@ def _time_title(module: str, p50: float, p99: float, top: float) -> str:
 def _save(fig, title: str, path: Path) -> Path:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_histograms(rows: list[dict], result: dict, out: Path, columns: dict,

@@ -17,10 +17,11 @@ from matplotlib.patches import Polygon
 from apc_codegen.design.build import Channel, Design, restrict
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots import save_figure
+from apc_codegen.plots.tables import markdown_table
 
 __all__ = ["write_report"]
 
-DPI = 110
 #: Names of the drone's states and inputs (design files with a ``[vehicle]`` table).
 #: Legend label, colour and edge line style of each drawn set.
 STYLE = {
@@ -152,8 +153,7 @@ def _channel_title(design: Design, i: int, names: list[str], index: tuple) -> st
 
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _tube_figure(design: Design, path: Path, keys: tuple, space: str, title: str) -> None:
@@ -253,25 +253,23 @@ def _margins_table(d: Design) -> list[str]:
     timed = d.spec.ts is not None
     f_unit, t_unit, t_scale = ("Hz", "ms", 1e3) if timed else ("cycles/step", "steps", 1.0)
     db = lambda v: f"{v:.1f} dB" if np.isfinite(v) else "none"  # noqa: E731
-    late = lambda m: (f"{m.late_peak_sensitivity:.2f} | {m.late_peak_hz:.3g}"  # noqa: E731
-                      if m.late_stable else "unstable | —")
+    late = lambda m: ([f"{m.late_peak_sensitivity:.2f}", f"{m.late_peak_hz:.3g}"]  # noqa: E731
+                      if m.late_stable else ["unstable", "—"])
     lines = ["## Margins of the hold loop", "",
              "Where no constraint is active APC is linear (u = u_s + K (x - x_s), d̂ from the "
              "observer); its loop broken at each plant input, with the predicted states run on "
              "the commands; and M_s once more with the measured states one step late (an "
-             "autopilot's extra lag). Informative: the certificate does not rest on it.", "",
-             f"| Input | Phase margin | at [{f_unit}] | Delay margin [{t_unit}] | Gain margin "
-             f"| Gain reduction margin | Peak sensitivity M_s | at [{f_unit}] "
-             f"| M_s, state one step late | at [{f_unit}] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "autopilot's extra lag). Informative: the certificate does not rest on it.", ""]
     if not d.hold_loop:
-        return lines[:2] + ["None: Assumption 17 fails, so the steady state is not unique."]
-    for m in d.hold_loop:
-        lines.append(f"| {m.input} | {m.phase_margin_deg:.1f}° | {m.crossover_hz:.3g} | "
-                     f"{t_scale * m.delay_margin_s:.3g} | {db(m.gain_margin_db)} | "
-                     f"{db(m.gain_reduction_margin_db)} | {m.peak_sensitivity:.2f} | "
-                     f"{m.peak_hz:.3g} | {late(m)} |")
-    return lines
+        return lines + ["None: Assumption 17 fails, so the steady state is not unique."]
+    header = ["Input", "Phase margin", f"at [{f_unit}]", f"Delay margin [{t_unit}]",
+              "Gain margin", "Gain reduction margin", "Peak sensitivity M_s", f"at [{f_unit}]",
+              "M_s, state one step late", f"at [{f_unit}]"]
+    return lines + markdown_table(header, [
+        [m.input, f"{m.phase_margin_deg:.1f}°", f"{m.crossover_hz:.3g}",
+         f"{t_scale * m.delay_margin_s:.3g}", db(m.gain_margin_db),
+         db(m.gain_reduction_margin_db), f"{m.peak_sensitivity:.2f}", f"{m.peak_hz:.3g}",
+         *late(m)] for m in d.hold_loop])
 
 
 def _identification(d: Design) -> list[str]:

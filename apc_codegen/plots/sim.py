@@ -18,11 +18,11 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.design.sets import deoa_set
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots import save_figure
 from apc_codegen.sim.closed_loop import SimResult
 
 __all__ = ["write_sim_plots"]
 
-DPI = 110
 #: Sampling interval of the DEOA outlines (Fig. 6 draws one every 10 samples).
 DEOA_EVERY = 10
 #: The output axis's unit of a vehicle design (a ``[vehicle]`` table: positions in m).
@@ -88,7 +88,7 @@ def _trajectories(art: Artifact, t: dict, title: str, path: Path) -> Path:
         ax.grid(True, alpha=0.3)
         ax.legend(ncol=2, **LEGEND)
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _draw_bounds(ax, bounds: np.ndarray, colour: str, label: str, line: str) -> None:
@@ -162,7 +162,7 @@ def _deoa(art: Artifact, t: dict, title: str, path: Path) -> Path:
     ax.set_title(f"{title}: DEOA set $\\mathbb{{Y}}_s(d_f(k))$ every {DEOA_EVERY} samples{note}")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _deoa_outlines(ax, art: Artifact, t: dict, cmap, norm) -> list[int]:
@@ -184,9 +184,3 @@ def _deoa_outlines(ax, art: Artifact, t: dict, cmap, norm) -> list[int]:
         label = None
     return empty
 
-
-def _save(fig, path: Path) -> Path:
-    """Write ``fig`` to ``path`` and close it."""
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path

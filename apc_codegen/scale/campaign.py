@@ -38,6 +38,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.errors import CertificationError
 from apc_codegen.pipeline import artifact_of
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots import save_figure
 from apc_codegen.qp import problems
 from apc_codegen.qp.controller import CONTROLLERS, make_controller
 from apc_codegen.scale.cluster import (
@@ -473,9 +474,7 @@ def _plot(rec: dict, summary: dict, path: Path) -> Path:
                  f": {summary['runs']} runs × {summary['steps']} steps, "
                  f"{summary['violations']} violations, {summary['infeasible_steps']} infeasible "
                  f"steps, {summary['fallback_steps']} fallback steps")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------- command line

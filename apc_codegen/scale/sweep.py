@@ -34,6 +34,7 @@ from apc_codegen.design.config import load_design_file, parse_design
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.errors import ApcError, UsageError
 from apc_codegen.plots import pyplot as plt
+from apc_codegen.plots import save_figure, tables
 from apc_codegen.scale.cluster import add_cluster_arguments, dask_client, progress, worker_count
 
 __all__ = ["PARAMETERS", "parse_param", "grid", "operability", "evaluate_point", "sweep",
@@ -302,14 +303,15 @@ def markdown_table(rows: list[dict], names: list[str], order: list[int]) -> str:
     """The sweep as a Markdown table, best points first."""
     head = ["rank", "point", *names, "certified", "S_K", "Θ", "A7 scale", "operability",
             "note"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    body = []
     for rank, i in enumerate(order, 1):
         r = rows[i]
         note = r["message"][:90].replace("|", "/") + ("…" if len(r["message"]) > 90 else "")
-        cells = [rank, i, *(r[n] for n in names), "yes" if r["certified"] else "**no**",
-                 r["S_K_facets"], r["Theta_facets"], r["assumption7_scale"],
-                 r["operability"], note]
-        lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")
+        body.append([_cell(c) for c in [
+            rank, i, *(r[n] for n in names), "yes" if r["certified"] else "**no**",
+            r["S_K_facets"], r["Theta_facets"], r["assumption7_scale"], r["operability"],
+            note]])
+    lines = tables.markdown_table(head, body)
     return "\n".join(lines) + "\n"
 
 
@@ -341,9 +343,7 @@ def _plot(rows: list[dict], names: list[str], order: list[int], path: Path) -> P
     ax_best.set_title(f"best {len(best)} certified points")
     for ax in (ax_all, ax_best):
         ax.grid(True, alpha=0.3)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------- command line

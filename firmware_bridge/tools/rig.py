@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from apc_codegen.plots.tables import markdown_table
 from firmware_bridge.bridge_config import add_controller_folder
 from firmware_bridge.tools.px4_sitl import MOCAP_RIG_PARAMS, STARTED_TEXT, Px4Sitl, load_params
 
@@ -208,28 +209,30 @@ def _fig(h: dict, where: str, key: str) -> float | None:
 
 
 def _flight_rows(flights: list) -> list[str]:
-    lines = ["| flight | result | hold: \\|mean of y − r\\| over the last 10 s, truth [cm] | "
-             "hold: rms over the second half, truth [cm] | the same on the estimate "
-             "(mean / rms) | steps outside D_1 | outside the identified part | fallbacks | "
-             "failsafes | saturated | loop p99 [ms] |", "|" + "---|" * 11]
-    for r in flights:
-        holds = r["holds"]
-        truth_mean = " / ".join(_cm(_fig(h, "truth", "offset_last_10s_m")) for h in holds)
-        truth_rms = " / ".join(_cm(_fig(h, "truth", "rms_second_half_m")) for h in holds)
-        est = " / ".join(f"{_cm(_fig(h, 'estimate', 'offset_last_10s_m'))}, "
-                         f"{_cm(_fig(h, 'estimate', 'rms_second_half_m'))}" for h in holds)
-        cov = r.get("coverage") or {}
-        n = cov.get("steps") or r.get("steps_checked")
-        outside = (f"{cov['outside_d1']} of {n} ({100 * cov['outside_d1'] / n:.2f} %)"
-                   if cov else (f"{r['outside_d1']} of {n}" if "outside_d1" in r else "—"))
-        ident = (f"{cov['outside_identified']} ({100 * cov['outside_identified'] / n:.2f} %)"
-                 if cov else "—")
-        p99 = r.get("period_p99_ms")
-        lines.append(f"| {r['name']} | {r['result']} | {truth_mean} | {truth_rms} | {est} | "
-                     f"{outside} | {ident} | {r.get('fallback_steps', '—')} | "
-                     f"{r.get('failsafes', '—')} | {r.get('saturated_steps', '—')} | "
-                     f"{'—' if p99 is None else f'{p99:.2f}'} |")
-    return lines
+    header = ["flight", "result", "hold: \\|mean of y − r\\| over the last 10 s, truth [cm]",
+              "hold: rms over the second half, truth [cm]",
+              "the same on the estimate (mean / rms)", "steps outside D_1",
+              "outside the identified part", "fallbacks", "failsafes", "saturated",
+              "loop p99 [ms]"]
+    return markdown_table(header, [_flight_row(r) for r in flights])
+
+
+def _flight_row(r: dict) -> list[str]:
+    holds = r["holds"]
+    truth_mean = " / ".join(_cm(_fig(h, "truth", "offset_last_10s_m")) for h in holds)
+    truth_rms = " / ".join(_cm(_fig(h, "truth", "rms_second_half_m")) for h in holds)
+    est = " / ".join(f"{_cm(_fig(h, 'estimate', 'offset_last_10s_m'))}, "
+                     f"{_cm(_fig(h, 'estimate', 'rms_second_half_m'))}" for h in holds)
+    cov = r.get("coverage") or {}
+    n = cov.get("steps") or r.get("steps_checked")
+    outside = (f"{cov['outside_d1']} of {n} ({100 * cov['outside_d1'] / n:.2f} %)"
+               if cov else (f"{r['outside_d1']} of {n}" if "outside_d1" in r else "—"))
+    ident = (f"{cov['outside_identified']} ({100 * cov['outside_identified'] / n:.2f} %)"
+             if cov else "—")
+    p99 = r.get("period_p99_ms")
+    return [r["name"], r["result"], truth_mean, truth_rms, est, outside, ident,
+            r.get("fallback_steps", "—"), r.get("failsafes", "—"), r.get("saturated_steps", "—"),
+            "—" if p99 is None else f"{p99:.2f}"]
 
 
 def _comparison(flights: list) -> list[str]:
