@@ -94,7 +94,6 @@ WIND_TEST_REFERENCES = tuple((y, alt) for y, alt, _ in MISSION_HOLDS["wind-test"
 BUNGEE_TEST_REFERENCES = tuple((y, alt) for y, alt, _ in MISSION_HOLDS["bungee-test"])
 """The paper's bungee-test references D, E, F as (p_y, altitude) [m]."""
 
-_E3 = np.array([0.0, 0.0, 1.0])
 
 
 def wrap_angle(a: float) -> float:
@@ -125,12 +124,12 @@ def rotation_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     ])
 
 
-def _thrust_axis(roll: float, pitch: float, yaw: float) -> np.ndarray:
+def _thrust_axis(roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
     """``R e3``: the body z axis (down through the rotors) in the world frame."""
     cr, sr = math.cos(roll), math.sin(roll)
     cp, sp = math.cos(pitch), math.sin(pitch)
     cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array([cr * sp * cy + sr * sy, cr * sp * sy - sr * cy, cp * cr])
+    return (cr * sp * cy + sr * sy, cr * sp * sy - sr * cy, cp * cr)
 
 
 @dataclass(frozen=True)
@@ -427,7 +426,7 @@ class Quadrotor:
 
     def attitude_rates(self) -> np.ndarray:
         """Euler-angle rates [rad/s] of the attitude response."""
-        return self._att_dot(self.att, self.att_rate)[:3]
+        return np.array(self._att_dot(self.att, self.att_rate)[:3])
 
     def measure(self, sensor: Sensor | None = None) -> Measurement:
         """The current state, through ``sensor`` if given (noise-free otherwise)."""
@@ -437,49 +436,53 @@ class Quadrotor:
                            self.attitude_rates())
 
     # -- dynamics --------------------------------------------------------------------------------
-    def _att_dot(self, att: np.ndarray, rate: np.ndarray) -> np.ndarray:
-        """(roll', pitch', yaw', roll'', pitch'')."""
-        prm = self.params
-        w, z = prm.attitude_omega_n, prm.attitude_zeta
-        acc = w * w * (self.att_cmd[:2] - att[:2]) - 2.0 * z * w * rate
-        yaw_rate = wrap_angle(self.att_cmd[2] - att[2]) / prm.yaw_tau
-        return np.r_[rate, yaw_rate, acc]
+    # The state x = (p, v, att, roll and pitch rates) is integrated as 11 plain floats: at the
+    # physics' 500 Hz, numpy's per-call cost on 3-vectors was most of a lockstep flight's time.
+    # The arithmetic is numpy's elementwise, in the same order.
 
-    def _accel(self, p: np.ndarray, v: np.ndarray, att: np.ndarray, t: float) -> np.ndarray:
+    def _att_dot(self, att, rate) -> list[float]:
+        """(roll', pitch', yaw', roll'', pitch'')."""
+        prm, cmd = self.params, self.att_cmd
+        w, z = prm.attitude_omega_n, prm.attitude_zeta
+        ww, zw = w * w, 2.0 * z * w
+        return [rate[0], rate[1], wrap_angle(cmd[2] - att[2]) / prm.yaw_tau,
+                ww * (cmd[0] - att[0]) - zw * rate[0], ww * (cmd[1] - att[1]) - zw * rate[1]]
+
+    def _accel(self, p, v, att, t: float) -> list[float]:
+        """g e3 - (T / m) R e3 + a_dist - drag v: the acceleration [m/s^2] (NED), eq. (25)."""
         prm = self.params
-        a = prm.g * _E3 - (self.thrust / prm.mass) * _thrust_axis(*att)
-        a = a + self.disturbance.acceleration(p, t, prm.mass)
+        c = self.thrust / prm.mass
+        axis = _thrust_axis(*att)
+        dist = self.disturbance.acceleration(p, t, prm.mass)
+        a = [0.0 - c * axis[0] + dist[0], 0.0 - c * axis[1] + dist[1],
+             prm.g - c * axis[2] + dist[2]]
         if prm.drag:
-            a = a - prm.drag * v
+            a = [a[i] - prm.drag * v[i] for i in range(3)]
         return a
 
     def _resting(self) -> bool:
         """On the ground with a net downward (or zero) force at zero velocity."""
-        return self._accel(self.p, np.zeros(3), self.att, self.t)[2] >= -1e-9
+        return self._accel(self.p, (0.0, 0.0, 0.0), self.att, self.t)[2] >= -1e-9
 
-    def _deriv(self, t: float, x: np.ndarray, frozen: bool) -> np.ndarray:
+    def _deriv(self, t: float, x: list[float], frozen: bool) -> list[float]:
         p, v, att = x[0:3], x[3:6], x[6:9]
-        dx = np.empty(11)
-        if frozen:
-            dx[0:6] = 0.0
-        else:
-            dx[0:3] = v
-            dx[3:6] = self._accel(p, v, att, t)
-        dx[6:11] = self._att_dot(att, x[9:11])
-        return dx
+        moving = [0.0] * 6 if frozen else v + self._accel(p, v, att, t)
+        return moving + self._att_dot(att, x[9:11])
 
     def _substep(self, h: float) -> None:
         self._apply_due_commands()
         frozen = self.contact and self._resting()
-        x = np.concatenate([self.p, self.v, self.att, self.att_rate])
-        t = self.t
+        x = [*self.p.tolist(), *self.v.tolist(), *self.att.tolist(), *self.att_rate.tolist()]
+        t, h2 = self.t, h / 2
         k1 = self._deriv(t, x, frozen)
-        k2 = self._deriv(t + h / 2, x + h / 2 * k1, frozen)
-        k3 = self._deriv(t + h / 2, x + h / 2 * k2, frozen)
-        k4 = self._deriv(t + h, x + h * k3, frozen)
-        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        self.p, self.v, self.att, self.att_rate = x[0:3], x[3:6], x[6:9], x[9:11]
-        self.att[2] = wrap_angle(self.att[2])
+        k2 = self._deriv(t + h2, [a + h2 * b for a, b in zip(x, k1)], frozen)
+        k3 = self._deriv(t + h2, [a + h2 * b for a, b in zip(x, k2)], frozen)
+        k4 = self._deriv(t + h, [a + h * b for a, b in zip(x, k3)], frozen)
+        h6 = h / 6.0
+        x = [xi + h6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
+        x[8] = wrap_angle(x[8])
+        self.p, self.v = np.array(x[0:3]), np.array(x[3:6])
+        self.att, self.att_rate = np.array(x[6:9]), np.array(x[9:11])
         self.t = t + h
         self._ground_contact()
 
