@@ -247,15 +247,19 @@ class Wind:
 
     def acceleration(self, p, t: float) -> np.ndarray:
         """Wind acceleration [m/s^2] (NED) at position ``p`` (NED, m) and time ``t`` [s]."""
+        return np.array(self.components(p, t))
+
+    def components(self, p, t: float) -> tuple[float, float, float]:
+        """:meth:`acceleration` as three floats (the integrator's)."""
         s = self.scale
         if s == 0.0:
-            return np.zeros(3)
+            return (0.0, 0.0, 0.0)
         dx = p[0] - self.fan_x
         dy = p[1] - self.fan_y
         dz = p[2] + self.fan_altitude
         d2 = dx * dx + dy * dy + dz * dz
         lateral = s * self.peak_accel / (1.0 + d2 / (self.decay * self.decay)) * self.gust(t)
-        return np.array([0.0, -lateral, self.down_ratio * lateral])
+        return (0.0, -lateral, self.down_ratio * lateral)
 
 
 @dataclass(frozen=True)
@@ -315,10 +319,15 @@ class Disturbance:
 
     def acceleration(self, p, t: float, mass: float) -> np.ndarray:
         """Total disturbance acceleration [m/s^2] (NED) at position ``p`` and time ``t``."""
-        a = self.wind.acceleration(p, t)
-        if self.bungee is not None:
-            a = a + self.bungee.acceleration(p, mass)
-        return a
+        return np.array(self.components(p, t, mass))
+
+    def components(self, p, t: float, mass: float) -> tuple[float, ...]:
+        """:meth:`acceleration` as three floats (the integrator's)."""
+        a = self.wind.components(p, t)
+        if self.bungee is None:
+            return a
+        b = self.bungee.acceleration(p, mass)
+        return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
 
 
 @dataclass(frozen=True)
@@ -453,7 +462,7 @@ class Quadrotor:
         prm = self.params
         c = self.thrust / prm.mass
         axis = _thrust_axis(*att)
-        dist = self.disturbance.acceleration(p, t, prm.mass)
+        dist = self.disturbance.components(p, t, prm.mass)
         a = [0.0 - c * axis[0] + dist[0], 0.0 - c * axis[1] + dist[1],
              prm.g - c * axis[2] + dist[2]]
         if prm.drag:
