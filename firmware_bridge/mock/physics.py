@@ -307,7 +307,18 @@ class Bungee:
 
     def acceleration(self, p, mass: float) -> np.ndarray:
         """Acceleration [m/s^2] (NED) from the band: elastic pull plus the band's weight."""
-        return self.force(p) / mass + np.array([0.0, 0.0, self.weight_accel])
+        return np.array(self.components(p, mass))
+
+    def components(self, p, mass: float) -> tuple[float, float, float]:
+        """:meth:`acceleration` as three floats (the integrator's; :meth:`force`'s arithmetic)."""
+        r = [float(p[i]) - float(self.anchor[i]) for i in range(3)]
+        dist = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        if dist <= self.l_c:
+            f = (0.0, 0.0, 0.0)
+        else:
+            pull = -self.k_c * (dist - self.l_c)
+            f = tuple(pull * ri / dist for ri in r)
+        return (f[0] / mass + 0.0, f[1] / mass + 0.0, f[2] / mass + self.weight_accel)
 
 
 @dataclass(frozen=True)
@@ -326,7 +337,7 @@ class Disturbance:
         a = self.wind.components(p, t)
         if self.bungee is None:
             return a
-        b = self.bungee.acceleration(p, mass)
+        b = self.bungee.components(p, mass)
         return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
 
 
