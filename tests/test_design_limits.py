@@ -54,7 +54,12 @@ def _interrupt_at(design: Path, stage: str, later: str) -> tuple[int, str]:
         assert stage.encode() in buf, bytes(buf[-400:])
         _read(master, buf, 2.0)                          # well inside the stage's LP
         proc.send_signal(signal.SIGINT)
-        code = proc.wait(timeout=20)
+        # The terminal is read while the process ends, as a user's terminal is: unread, its
+        # buffer fills with the progress bar and the last lines block the process in write().
+        deadline = time.monotonic() + 20
+        while proc.poll() is None and time.monotonic() < deadline:
+            _read(master, buf, 0.1)
+        code = proc.wait(timeout=1)
         _read(master, buf, 0.5)
     finally:
         if proc.poll() is None:
