@@ -8,20 +8,24 @@ toolchain (a machine without root) the tests skip with one line; `.ci/run` insta
 
 import json
 import subprocess
+from collections import Counter
 
 import pytest
 
 from apc_codegen.bench.target import bench_target
 from apc_codegen.design.artifact import load_artifact
 from apc_codegen.emit import generate
+from apc_codegen.emit.binding import GeneratedController
 from apc_codegen.emit.targets import TARGETS, build_target, toolchain
 from apc_codegen.qp import problems
+from apc_codegen.sim.scenarios import random_scenario
 
 pytestmark = pytest.mark.skipif(
     toolchain() is None, reason="arm-none-eabi-gcc / qemu-system-arm not installed (apt-get "
     "install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm; .ci/run does)")
 
 STEPS = 300
+DAQP_EXIT_ITERLIMIT = -4   # DAQP's exit flag of a solve its iteration cap ended
 
 
 @pytest.fixture(scope="module")
@@ -116,3 +120,26 @@ def test_drone_float_accuracy(benched):
     pn = sorted(v for k, v in blocks.items() if k.startswith("pn"))
     assert [n for n, _ in pn] == [8, 14]            # the vertical and the lateral channel
     assert sum(m for _, m in pn) == problems.p_n(load_artifact(folder)).n_con
+
+
+def test_drone_float_falls_back_only_where_the_cap_ends_a_solve(benched):
+    """The bench's trajectory (2000 steps, the target's sources built for this machine, which
+    are bit-identical to QEMU's): every fallback is a step whose P_N solve the iteration cap
+    ended. Where DAQP's single-precision optimum is a vertex that misses a row of the fine
+    tube, the controller solves the vertex in the QP's own coordinates and moves to the
+    neighbouring vertex with that row (the backend's repair_vertex); without that, 146 of the
+    2000 steps fell back on a row that DAQP's float LDP had judged met."""
+    folder, _ = benched("drone")
+    art = load_artifact(folder)
+    sc = random_scenario(art, 2000, 1)
+    ctl = GeneratedController(folder / "host", sc.z0)
+    x = sc.x0.astype(float)
+    kinds = Counter()
+    for k in range(2000):
+        s = ctl.step(x, sc.r[k])
+        if s.fallback:
+            kinds["capped" if s.status["p_n"] == DAQP_EXIT_ITERLIMIT else "other"] += 1
+        x = art.A @ x + art.B @ s.u + art.Bd @ sc.d[k]
+    ctl.close()
+    print(f"\nfloat fallbacks over 2000 steps: {dict(kinds)}")
+    assert kinds["other"] == 0, kinds
