@@ -100,7 +100,7 @@ def fly_flooded(design: str, flood: str, out: Path, scale: float = 0.5) -> dict:
 
     def on_step(b) -> None:
         if "proc" not in flooder and b.phase.name == "MISSION" and b.k > 0 and \
-                b.clock.now() - b.handover.mission_t0 > 4.0:
+                b.clock.now() - b.engagement.handover.mission_t0 > 4.0:
             flooder["t0"] = time.monotonic()
             flooder["proc"] = subprocess.Popen(
                 [sys.executable, "-c", _FLOODER, str(bridge_port), str(count), str(rate), kind],
