@@ -65,9 +65,11 @@ codegen: setup
 # generated/ into build/bench/src/. About 10 minutes; run it on an idle machine.
 # AGAINST=FOLDER: another generated folder of the drone (e.g. an older apc's code of the same
 # design), timed in the peers' rounds alternating with generated/drone on the same trajectory.
-#   make bench AGAINST=build/bench/src/drone-daqp-update
+#   make bench AGAINST=build/bench/src/drone-daqp-update AGAINST_NOTE="the same design ..."
+# (AGAINST_NOTE, how that folder was made, goes into the page's commands).
 BENCH     := build/bench
 AGAINST   ?=
+AGAINST_NOTE ?=
 HAVE_ARM  := $(and $(shell command -v arm-none-eabi-gcc),$(shell command -v qemu-system-arm))
 B_DAQP    = $(BIN)/apc bench generated/drone --steps 10000 --out $(BENCH)/drone-daqp
 B_PEERS   = $(BIN)/apc bench generated/drone --steps 2000 --peers $(if $(AGAINST),--against \
@@ -105,6 +107,7 @@ endif
 	$(B_LINK)
 	$(BIN)/python -m apc_codegen.bench.markdown $(addprefix $(BENCH)/,$(B_DIRS)) \
 	    --out docs/benchmarks.md --command 'make codegen' \
+	    $(if $(AGAINST_NOTE),--command '# $(AGAINST): $(AGAINST_NOTE)') \
 	    $(foreach v,$(B_RUNS),--command '$(strip $($(v)))') \
 	    $(addprefix --figure $(BENCH)/,$(B_FIGURES))
 
