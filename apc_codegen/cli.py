@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import threading
 import traceback
@@ -374,7 +375,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def console_main() -> None:
     """Entry point of the ``apc`` console script. Interrupted (130), it ends the process at
-    once: a worker thread may still be inside an LP, and nothing of it is kept."""
+    once: a worker thread may still be inside an LP, and nothing of it is kept.
+
+    Ctrl-C is answered whatever the process inherited: a shell starts a background job with
+    SIGINT ignored (and Python keeps an ignored SIGINT), and a parent may hand it on blocked;
+    ``kill -INT`` then did nothing. The flight commands set their own handlers on top."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     code = main()
     if code == 130:
         sys.stdout.flush()

@@ -38,6 +38,20 @@ def _read(master: int, buf: bytearray, timeout: float) -> None:
             pass
 
 
+def _stuck(pid: int, buf: bytearray) -> str:
+    """What a process that outlived its SIGINT shows: its signal state, threads, last output."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text().splitlines()
+        state = [line for line in status if line.split(":")[0] in
+                 ("State", "Threads", "SigBlk", "SigIgn", "SigCgt", "SigPnd", "ShdPnd")]
+        stacks = [Path(f"/proc/{pid}/task/{t}/wchan").read_text()
+                  for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError as exc:
+        state, stacks = [str(exc)], []
+    return (f"alive 20 s after SIGINT: {state}, threads waiting in {stacks}; "
+            f"last output {bytes(buf[-300:])!r}")
+
+
 def _interrupt_at(design: Path, stage: str, later: str) -> tuple[int, str]:
     """``apc design DESIGN`` on a terminal; SIGINT once the progress names ``stage``. Returns
     the exit status and what the terminal showed; ``later`` (the next stage) must not show."""
@@ -59,6 +73,7 @@ def _interrupt_at(design: Path, stage: str, later: str) -> tuple[int, str]:
         deadline = time.monotonic() + 20
         while proc.poll() is None and time.monotonic() < deadline:
             _read(master, buf, 0.1)
+        assert proc.poll() is not None, _stuck(proc.pid, buf)
         code = proc.wait(timeout=1)
         _read(master, buf, 0.5)
     finally:
