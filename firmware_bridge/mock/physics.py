@@ -299,26 +299,25 @@ class Bungee:
 
     def force(self, p) -> np.ndarray:
         """Elastic force [N] (NED) on the drone at position ``p``; zero when slack."""
-        r = np.asarray(p, float) - np.asarray(self.anchor, float)
-        dist = float(np.linalg.norm(r))
+        return np.array(self._pull(p))
+
+    def _pull(self, p) -> tuple[float, ...]:
+        """:meth:`force` as three floats."""
+        r = [float(p[i]) - float(self.anchor[i]) for i in range(3)]
+        dist = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
         if dist <= self.l_c:
-            return np.zeros(3)
-        return -self.k_c * (dist - self.l_c) * r / dist
+            return (0.0, 0.0, 0.0)
+        pull = -self.k_c * (dist - self.l_c)
+        return tuple(pull * ri / dist for ri in r)
 
     def acceleration(self, p, mass: float) -> np.ndarray:
         """Acceleration [m/s^2] (NED) from the band: elastic pull plus the band's weight."""
         return np.array(self.components(p, mass))
 
     def components(self, p, mass: float) -> tuple[float, float, float]:
-        """:meth:`acceleration` as three floats (the integrator's; :meth:`force`'s arithmetic)."""
-        r = [float(p[i]) - float(self.anchor[i]) for i in range(3)]
-        dist = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-        if dist <= self.l_c:
-            f = (0.0, 0.0, 0.0)
-        else:
-            pull = -self.k_c * (dist - self.l_c)
-            f = tuple(pull * ri / dist for ri in r)
-        return (f[0] / mass + 0.0, f[1] / mass + 0.0, f[2] / mass + self.weight_accel)
+        """:meth:`acceleration` as three floats (the integrator's)."""
+        f = self._pull(p)
+        return (f[0] / mass, f[1] / mass, f[2] / mass + self.weight_accel)
 
 
 @dataclass(frozen=True)
