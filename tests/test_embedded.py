@@ -18,6 +18,7 @@ from apc_codegen.emit import generate
 from apc_codegen.emit.binding import GeneratedController
 from apc_codegen.emit.targets import TARGETS, build_target, toolchain
 from apc_codegen.qp import problems
+from apc_codegen.sim.closed_loop import run
 from apc_codegen.sim.scenarios import random_scenario
 
 pytestmark = pytest.mark.skipif(
@@ -133,13 +134,9 @@ def test_drone_float_falls_back_only_where_the_cap_ends_a_solve(benched):
     art = load_artifact(folder)
     sc = random_scenario(art, 2000, 1)
     ctl = GeneratedController(folder / "host", sc.z0)
-    x = sc.x0.astype(float)
-    kinds = Counter()
-    for k in range(2000):
-        s = ctl.step(x, sc.r[k])
-        if s.fallback:
-            kinds["capped" if s.status["p_n"] == DAQP_EXIT_ITERLIMIT else "other"] += 1
-        x = art.A @ x + art.B @ s.u + art.Bd @ sc.d[k]
+    _, steps = run(art, sc, ctl)
     ctl.close()
+    kinds = Counter("capped" if s.status["p_n"] == DAQP_EXIT_ITERLIMIT else "other"
+                    for s in steps if s.fallback)
     print(f"\nfloat fallbacks over 2000 steps: {dict(kinds)}")
     assert kinds["other"] == 0, kinds

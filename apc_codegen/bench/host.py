@@ -32,6 +32,7 @@ from apc_codegen.errors import UsageError, describe
 from apc_codegen.plots.bench import write_histograms
 from apc_codegen.qp import problems
 from apc_codegen.qp.controller import MODULES, OsqpSolver
+from apc_codegen.sim import closed_loop
 from apc_codegen.sim.scenarios import random_scenario
 
 __all__ = ["record_trajectory", "run_harness", "module_stats", "python_peers",
@@ -47,17 +48,9 @@ def record_trajectory(folder: Path, art, steps: int, seed: int = 1) -> dict:
     """Fly the generated controller on the linear model; record x, r and every θ."""
     sc = random_scenario(art, steps, seed)
     ctrl = GeneratedController(folder, sc.z0)
-    x = sc.x0.astype(float).copy()
-    rec = {k: [] for k in ("x", "r", "d_hat", "d_f", "r_f")}
-    for k in range(steps):
-        res = ctrl.step(x, sc.r[k])
-        u = res.u
-        for key, val in (("x", x), ("r", sc.r[k]), ("d_hat", res.d_hat), ("d_f", res.d_f),
-                         ("r_f", res.r_f)):
-            rec[key].append(np.array(val, float))
-        x = art.A @ x + art.B @ u + art.Bd @ sc.d[k]
+    traj, _ = closed_loop.run(art, sc, ctrl)
     ctrl.close()
-    return {"z0": sc.z0, **{k: np.array(v) for k, v in rec.items()}}
+    return {"z0": sc.z0, **{k: np.array(traj[k]) for k in ("x", "r", "d_hat", "d_f", "r_f")}}
 
 
 def run_harness(folder: Path, traj_file: Path, repeats: int = 3) -> list[dict]:

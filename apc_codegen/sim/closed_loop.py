@@ -14,7 +14,7 @@ from apc_codegen.design.artifact import Artifact
 from apc_codegen.qp.controller import make_controller
 from apc_codegen.sim.scenarios import Scenario, reachable_reference
 
-__all__ = ["SimResult", "simulate"]
+__all__ = ["SimResult", "run", "simulate"]
 
 
 @dataclass
@@ -48,9 +48,10 @@ class SimResult:
                 "trajectory": {k: np.asarray(v).tolist() for k, v in self.trajectory.items()}}
 
 
-def simulate(art: Artifact, sc: Scenario, controller: str = "apc", **settings) -> SimResult:
-    """Run ``controller`` on the linear plant (1) over the scenario."""
-    ctrl = make_controller(controller, art, sc.z0, **settings)
+def run(art: Artifact, sc: Scenario, ctrl) -> tuple[dict, list]:
+    """Any controller (``step(x, r)``: the Python ones, a generated folder's
+    :class:`~apc_codegen.emit.binding.GeneratedController`) on the linear plant (1) over the
+    scenario: the trajectory (k, x, u, r, d, d̂, d_f, r_f per step) and each step's result."""
     x = sc.x0.astype(float).copy()
     traj = {k: [] for k in ("k", "x", "u", "r", "d", "d_hat", "d_f", "r_f")}
     infos = []
@@ -61,4 +62,10 @@ def simulate(art: Artifact, sc: Scenario, controller: str = "apc", **settings) -
             traj[key].append(np.array(val, float) if key != "k" else val)
         infos.append(info)
         x = art.A @ x + art.B @ info.u + art.Bd @ sc.d[k]
+    return traj, infos
+
+
+def simulate(art: Artifact, sc: Scenario, controller: str = "apc", **settings) -> SimResult:
+    """Run ``controller`` (by name) on the linear plant (1) over the scenario."""
+    traj, infos = run(art, sc, make_controller(controller, art, sc.z0, **settings))
     return SimResult(sc.name, controller, art.verified, traj, infos)
