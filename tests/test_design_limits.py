@@ -68,8 +68,9 @@ def _interrupt_at(design: Path, stage: str, later: str) -> tuple[int, str]:
         assert stage.encode() in buf, bytes(buf[-400:])
         _read(master, buf, 2.0)                          # well inside the stage's LP
         proc.send_signal(signal.SIGINT)
-        # The terminal is read while the process ends, as a user's terminal is: unread, its
-        # buffer fills with the progress bar and the last lines block the process in write().
+        # The terminal is read while the process ends, as a user's terminal is (its last
+        # lines must not wait on a full buffer); a process still alive after 20 s is reported
+        # with its signal state (an ignored SIGINT inherited from a background shell was one).
         deadline = time.monotonic() + 20
         while proc.poll() is None and time.monotonic() < deadline:
             _read(master, buf, 0.1)
