@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass
 
 from apc_codegen.errors import BridgeResult
+from apc_codegen.tables import markdown_table
 
 __all__ = ["Phase", "Event", "Transition", "TABLE", "RESUME", "phase_timeouts", "Supervisor",
            "table_markdown", "TERMINAL", "ARMED_PHASES", "STATE_LOSS_LIMIT", "STATE_LOSS_WINDOW_S"]
@@ -373,15 +374,15 @@ def table_markdown() -> str:
               "bridge's state). Fewer losses are each answered by HOLD, and the flight resumes "
               "when the state is back."]
     for p in Phase:
-        lines += ["", f"## {p.name}", "", "| event | next | result | action |",
-                  "|---|---|---|---|"]
+        rows = []
         for e in Event:
             t = TABLE[p, e]
             nxt = "—" if t.next is None else t.next if isinstance(t.next, str) else t.next.name
-            if t is _STAY:
-                continue
-            lines.append(f"| {e.name} | {nxt} | {t.result or ''} | {t.note} |")
-        lines.append("| *every other event* | — | | stay |")
+            if t is not _STAY:
+                rows.append([e.name, nxt, t.result or "", t.note])
+        rows.append(["*every other event*", "—", "", "stay"])
+        lines += ["", f"## {p.name}", "", *markdown_table(["event", "next", "result", "action"],
+                                                          rows)]
     return "\n".join(lines) + "\n"
 
 

@@ -17,8 +17,8 @@ PACKAGES = ("apc_codegen", "firmware_bridge")
 #: Stages in pipeline order: a module may import its own stage or an earlier one, never a later.
 #: The vehicle's conventions (PX4's modes, the missions' holds, endpoints, signing, frames) lie
 #: below every stage that speaks of the vehicle: the scenarios, the bridge and the mock.
-STAGES = ("apc_codegen.errors", "firmware_bridge.conventions", "apc_codegen.validate",
-          "apc_codegen.design", "apc_codegen.qp", "apc_codegen.pipeline",
+STAGES = ("apc_codegen.errors", "apc_codegen.tables", "firmware_bridge.conventions",
+          "apc_codegen.validate", "apc_codegen.design", "apc_codegen.qp", "apc_codegen.pipeline",
           "apc_codegen.emit", "apc_codegen.sim", "apc_codegen.plots", "apc_codegen.bench",
           "apc_codegen.scale", "firmware_bridge", "firmware_bridge.mock", "firmware_bridge.tools",
           "apc_codegen.cli")

@@ -19,8 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from apc_codegen.plots.tables import markdown_table
 from apc_codegen.qp.controller import MODULE_LABELS
+from apc_codegen.tables import markdown_table
 
 __all__ = ["load_result", "render", "fmt_us", "fmt_count", "machine_line", "figure_name",
            "main"]

@@ -18,7 +18,7 @@ from apc_codegen.design.build import Channel, Design, restrict
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.plots import pyplot as plt
 from apc_codegen.plots import save_figure
-from apc_codegen.plots.tables import markdown_table
+from apc_codegen.tables import markdown_table
 
 __all__ = ["write_report"]
 
@@ -232,20 +232,21 @@ def _header(d: Design) -> list[str]:
 def _gains_table(d: Design) -> list[str]:
     g, a7 = d.gains, d.assumption7
     r, c = g.steady_size
-    lines = ["## Gains and assumptions", "",
-             "| Check | Value | Requirement | Result |", "|---|---|---|---|"]
-    for name, value in g.rho.items():
-        lines.append(f"| ρ({name}) | {value:.4f} | < 1 | {_verdict(value < 1.0)} |")
-    lines += [
-        f"| Inequality (23), largest eigenvalue | {g.riccati_residual:.3e} | ≤ 0 | "
-        f"{_verdict(d.riccati_ok)} |",
-        f"| Assumption 17, rank of [[A-I, B], [C, 0]] | {g.steady_rank} of {r}x{c}, "
-        f"condition {g.steady_condition:.4g} | full rank | {_verdict(g.assumption17)} |",
-        f"| Assumption 7, scale of -B_d D_s covered | {a7.scale:.4f} (margin "
-        f"{100 * a7.margin:+.2f} %, worst vertex {_vector(a7.worst_vertex)}, "
-        f"{a7.vertices_checked} vertices) | ≥ 1 | {_verdict(a7.holds)} |",
+    rows = [[f"ρ({name})", f"{value:.4f}", "< 1", _verdict(value < 1.0)]
+            for name, value in g.rho.items()]
+    rows += [
+        ["Inequality (23), largest eigenvalue", f"{g.riccati_residual:.3e}", "≤ 0",
+         _verdict(d.riccati_ok)],
+        ["Assumption 17, rank of [[A-I, B], [C, 0]]",
+         f"{g.steady_rank} of {r}x{c}, condition {g.steady_condition:.4g}", "full rank",
+         _verdict(g.assumption17)],
+        ["Assumption 7, scale of -B_d D_s covered",
+         f"{a7.scale:.4f} (margin {100 * a7.margin:+.2f} %, worst vertex "
+         f"{_vector(a7.worst_vertex)}, {a7.vertices_checked} vertices)", "≥ 1",
+         _verdict(a7.holds)],
     ]
-    return lines
+    return ["## Gains and assumptions", ""] + markdown_table(
+        ["Check", "Value", "Requirement", "Result"], rows)
 
 
 def _margins_table(d: Design) -> list[str]:
@@ -298,21 +299,19 @@ def _identification(d: Design) -> list[str]:
 
 
 def _sets_table(d: Design) -> list[str]:
-    lines = ["## Sets", "", "| Set | Dimension | Facets | Vertices | Verified |",
-             "|---|---|---|---|---|"]
+    rows = []
     for name, st in d.set_status().items():
         P = getattr(d.sets, name)
-        vertices = len(P.vertices) if P.dim <= 6 else "—"
-        lines.append(f"| {name} | {P.dim} | {P.n_facets} | {vertices} | "
-                     f"{_verdict(st['verified'])} |")
-    return lines
+        rows.append([name, P.dim, P.n_facets, len(P.vertices) if P.dim <= 6 else "—",
+                     _verdict(st["verified"])])
+    return ["## Sets", ""] + markdown_table(
+        ["Set", "Dimension", "Facets", "Vertices", "Verified"], rows)
 
 
 def _checks_table(d: Design) -> list[str]:
-    lines = ["## Set checks", "", "| Set | Property | Margin | Result |", "|---|---|---|---|"]
-    for c in d.checks:
-        lines.append(f"| {c.set} | {c.property} | {c.margin:.3e} | {_verdict(c.passed)} |")
-    return lines
+    return ["## Set checks", ""] + markdown_table(
+        ["Set", "Property", "Margin", "Result"],
+        [[c.set, c.property, f"{c.margin:.3e}", _verdict(c.passed)] for c in d.checks])
 
 
 def _rpi_facts(d: Design) -> list[str]:
@@ -322,16 +321,16 @@ def _rpi_facts(d: Design) -> list[str]:
              "minimal RPI set, minus one; along the template's own rows, and the largest "
              "over 2000 random unit directions plus the facet normals and axes (S_K). "
              f"S_K's template in channels of more than two dimensions: "
-             f"`{d.spec.tube_template}` (`[sets] tube_template`).", "",
-             "| Channel | Set | Raković terms | Excess along the template | Largest excess |",
-             "|---|---|---|---|---|"]
-    largest = info.get("excess_max", {})
+             f"`{d.spec.tube_template}` (`[sets] tube_template`).", ""]
+    largest, rows = info.get("excess_max", {}), []
     for name in ("D_L", "S_K"):
         for i, (terms, ratio) in enumerate(zip(info["rakovic_terms"][name],
                                                info["excess_over_rakovic"][name])):
             worst = largest.get(name)
-            cell = f"{100 * worst[i]:+.3g} %" if worst else "—"
-            lines.append(f"| {i + 1} | {name} | {terms} | {100 * (ratio - 1):+.3g} % | {cell} |")
+            rows.append([i + 1, name, terms, f"{100 * (ratio - 1):+.3g} %",
+                         f"{100 * worst[i]:+.3g} %" if worst else "—"])
+    lines += markdown_table(["Channel", "Set", "Raković terms", "Excess along the template",
+                             "Largest excess"], rows)
     steps = ", ".join(str(s) for s in info["gilbert_tan_steps"])
     return lines + ["", f"Gilbert–Tan steps for Θ, per channel: {steps}"]
 

@@ -32,6 +32,7 @@ from apc_codegen.pipeline import artifact_of
 from apc_codegen.scale.campaign import campaign
 from apc_codegen.scale.cluster import dask_client
 from apc_codegen.sim import scenario, simulate
+from apc_codegen.tables import markdown_table
 
 __all__ = ["DESIGN_FILES", "BASELINES", "SimSpec", "CampaignSpec", "Plan", "PLAN", "measure",
            "render_page", "main"]
@@ -252,14 +253,11 @@ def _feasibility_rows(sims: list) -> list[str]:
     for s in sims:
         if s["table"] == "feasibility":
             rows.setdefault((s["scenario"], s["design"]), {})[s["controller"]] = s
-    lines = ["| scenario (exact d̂(0)) | design | steps | "
-             + " | ".join(LABELS[c] for c in BASELINES) + " |", "|---|---|---|---|---|---|"]
-    for (name, design), by in rows.items():
-        steps = next(iter(by.values()))["steps"]
-        lines.append(f"| `{name}` | {design.replace('_', ' ')} | {steps} | "
-                     + " | ".join(_count(by[c]["infeasible_steps"]) if c in by else "—"
-                                  for c in BASELINES) + " |")
-    return lines
+    header = ["scenario (exact d̂(0))", "design", "steps", *(LABELS[c] for c in BASELINES)]
+    return markdown_table(header, [
+        [f"`{name}`", design.replace("_", " "), next(iter(by.values()))["steps"],
+         *(_count(by[c]["infeasible_steps"]) if c in by else "—" for c in BASELINES)]
+        for (name, design), by in rows.items()])
 
 
 def _offset_rows(sims: list) -> list[str]:
@@ -267,24 +265,19 @@ def _offset_rows(sims: list) -> list[str]:
     if not chosen:
         return []
     times = chosen[0]["hold_end_times_s"]
-    lines = ["| controller | " + " | ".join(f"\\|y − r\\| at {t:g} s [m]" for t in times) + " |",
-             "|---|" + "---|" * len(times)]
-    for s in chosen:
-        lines.append(f"| `{s['controller']}` | "
-                     + " | ".join(_fmt(v) for v in s["hold_end_offsets"]) + " |")
-    return lines
+    header = ["controller", *(f"\\|y − r\\| at {t:g} s [m]" for t in times)]
+    return markdown_table(header, [[f"`{s['controller']}`", *map(_fmt, s["hold_end_offsets"])]
+                                   for s in chosen])
 
 
 def _campaign_rows(runs: list) -> list[str]:
-    lines = ["| controller | infeasible steps | runs affected | steps outside X or U | "
-             "runs with a violation | median final \\|y − r_f⁰\\| | runs with a reachable "
-             "final r |", "|---|---|---|---|---|---|---|"]
-    for c in runs:
-        lines.append(f"| {LABELS[c['controller']]} | {_count(c['infeasible_steps'])} | "
-                     f"{c['runs_with_infeasible']} | {_count(c['violations'])} | "
-                     f"{c['runs_with_violation']} | {_fmt(c['median_error_rf0'])} | "
-                     f"{c['runs_reachable']} of {c['runs']} |")
-    return lines
+    header = ["controller", "infeasible steps", "runs affected", "steps outside X or U",
+              "runs with a violation", "median final \\|y − r_f⁰\\|",
+              "runs with a reachable final r"]
+    return markdown_table(header, [
+        [LABELS[c["controller"]], _count(c["infeasible_steps"]), c["runs_with_infeasible"],
+         _count(c["violations"]), c["runs_with_violation"], _fmt(c["median_error_rf0"]),
+         f"{c['runs_reachable']} of {c['runs']}"] for c in runs])
 
 
 def _campaign_section(title: str, runs: list) -> list[str]:
@@ -302,14 +295,15 @@ def _c_section(runs: list, cores: int) -> list[str]:
     """APC's campaigns with the generated C (``workers`` None: one per core, as the CLI)."""
     lines = []
     for c in runs:
+        header = ["runs × steps", "steps outside X or U", "infeasible steps", "fallback steps",
+                  "worst constraint margin", "workers", "wall time [s]", "runs/s",
+                  "runs per CPU second"]
+        row = [f"{_count(c['runs'])} × {c['steps']}", _count(c["violations"]),
+               _count(c["infeasible_steps"]), _count(c["fallback_steps"]),
+               f"{c['worst_margin']:.2g}", c["workers"] or cores, f"{c['seconds']:.1f}",
+               f"{c['runs_per_second']:.1f}", f"{c['runs_per_cpu_second']:.1f}"]
         lines += ["### APC on the drone, the generated C", "", f"    {c['command']}", "",
-                  "| runs × steps | steps outside X or U | infeasible steps | fallback steps | "
-                  "worst constraint margin | workers | wall time [s] | runs/s | "
-                  "runs per CPU second |", "|---|---|---|---|---|---|---|---|---|",
-                  f"| {_count(c['runs'])} × {c['steps']} | {_count(c['violations'])} | "
-                  f"{_count(c['infeasible_steps'])} | {_count(c['fallback_steps'])} | "
-                  f"{c['worst_margin']:.2g} | {c['workers'] or cores} | {c['seconds']:.1f} | "
-                  f"{c['runs_per_second']:.1f} | {c['runs_per_cpu_second']:.1f} |", "",
+                  *markdown_table(header, [row]), "",
                   "The generated C (DAQP) runs on a Dask LocalCluster of the workers shown; "
                   "*fallback steps* are the steps that flew the shifted plan; the *worst "
                   "constraint margin* is the smallest distance to the boundary of X or U over "

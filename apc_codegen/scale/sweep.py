@@ -29,12 +29,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from apc_codegen import tables
 from apc_codegen.design.build import build_design
 from apc_codegen.design.config import load_design_file, parse_design
 from apc_codegen.design.polytope import Polytope
 from apc_codegen.errors import ApcError, UsageError
 from apc_codegen.plots import pyplot as plt
-from apc_codegen.plots import save_figure, tables
+from apc_codegen.plots import save_figure
 from apc_codegen.scale.cluster import add_cluster_arguments, dask_client, progress, worker_count
 
 __all__ = ["PARAMETERS", "parse_param", "grid", "operability", "evaluate_point", "sweep",

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from apc_codegen.plots.tables import markdown_table
+from apc_codegen.tables import markdown_table
 from firmware_bridge.bridge_config import add_controller_folder
 from firmware_bridge.tools.px4_sitl import MOCAP_RIG_PARAMS, STARTED_TEXT, Px4Sitl, load_params
 
@@ -237,9 +237,9 @@ def _flight_row(r: dict) -> list[str]:
 
 def _comparison(flights: list) -> list[str]:
     """One row per controller and setup: the mean over the holds of each figure."""
-    lines = ["| setup | controller | mean over the holds: \\|mean of y − r\\| (last 10 s), "
-             "estimate / truth [cm] | rms over the second half, estimate / truth [cm] |",
-             "|---|---|---|---|"]
+    header = ["setup", "controller", "mean over the holds: \\|mean of y − r\\| (last 10 s), "
+              "estimate / truth [cm]", "rms over the second half, estimate / truth [cm]"]
+    rows = []
     by_name = {r["name"]: r for r in flights}
     for r in (by_name[n] for n in COMPARISON if n in by_name):
         vals = {}
@@ -252,11 +252,11 @@ def _comparison(flights: list) -> list[str]:
                 "px4-offboard": "PX4 position control, OFFBOARD position setpoints",
                 "px4-loiter": "PX4 AUTO.LOITER, moved by DO_REPOSITION"}[r["controller"]]
         setup = "mocap rig" if r["setup"] == "mocap" else "GPS (PX4 SIH's default)"
-        lines.append(f"| {setup} | {name} | {_cm(vals['estimate', 'offset_last_10s_m'])} / "
-                     f"{_cm(vals['truth', 'offset_last_10s_m'])} | "
+        rows.append([setup, name, f"{_cm(vals['estimate', 'offset_last_10s_m'])} / "
+                     f"{_cm(vals['truth', 'offset_last_10s_m'])}",
                      f"{_cm(vals['estimate', 'rms_second_half_m'])} / "
-                     f"{_cm(vals['truth', 'rms_second_half_m'])} |")
-    return lines
+                     f"{_cm(vals['truth', 'rms_second_half_m'])}"])
+    return markdown_table(header, rows)
 
 
 def render_page(results: dict, sets: dict) -> str:

@@ -1,5 +1,7 @@
-"""Markdown tables of the pages apc writes (the design report, the benchmarks, sweeps, the
-mocap rig's flights): one function, so every page's tables have the same form."""
+"""Markdown tables of the pages apc writes (the design report, the benchmarks, sweeps and
+campaigns, the mocap rig's flights, the supervisor's table): one function, so every page's
+tables have the same form. Plain text: no plotting library, so the flight path's modules may
+use it too."""
 
 from __future__ import annotations
 
