@@ -293,11 +293,11 @@ def _campaign_section(title: str, runs: list) -> list[str]:
 
 def _c_section(runs: list, cores: int) -> list[str]:
     """APC's campaigns with the generated C (``workers`` None: one per core, as the CLI)."""
+    header = ["runs × steps", "steps outside X or U", "infeasible steps", "fallback steps",
+              "worst constraint margin", "workers", "wall time [s]", "runs/s",
+              "runs per CPU second"]
     lines = []
     for c in runs:
-        header = ["runs × steps", "steps outside X or U", "infeasible steps", "fallback steps",
-                  "worst constraint margin", "workers", "wall time [s]", "runs/s",
-                  "runs per CPU second"]
         row = [f"{_count(c['runs'])} × {c['steps']}", _count(c["violations"]),
                _count(c["infeasible_steps"]), _count(c["fallback_steps"]),
                f"{c['worst_margin']:.2g}", c["workers"] or cores, f"{c['seconds']:.1f}",
