@@ -358,6 +358,11 @@ class Supervisor:
         return row, nxt
 
 
+def _next_name(nxt) -> str:
+    """A transition's next phase as the table shows it (RESUME and the like as they are)."""
+    return "—" if nxt is None else nxt if isinstance(nxt, str) else nxt.name
+
+
 def table_markdown() -> str:
     """The table as Markdown, one section per phase (docs/supervisor.md)."""
     lines = ["# The bridge's supervisor", "",
@@ -374,12 +379,8 @@ def table_markdown() -> str:
               "bridge's state). Fewer losses are each answered by HOLD, and the flight resumes "
               "when the state is back."]
     for p in Phase:
-        rows = []
-        for e in Event:
-            t = TABLE[p, e]
-            nxt = "—" if t.next is None else t.next if isinstance(t.next, str) else t.next.name
-            if t is not _STAY:
-                rows.append([e.name, nxt, t.result or "", t.note])
+        listed = [(e, TABLE[p, e]) for e in Event if TABLE[p, e] is not _STAY]
+        rows = [[e.name, _next_name(t.next), t.result or "", t.note] for e, t in listed]
         rows.append(["*every other event*", "—", "", "stay"])
         lines += ["", f"## {p.name}", "", *markdown_table(["event", "next", "result", "action"],
                                                           rows)]
